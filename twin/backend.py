@@ -1,0 +1,197 @@
+"""The one backend interface shared by the MuJoCo twin and the real rig.
+
+Everything above this line (units, limits, reward, goals, episode logic) is common code; a
+backend only moves joints, reads angles, homes the gripper and resets the valve.
+
+`ServoBackend` holds the rig's step semantics once, for both backends: write the 9 goals (clamped
+to the joint limits), then poll until every joint is within `goal_tolerance_step` raw steps of its
+goal or `step_timeout_s` passed. A backend supplies the raw I/O and the clock: wall time on the
+rig, simulated time in MuJoCo.
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib
+import logging
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from twin.rig import N_JOINTS, RigConfig
+from twin.units import xl320_step_to_deg
+
+log = logging.getLogger(__name__)
+
+
+class BackendFault(RuntimeError):
+    """A recoverable hardware fault (lost packet, error bit, silent servo) during a step.
+
+    The backend has already tried to recover when this reaches the environment; the episode in
+    flight is ended and flagged so that its transitions stay out of the replay buffer.
+    """
+
+
+class RigUnavailableError(RuntimeError):
+    """The rig cannot go on (recovery failed and the operator quit, or no operator answered).
+
+    Training saves its checkpoint and stops cleanly on this error.
+    """
+
+
+@dataclass(frozen=True)
+class StepReport:
+    """What one move of the joints did."""
+
+    duration_s: float  # wall seconds on the rig, simulated seconds in the twin
+    converged: bool  # every joint ended within tolerance of its goal
+    goal_step: tuple[int, ...]  # the clamped raw goals actually sent
+    fault: str | None = None  # set when a fault interrupted the step (see BackendFault)
+
+
+class Backend(abc.ABC):
+    """Move 9 joints to targets, read joints and valve, home, reset the valve. Angles in degrees."""
+
+    rig: RigConfig
+
+    @abc.abstractmethod
+    def move_joints(self, targets_deg: ArrayLike) -> StepReport:
+        """Send 9 target angles (clamped to the joint limits) and wait as the rig does."""
+
+    @abc.abstractmethod
+    def read_joints_deg(self) -> NDArray[np.float64]:
+        """The 9 present joint angles, at XL-320 resolution, in servo-ID order."""
+
+    @abc.abstractmethod
+    def read_valve_deg(self) -> float:
+        """The valve angle in [0, 360), at XL330 encoder resolution."""
+
+    @abc.abstractmethod
+    def reset_valve(self, angle_deg: float) -> float:
+        """Drive the valve to `angle_deg` (torque on), release it (torque off); return the reading."""
+
+    def home(self) -> StepReport:
+        """Move every joint to the rig's home pose."""
+        return self.move_joints(self.rig.home_deg)
+
+    def seed(self, seed: int | None) -> None:  # noqa: B027 - optional hook
+        """Seed any randomness inside the backend (domain randomisation, injected noise)."""
+
+    def set_fault_log(self, path: Any) -> None:  # noqa: B027 - optional hook
+        """Where to append fault and recovery records (the real backend writes faults.csv)."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release the hardware or the simulator."""
+
+    def __enter__(self) -> "Backend":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class ServoBackend(Backend):
+    """The rig's step semantics on top of raw servo I/O; subclassed by the sim and the real rig."""
+
+    def __init__(self, rig: RigConfig | None = None) -> None:
+        self.rig = rig or RigConfig()
+        self._goal_step = np.asarray(self.rig.home_step, dtype=np.int64)
+
+    # --- raw I/O a backend provides -------------------------------------------------------------
+    @abc.abstractmethod
+    def _write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
+        """Send 9 raw goal positions (already clamped) in one write."""
+
+    @abc.abstractmethod
+    def _read_joint_steps(self) -> NDArray[np.int64]:
+        """Read the 9 present raw positions."""
+
+    @abc.abstractmethod
+    def _now_s(self) -> float:
+        """The backend's clock: wall time on the rig, simulated time in the twin."""
+
+    @abc.abstractmethod
+    def _wait_s(self, duration_s: float) -> None:
+        """Let `duration_s` pass: sleep on the rig, integrate the physics in the twin."""
+
+    def _at_rest(self) -> bool:
+        """True when waiting longer cannot change anything (the sim knows; the rig says False)."""
+        return False
+
+    def _recover(self, fault: BackendFault) -> None:
+        """Bring the rig back after a fault; raise RigUnavailableError if that is impossible."""
+        raise fault
+
+    # --- the shared step semantics --------------------------------------------------------------
+    def move_joints(self, targets_deg: ArrayLike) -> StepReport:
+        goal = self.rig.targets_deg_to_steps(targets_deg)
+        return self._move_to_steps(goal)
+
+    def _move_to_steps(self, goal: NDArray[np.int64]) -> StepReport:
+        t0 = self._now_s()
+        try:
+            self._write_goal_steps(goal)
+            self._goal_step = goal
+            converged = False
+            while True:
+                present = self._read_joint_steps()
+                if np.all(np.abs(present - goal) <= self.rig.goal_tolerance_step):
+                    converged = True
+                    break
+                if self._now_s() - t0 >= self.rig.step_timeout_s or self._at_rest():
+                    break
+                self._wait_s(self.rig.poll_interval_s)
+        except BackendFault as fault:
+            log.warning("fault during a step: %s", fault)
+            self._recover(fault)
+            return StepReport(self._now_s() - t0, False, tuple(int(g) for g in goal), str(fault))
+        return StepReport(self._now_s() - t0, converged, tuple(int(g) for g in goal))
+
+    def read_joints_deg(self) -> NDArray[np.float64]:
+        return xl320_step_to_deg(self._read_joint_steps())
+
+
+# --- backend lookup (keeps `twin` free of imports from `hardware`) --------------------------------
+_BUILTIN_BACKENDS = {
+    "sim": "twin.sim.backend:SimBackend",
+    "real": "hardware.backend:DynamixelBackend",
+}
+
+
+def backend_names() -> list[str]:
+    names = set(_BUILTIN_BACKENDS)
+    names.update(ep.name for ep in entry_points(group="gripper_twin.backends"))
+    return sorted(names)
+
+
+def load_backend_class(name: str) -> type[Backend]:
+    """Find a backend class by name: the built-ins, then the `gripper_twin.backends` entry points."""
+    target = _BUILTIN_BACKENDS.get(name)
+    if target is None:
+        eps = {ep.name: ep for ep in entry_points(group="gripper_twin.backends")}
+        if name not in eps:
+            raise ValueError(f"unknown backend {name!r}; valid backends: {', '.join(backend_names())}")
+        return eps[name].load()
+    module_name, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module_name), attr)
+
+
+def make_backend(name: str, rig: RigConfig | None = None, **options: Any) -> Backend:
+    cls = load_backend_class(name)
+    return cls(rig=rig, **options)
+
+
+__all__ = [
+    "Backend",
+    "BackendFault",
+    "N_JOINTS",
+    "RigUnavailableError",
+    "ServoBackend",
+    "StepReport",
+    "backend_names",
+    "load_backend_class",
+    "make_backend",
+]
