@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from twin.rig import N_JOINTS, RigConfig
-from twin.units import xl320_step_to_deg
+from twin.units import angular_distance_deg, xl320_step_to_deg, xl330_step_to_deg
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +110,18 @@ class ServoBackend(Backend):
         """Read the 9 present raw positions."""
 
     @abc.abstractmethod
+    def _set_valve_torque(self, enabled: bool) -> None:
+        """Torque on (the XL330 holds and drives the valve) or off (the valve turns freely)."""
+
+    @abc.abstractmethod
+    def _write_valve_goal_deg(self, angle_deg: float) -> None:
+        """Command the XL330 to an absolute angle in [0, 360)."""
+
+    @abc.abstractmethod
+    def _read_valve_step(self) -> int:
+        """The XL330 encoder's present position (any integer; multi-turn values are wrapped)."""
+
+    @abc.abstractmethod
     def _now_s(self) -> float:
         """The backend's clock: wall time on the rig, simulated time in the twin."""
 
@@ -152,6 +164,32 @@ class ServoBackend(Backend):
 
     def read_joints_deg(self) -> NDArray[np.float64]:
         return xl320_step_to_deg(self._read_joint_steps())
+
+    def read_valve_deg(self) -> float:
+        return float(xl330_step_to_deg(self._read_valve_step()))
+
+    def reset_valve(self, angle_deg: float) -> float:
+        """Torque on, drive the valve to `angle_deg`, torque off, check the reading (rig procedure)."""
+        target = float(np.mod(angle_deg, 360.0))
+        tol = self.rig.valve_reset_tolerance_deg
+        self._set_valve_torque(True)
+        try:
+            self._write_valve_goal_deg(target)
+            t0 = self._now_s()
+            while angular_distance_deg(self.read_valve_deg(), target) > tol:
+                if self._now_s() - t0 >= self.rig.valve_reset_timeout_s:
+                    break
+                self._wait_s(self.rig.poll_interval_s)
+        finally:
+            self._set_valve_torque(False)
+        reading = self.read_valve_deg()
+        if angular_distance_deg(reading, target) > tol:
+            raise BackendFault(
+                f"valve reset to {target:.1f} deg ended at {reading:.1f} deg (tolerance {tol} deg): "
+                "is a finger blocking the valve, or is the XL330 (ID "
+                f"{self.rig.valve_id}) powered?"
+            )
+        return reading
 
 
 # --- backend lookup (keeps `twin` free of imports from `hardware`) --------------------------------

@@ -38,6 +38,7 @@ class RigConfig:
     step_timeout_s: float = 2.0  # ...or after this long
     poll_interval_s: float = 0.01  # how often a step re-reads positions while waiting
     valve_reset_tolerance_deg: float = 3.0  # a valve reset is checked against its target
+    valve_reset_timeout_s: float = 3.0  # how long the XL330 may take to reach a start angle
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
