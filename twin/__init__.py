@@ -1,0 +1,76 @@
+"""gripper-twin: the MuJoCo twin and the TorchRL environment of the three-finger valve gripper.
+
+    import twin
+    env = twin.make_env("90")                      # TorchRL EnvBase over the MuJoCo twin
+    env = twin.make_env("30-330", backend="real", port="/dev/ttyUSB0")   # the same env on the rig
+
+Importing `twin` also registers the Gymnasium ids GripperTwin/Valve90-v0,
+GripperTwin/Valve90_180_270-v0 and GripperTwin/Valve30_330-v0.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as _gym
+
+from twin.backend import Backend, BackendFault, RigUnavailableError, backend_names, make_backend
+from twin.episode import EpisodeConfig
+from twin.reward import goal_reached, reward
+from twin.rig import RigConfig
+from twin.tasks import TASKS, get_task
+
+__all__ = [
+    "TASKS",
+    "Backend",
+    "BackendFault",
+    "EpisodeConfig",
+    "RigConfig",
+    "RigUnavailableError",
+    "backend_names",
+    "goal_reached",
+    "make_env",
+    "reward",
+]
+
+_EPISODE_OPTIONS = ("eps_deg", "max_episode_steps")
+
+
+def _split_options(task: str, options: dict[str, Any]) -> tuple[EpisodeConfig, RigConfig | None, Path | None, dict[str, Any]]:
+    """Separate episode settings, the rig config and the fault log from the backend's own options."""
+    options = dict(options)
+    episode_kwargs = {k: options.pop(k) for k in _EPISODE_OPTIONS if k in options}
+    config = EpisodeConfig(task=str(task), **episode_kwargs)
+    rig = options.pop("rig", None)
+    if isinstance(rig, dict):
+        rig = RigConfig.from_dict(rig)
+    fault_log = options.pop("fault_log", None)
+    return config, rig, (Path(fault_log) if fault_log is not None else None), options
+
+
+def make_env(task: str, backend: str = "sim", seed: int | None = None, **options: Any):
+    """The TorchRL environment for `task` ("90", "90-180-270" or "30-330") on `backend`.
+
+    Options: eps_deg (noise tolerance, default 5), max_episode_steps (default 50), rig (a RigConfig
+    or dict of its fields), fault_log (path of faults.csv); anything else goes to the backend's
+    constructor (e.g. port=..., baudrate=... for the real rig).
+    """
+    from twin.env import ValveRotationEnv
+
+    config, rig, fault_log, backend_options = _split_options(task, options)
+    if backend not in backend_names():
+        raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(backend_names())}")
+    be = make_backend(backend, rig=rig, **backend_options)
+    if fault_log is not None:
+        be.set_fault_log(fault_log)
+    return ValveRotationEnv(be, config, seed=seed)
+
+
+def _register_gym_ids() -> None:
+    for task in TASKS.values():
+        if task.gym_id not in _gym.registry:
+            _gym.register(id=task.gym_id, entry_point="twin.gym_env:ValveRotationGymEnv", kwargs={"task": task.name})
+
+
+_register_gym_ids()

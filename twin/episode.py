@@ -1,0 +1,154 @@
+"""Episode logic shared by every front end (TorchRL, Gymnasium) and every backend (sim, real).
+
+One episode: home the gripper, reset the valve to a random start angle in [0, 360), draw the goal
+from the task, then up to `max_episode_steps` steps of "9 target joint angles -> move -> read".
+Reaching the goal (within eps) ends the episode as terminated; the step limit or a hardware fault
+ends it as truncated.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from twin.backend import Backend, BackendFault, RigUnavailableError
+from twin.observation import build_observation
+from twin.reward import DEFAULT_EPS_DEG, goal_reached, reward
+from twin.rig import N_JOINTS, RigConfig
+from twin.tasks import Task, get_task
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_EPISODE_STEPS = 50
+RESET_ATTEMPTS = 3  # resets that hit a fault are retried this often before the rig is given up
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    task: str = "90"
+    eps_deg: float = DEFAULT_EPS_DEG
+    max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS
+
+    def __post_init__(self) -> None:
+        get_task(self.task)  # raises ValueError naming the valid tasks
+        if not self.eps_deg > 0:
+            raise ValueError(f"eps_deg must be > 0 degrees, got {self.eps_deg}")
+        if int(self.max_episode_steps) < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+
+
+def action_to_targets_deg(action: ArrayLike, rig: RigConfig) -> NDArray[np.float64]:
+    """Map an action in [-1, 1]^9 linearly onto the joint limits. Out of range is clamped; NaN is an error."""
+    a = np.asarray(action, dtype=np.float64).reshape(-1)
+    if a.shape != (N_JOINTS,):
+        raise ValueError(f"an action has {N_JOINTS} values (one target per joint), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action contains NaN or inf: {a.tolist()}; check the policy's output")
+    a = np.clip(a, -1.0, 1.0)
+    lo, hi = rig.joint_min_deg, rig.joint_max_deg
+    return lo + (a + 1.0) * 0.5 * (hi - lo)
+
+
+def targets_deg_to_action(targets_deg: ArrayLike, rig: RigConfig) -> NDArray[np.float64]:
+    """The inverse map (for scripted policies and tests)."""
+    lo, hi = rig.joint_min_deg, rig.joint_max_deg
+    return np.clip(2.0 * (np.asarray(targets_deg, dtype=np.float64) - lo) / (hi - lo) - 1.0, -1.0, 1.0)
+
+
+@dataclass
+class StepOutcome:
+    observation: NDArray[np.float32]
+    reward: float
+    terminated: bool
+    truncated: bool
+    success: bool
+    fault: bool
+    valve_deg: float
+    goal_deg: float
+    info: dict = field(default_factory=dict)
+
+
+class ValveEpisode:
+    """The task's episode logic over any `Backend`."""
+
+    def __init__(self, backend: Backend, config: EpisodeConfig, seed: int | None = None) -> None:
+        self.backend = backend
+        self.config = config
+        self.task: Task = get_task(config.task)
+        self.rng = np.random.default_rng(seed)
+        self.backend.seed(seed)
+        self.steps = 0
+        self.start_deg = 0.0
+        self.goal_deg = 0.0
+        self.valve_deg = 0.0
+        self.joints_deg = np.zeros(N_JOINTS)
+        self._needs_reset = True
+
+    @property
+    def rig(self) -> RigConfig:
+        return self.backend.rig
+
+    def seed(self, seed: int | None) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.backend.seed(seed)
+
+    def observation(self) -> NDArray[np.float32]:
+        return build_observation(self.joints_deg, self.valve_deg, self.goal_deg)
+
+    def reset(self) -> StepOutcome:
+        target_deg = float(self.rng.uniform(0.0, 360.0))
+        rotation_deg = self.task.sample_rotation_deg(self.rng)
+        for attempt in range(1, RESET_ATTEMPTS + 1):
+            try:
+                self.backend.home()
+                self.start_deg = self.backend.reset_valve(target_deg)
+                self.joints_deg = self.backend.read_joints_deg()
+                self.valve_deg = self.backend.read_valve_deg()
+                break
+            except BackendFault as fault:
+                log.warning("episode reset failed (attempt %d of %d): %s", attempt, RESET_ATTEMPTS, fault)
+                if attempt == RESET_ATTEMPTS:
+                    raise RigUnavailableError(
+                        f"could not reset the episode after {RESET_ATTEMPTS} attempts: {fault}"
+                    ) from fault
+        # The goal is relative to where the valve really is (on the rig the reset is not exact).
+        self.goal_deg = float(np.mod(self.valve_deg + rotation_deg, 360.0))
+        self.steps = 0
+        self._needs_reset = False
+        return StepOutcome(
+            self.observation(), 0.0, False, False, False, False, self.valve_deg, self.goal_deg,
+            {"start_deg": self.start_deg, "target_start_deg": target_deg},
+        )
+
+    def step(self, action: ArrayLike) -> StepOutcome:
+        if self._needs_reset:
+            raise RuntimeError("the episode has ended (or never started): call reset() before step()")
+        targets_deg = action_to_targets_deg(action, self.rig)
+        before_deg = self.valve_deg
+        report = self.backend.move_joints(targets_deg)
+        self.steps += 1
+        if report.fault is not None:
+            # The backend has recovered; this episode's data is not trustworthy: end it, flag it.
+            self._needs_reset = True
+            try:
+                self.joints_deg = self.backend.read_joints_deg()
+                self.valve_deg = self.backend.read_valve_deg()
+            except BackendFault:
+                pass  # keep the last good reading; the transition is discarded anyway
+            return StepOutcome(
+                self.observation(), 0.0, False, True, False, True, self.valve_deg, self.goal_deg,
+                {"fault": report.fault, "step_duration_s": report.duration_s},
+            )
+        self.joints_deg = self.backend.read_joints_deg()
+        self.valve_deg = self.backend.read_valve_deg()
+        r = reward(before_deg, self.valve_deg, self.goal_deg, self.config.eps_deg)
+        success = goal_reached(self.valve_deg, self.goal_deg, self.config.eps_deg)
+        truncated = (not success) and self.steps >= self.config.max_episode_steps
+        self._needs_reset = success or truncated
+        return StepOutcome(
+            self.observation(), r, success, truncated, success, False, self.valve_deg, self.goal_deg,
+            {"step_duration_s": report.duration_s, "converged": report.converged},
+        )

@@ -1,0 +1,59 @@
+"""Gymnasium front end over the same episode logic and backends (for Stable-Baselines3, CleanRL)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from twin.episode import EpisodeConfig, StepOutcome, ValveEpisode
+from twin.observation import OBS_DIM
+from twin.rig import N_JOINTS
+
+
+class ValveRotationGymEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, task: str = "90", backend: str = "sim", render_mode: str | None = None, **options: Any) -> None:
+        from twin import _split_options  # local: twin/__init__ imports this module
+        from twin.backend import make_backend
+
+        episode_config, rig, fault_log, backend_options = _split_options(task, options)
+        self.backend = make_backend(backend, rig=rig, **backend_options)
+        if fault_log is not None:
+            self.backend.set_fault_log(fault_log)
+        self.episode = ValveEpisode(self.backend, episode_config)
+        self.render_mode = render_mode
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(OBS_DIM,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(N_JOINTS,), dtype=np.float32)
+
+    @staticmethod
+    def _info(out: StepOutcome) -> dict[str, Any]:
+        return {
+            "success": out.success,
+            "fault": out.fault,
+            "valve_angle_deg": out.valve_deg,
+            "goal_angle_deg": out.goal_deg,
+            **out.info,
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.episode.seed(seed)
+        out = self.episode.reset()
+        return out.observation, self._info(out)
+
+    def step(self, action):
+        out = self.episode.step(action)
+        return out.observation, out.reward, out.terminated, out.truncated, self._info(out)
+
+    def render(self):
+        sim = getattr(self.backend, "sim", None)
+        if sim is None:
+            raise NotImplementedError("rendering needs the sim backend")
+        return sim.render()
+
+    def close(self) -> None:
+        self.backend.close()
