@@ -1,0 +1,491 @@
+"""The real backend: the rig's 9 XL-320s and the XL330 valve encoder over `dynamixel_sdk`.
+
+    backend = DynamixelBackend(port="/dev/ttyUSB0")        # or twin.make_env(..., backend="real")
+
+Connect: open the port, ping every ID and check its model (a missing or wrong servo is a
+`RigConnectionError` naming the ID, what answered and what to check), then per joint: torque off,
+the rig's joint limits into CW/CCW Angle Limit (a second line of defence behind the clamping),
+Torque Limit and Moving Speed from RigConfig, one LED colour per finger, torque on. The XL330 keeps
+its torque off (the valve turns freely) in Position Control mode (goals are absolute within a
+turn: a reset from 359 to 1 deg goes the long way round, as on the rig).
+
+A step (twin.backend.ServoBackend): the 9 goals, clamped to the joint limits whatever the caller
+asks, go out in ONE Sync Write; the positions come back by Sync Read, which the XL-320 supports
+(ROBOTIS's DynamixelSDK: the XL-320 does not support Bulk Read/Write; its sync_read_write
+example lists the XL-320), checked at connect against per-servo READs (falling back to those if
+the Sync Read disagrees or is not answered). The poll repeats until every joint is within 10
+steps of its goal or 2 s (wall time) passed, or, like the twin's at_rest(), until no joint has
+moved more than a step over the last `stall_polls` polls (a finger pressing on the valve: waiting
+changes nothing; `stall_polls=0` keeps the lab's plain rule). Then the valve encoder is read, so
+a step's bus traffic is Sync Write + Sync Read(s) + one READ, and the observation that follows
+comes from those reads without touching the bus again.
+
+Faults (lost or corrupt status packet, a hardware-error Alert bit, a servo that stops answering)
+start the automatic recovery, up to `max_recovery_attempts` (5) times: reboot the affected
+servos ~0.5 s apart (Protocol 2.0 REBOOT; a reboot without status is not taken as a failure,
+FACTS.md), reopen the port after a communication fault, wait until the rebooted servos answer
+again, restore their settings, home, verify (every servo answers, no error bit). Then manual
+mode (hardware.operator): an operator on a terminal picks continue / reboot / home / quit with a
+timeout; without a terminal `RigUnavailableError` is raised. Every fault and recovery action goes
+to faults.csv (hardware.fault_log). A fault during a step ends it with `StepReport.fault` set;
+faults during home() and reset_valve() are recovered and retried inside the backend.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hardware.bus import BusFault, CommFault, DynamixelBus, HardwareErrorFault, RigConnectionError
+from hardware.config import DEFAULT_BAUDRATE, DEFAULT_PORT, BusConfig
+from hardware.control_table import XL320, XL330_M077, ControlTable, model_name
+from hardware.fault_log import FaultLog
+from hardware.operator import NoOperator, Operator, TerminalOperator
+from twin.backend import BackendFault, RigUnavailableError, ServoBackend, StepReport
+from twin.rig import JOINT_NAMES, JOINTS_PER_FINGER, RigConfig
+from twin.units import (
+    XL320_STEPS_PER_DEG,
+    xl320_speed_raw_to_rad_s,
+    xl320_step_to_deg,
+    xl330_deg_to_step,
+    xl330_step_to_deg,
+)
+
+log = logging.getLogger(__name__)
+
+POSITION_MODE = 3  # XL330 Operating Mode(11): position control within one turn
+COMM_KINDS = ("lost", "corrupt", "port", "silent")
+XL320_NO_LOAD_RAD_S = 114.0 * 2.0 * math.pi / 60.0  # FACTS.md: 114 rpm at 7.4 V
+MIN_STALL_POLLS = 5
+STALL_MOTION_STEPS = 3  # a moving joint covers at least this much within the stall window
+
+
+def auto_stall_polls(rig: RigConfig) -> int:
+    """Polls long enough that a joint moving at the speed limit would cover STALL_MOTION_STEPS."""
+    steps_per_s = math.degrees(xl320_speed_raw_to_rad_s(rig.speed_limit_raw, XL320_NO_LOAD_RAD_S)) * XL320_STEPS_PER_DEG
+    per_poll = steps_per_s * max(rig.poll_interval_s, 1e-3)
+    return max(MIN_STALL_POLLS, math.ceil(STALL_MOTION_STEPS / per_poll))
+
+
+def fault_kind(fault: BaseException) -> str:
+    return getattr(fault, "kind", None) or "backend"
+
+
+class DynamixelBackend(ServoBackend):
+    """`twin.backend.ServoBackend` on the real bus (or on the virtual rig's pseudo-terminal)."""
+
+    def __init__(
+        self,
+        rig: RigConfig | None = None,
+        port: str = DEFAULT_PORT,
+        baudrate: int = DEFAULT_BAUDRATE,
+        **options: Any,
+    ) -> None:
+        """Options: any `hardware.config.BusConfig` field (max_recovery_attempts, reboot_interval_s,
+        boot_timeout_s, manual_timeout_s, finger_leds, verify_writes, joint_read, ...), plus
+        `operator` (a hardware.operator.Operator for manual mode; default: the terminal if stdin
+        is one, else nobody), `fault_log` (path of faults.csv or a run directory) and
+        `connect` (False: do not touch the bus until connect() is called).
+        """
+        super().__init__(rig)
+        operator = options.pop("operator", None)
+        fault_log = options.pop("fault_log", None)
+        connect = bool(options.pop("connect", True))
+        self.config, unknown = BusConfig.from_options(options, port=str(port), baudrate=int(baudrate))
+        if unknown:
+            valid = sorted(BusConfig.field_names() + ["operator", "fault_log", "connect"])
+            raise ValueError(
+                f"unknown option(s) for the real backend: {', '.join(sorted(unknown))}; valid: {', '.join(valid)}"
+            )
+        r = self.rig
+        self.tables: dict[int, ControlTable] = {jid: XL320 for jid in r.joint_ids}
+        self.tables[r.valve_id] = XL330_M077
+        self.bus = DynamixelBus(self.config, self.tables)
+        self.operator: Operator = operator if operator is not None else TerminalOperator()
+        self.fault_log: FaultLog | None = None
+        if fault_log is not None:
+            self.set_fault_log(fault_log)
+        self.joint_read = self.config.joint_read
+        polls = self.config.stall_polls
+        self.stall_polls = auto_stall_polls(self.rig) if polls is None else int(polls)
+        self._recent_reads: collections.deque[NDArray[np.int64]] = collections.deque(maxlen=max(1, self.stall_polls))
+        self._fresh_joint_step: NDArray[np.int64] | None = None
+        self._fresh_valve_step: int | None = None
+        self._in_recovery = False
+        self._in_procedure = False
+        self.fault_count = 0
+        self.recovery_count = 0
+        self.connected = False
+        if connect:
+            self.connect()
+
+    # --- names ----------------------------------------------------------------------------------
+    def role(self, servo_id: int) -> str:
+        if servo_id == self.rig.valve_id:
+            return "valve encoder"
+        return JOINT_NAMES[self.rig.joint_ids.index(servo_id)]
+
+    @property
+    def all_ids(self) -> tuple[int, ...]:
+        return tuple(self.rig.joint_ids) + (self.rig.valve_id,)
+
+    # --- connect --------------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Open the bus, check every servo, configure them. RigConnectionError on any problem."""
+        self.bus.open()
+        try:
+            self._check_servos()
+            for sid in self.all_ids:
+                self._configure(sid)
+            self._choose_joint_read()
+        except BusFault as fault:
+            self.bus.close()
+            raise RigConnectionError(
+                f"setting up servo {fault.servo_id} ({self.role(fault.servo_id) if fault.servo_id else 'bus'}) "
+                f"failed: {fault}. Check its power and cable, then run `gripper-twin rig-check --port {self.config.port}`."
+            ) from fault
+        except RigConnectionError:
+            self.bus.close()
+            raise
+        self.connected = True
+        log.info("rig connected on %s: %d joints + valve encoder", self.config.port, len(self.rig.joint_ids))
+
+    def _check_servos(self) -> None:
+        answered: dict[int, int] = {}
+        problems: list[str] = []
+        for sid in self.all_ids:
+            expected = self.tables[sid]
+            model = self.bus.try_ping(sid)
+            if model is None:
+                problems.append(
+                    f"ID {sid} ({self.role(sid)}, {expected.model_name}) did not answer a ping"
+                )
+                continue
+            answered[sid] = model
+            if model != expected.model_number:
+                problems.append(
+                    f"ID {sid} ({self.role(sid)}) answered as {model_name(model)} (model {model}), "
+                    f"expected {expected.model_name} (model {expected.model_number}): is the ID set right?"
+                )
+        if not problems:
+            return
+        cfg = self.config
+        heard = ", ".join(f"{sid}={model_name(m)}" for sid, m in sorted(answered.items())) or "nothing at all"
+        hint = (
+            "check the U2D2's USB cable, the OpenCM 485 board's power (7.7 V) and the baud rate"
+            if not answered
+            else "check that finger's daisy chain (cable, connector) and power, and the servo's ID and "
+            "baud rate (Dynamixel Wizard)"
+        )
+        raise RigConnectionError(
+            f"the rig on {cfg.port} at {cfg.baudrate} baud is not as configured: "
+            + "; ".join(problems)
+            + f". Answered: {heard}. What to check: {hint}."
+        )
+
+    def _configure(self, sid: int) -> None:
+        """Settings the servo needs (written at connect and again after a reboot)."""
+        bus, r, cfg = self.bus, self.rig, self.config
+        bus.write(sid, "torque_enable", 0)
+        if cfg.return_delay_time_raw is not None:
+            self._write_eeprom(sid, "return_delay_time", cfg.return_delay_time_raw)
+        if sid == r.valve_id:
+            self._write_eeprom(sid, "operating_mode", POSITION_MODE)
+            bus.write_verified(sid, "led", cfg.valve_led)
+            return  # torque stays off: the valve turns freely under the fingers
+        j = r.joint_ids.index(sid)
+        if cfg.write_angle_limits:
+            self._write_eeprom(sid, "min_position_limit", r.joint_min_step[j])
+            self._write_eeprom(sid, "max_position_limit", r.joint_max_step[j])
+        bus.write_verified(sid, "torque_limit", r.torque_limit_raw)
+        bus.write_verified(sid, "moving_speed", r.speed_limit_raw)
+        bus.write_verified(sid, "led", cfg.finger_leds[j // JOINTS_PER_FINGER])
+        bus.write_verified(sid, "torque_enable", 1)
+
+    def _write_eeprom(self, sid: int, key: str, value: int) -> None:
+        if self.bus.read(sid, key) != value:  # EEPROM wears: write only what differs
+            self.bus.write_verified(sid, key, value)
+
+    def _choose_joint_read(self) -> None:
+        """Check the Sync Read against per-servo READs once; fall back to READs if it fails."""
+        if self.joint_read != "sync" or not self.config.verify_sync_read:
+            return
+        ids = tuple(self.rig.joint_ids)
+        single = self.bus.read_many("present_position", ids)
+        try:
+            synced = self.bus.sync_read("present_position", ids)
+        except CommFault as fault:
+            log.warning("Sync Read of the joints failed (%s); reading each servo instead", fault)
+            self.joint_read = "single"
+            return
+        off = {sid: (synced[sid], single[sid]) for sid in ids if abs(synced[sid] - single[sid]) > self.rig.goal_tolerance_step}
+        if off:
+            log.warning("Sync Read disagrees with READ for %s; reading each servo instead", off)
+            self.joint_read = "single"
+
+    # --- ServoBackend raw hooks -----------------------------------------------------------------
+    def _invalidate(self) -> None:
+        self._fresh_joint_step = None
+        self._fresh_valve_step = None
+
+    def _write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
+        goal = self.rig.clamp_steps(goal_step)  # clamped here too: nothing outside the limits goes out
+        self._invalidate()
+        self._recent_reads.clear()
+        self.bus.sync_write("goal_position", {sid: int(g) for sid, g in zip(self.rig.joint_ids, goal)})
+
+    def _read_joint_steps(self) -> NDArray[np.int64]:
+        ids = tuple(self.rig.joint_ids)
+        if self.joint_read == "sync":
+            values = self.bus.sync_read("present_position", ids)
+        else:
+            values = self.bus.read_many("present_position", ids)
+        steps = np.array([values[sid] for sid in ids], dtype=np.int64)
+        self._fresh_joint_step = steps
+        self._recent_reads.append(steps)
+        return steps
+
+    def _at_rest(self) -> bool:
+        """Stalled: over the last `stall_polls` reads no joint moved more than one step."""
+        if self.stall_polls <= 0 or len(self._recent_reads) < self.stall_polls:
+            return False
+        window = np.stack(self._recent_reads)
+        return bool(np.all(window.max(axis=0) - window.min(axis=0) <= 1))
+
+    def _set_valve_torque(self, enabled: bool) -> None:
+        self._invalidate()
+        self.bus.write(self.rig.valve_id, "torque_enable", int(bool(enabled)))
+
+    def _write_valve_goal_deg(self, angle_deg: float) -> None:
+        self._invalidate()
+        self.bus.write(self.rig.valve_id, "goal_position", int(xl330_deg_to_step(angle_deg)))
+
+    def _read_valve_step(self) -> int:
+        return self.bus.read(self.rig.valve_id, "present_position")
+
+    def _now_s(self) -> float:
+        return time.monotonic()
+
+    def _wait_s(self, duration_s: float) -> None:
+        time.sleep(duration_s)
+
+    # --- the interface ----------------------------------------------------------------------------
+    def move_joints(self, targets_deg: ArrayLike) -> StepReport:
+        report = super().move_joints(targets_deg)
+        if report.fault is not None:
+            return report
+        joints = self._fresh_joint_step
+        try:
+            valve = self._read_valve_step()
+        except BackendFault as fault:
+            log.warning("fault reading the valve after a step: %s", fault)
+            self._recover(fault)
+            return dataclasses.replace(report, converged=False, fault=str(fault))
+        self._fresh_joint_step, self._fresh_valve_step = joints, valve
+        return report
+
+    def read_joints_deg(self) -> NDArray[np.float64]:
+        if self._fresh_joint_step is not None:
+            return xl320_step_to_deg(self._fresh_joint_step)
+        return xl320_step_to_deg(self._guarded(self._read_joint_steps))
+
+    def read_valve_deg(self) -> float:
+        if self._fresh_valve_step is not None:
+            return float(xl330_step_to_deg(self._fresh_valve_step))
+        return float(xl330_step_to_deg(self._guarded(self._read_valve_step)))
+
+    def _guarded(self, read: Any) -> Any:
+        """A read outside a step: on a fault, recover, then re-raise (the caller retries its reset).
+
+        Inside home()/reset_valve() (or a recovery) the fault goes straight up: those recover it.
+        """
+        if self._in_procedure or self._in_recovery:
+            return read()
+        try:
+            return read()
+        except BackendFault as fault:
+            self._recover(fault)
+            raise
+
+    def home(self) -> StepReport:
+        home = np.asarray(self.rig.home_step, dtype=np.int64)
+        return self._retry("home", lambda: self._move_to_steps(home))
+
+    def reset_valve(self, angle_deg: float) -> float:
+        return self._retry("valve reset", lambda: ServoBackend.reset_valve(self, angle_deg))
+
+    def _retry(self, what: str, fn: Any) -> Any:
+        attempts = max(1, self.config.max_recovery_attempts) + 1
+        last: BaseException | None = None
+        for _ in range(attempts):
+            try:
+                self._in_procedure = True
+                try:
+                    out = fn()
+                finally:
+                    self._in_procedure = False
+            except BackendFault as fault:  # raised outside a step's own handler: recover here
+                last = fault
+                self._recover(fault)
+                continue
+            if isinstance(out, StepReport) and out.fault is not None:
+                last = BackendFault(out.fault)  # the step recovered already; do it again
+                continue
+            self._invalidate()
+            return out
+        self._log(None, "backend", "given-up", attempts, "failed", f"{what} kept failing: {last}")
+        raise RigUnavailableError(f"{what} failed {attempts} times in a row (last: {last}); the rig needs a look")
+
+    def set_fault_log(self, path: Any) -> None:
+        if self.fault_log is not None:
+            self.fault_log.close()
+        self.fault_log = FaultLog(Path(path))
+
+    def close(self) -> None:
+        self.bus.close()
+        self.connected = False
+        if self.fault_log is not None:
+            self.fault_log.close()
+
+    # --- recovery -------------------------------------------------------------------------------
+    def _log(self, servo_id: int | None, kind: str, action: str, attempt: int | str = 0, outcome: str = "", detail: str = "") -> None:
+        log.info("rig %s: servo=%s kind=%s attempt=%s %s %s", action, servo_id, kind, attempt, outcome, detail)
+        if self.fault_log is not None:
+            self.fault_log.append(servo_id, kind, action, attempt, outcome, detail)
+
+    def _recover(self, fault: BackendFault) -> None:
+        if self._in_recovery:
+            raise fault  # a fault inside the recovery fails that attempt
+        self._in_recovery = True
+        self._invalidate()
+        self.fault_count += 1
+        kind, sid = fault_kind(fault), getattr(fault, "servo_id", None)
+        self._log(sid, kind, "detected", 0, "fault", str(fault))
+        try:
+            for attempt in range(1, self.config.max_recovery_attempts + 1):
+                try:
+                    self._recovery_attempt(fault, attempt)
+                except BackendFault as failure:
+                    self._log(getattr(failure, "servo_id", None), fault_kind(failure), "attempt-failed", attempt, "failed", str(failure))
+                    continue
+                self.recovery_count += 1
+                self._log(sid, kind, "recovered", attempt, "ok")
+                return
+            self._manual_mode(fault)
+        finally:
+            self._in_recovery = False
+            self._invalidate()
+
+    def _scan(self) -> tuple[list[int], dict[int, int]]:
+        """Which servos do not answer, and which report a hardware error (ID -> status)."""
+        silent: list[int] = []
+        errors: dict[int, int] = {}
+        for sid in self.all_ids:
+            if self.bus.try_ping(sid) is None:
+                silent.append(sid)
+                continue
+            try:
+                status = self.bus.read(sid, "hardware_error_status", alert_ok=True)
+            except CommFault:
+                silent.append(sid)
+                continue
+            if status:
+                errors[sid] = status
+        return silent, errors
+
+    def _recovery_attempt(self, fault: BackendFault, attempt: int | str) -> None:
+        kind, fault_sid = fault_kind(fault), getattr(fault, "servo_id", None)
+        comm = isinstance(fault, CommFault) or kind in COMM_KINDS
+        if not self.bus.is_open:
+            self.bus.open()
+            self._log(None, kind, "reopen-port", attempt, "ok")
+        self.bus.clear_input()
+        silent, errors = self._scan()
+        affected = set(silent) | set(errors)
+        if fault_sid is not None and (comm or isinstance(fault, HardwareErrorFault)):
+            affected.add(fault_sid)
+        for sid in silent:
+            self._log(sid, "silent", "detected", attempt, "no answer to ping")
+        for sid, status in errors.items():
+            kinds = "+".join(self.tables[sid].decode_errors(status))
+            self._log(sid, kinds, "detected", attempt, f"hardware error status 0x{status:02x}")
+        for n, sid in enumerate(sorted(affected)):
+            if n:
+                time.sleep(self.config.reboot_interval_s)
+            acked = self.bus.reboot(sid)
+            self._log(sid, kind, "reboot", attempt, "ack" if acked else "no-status")
+        if comm and self.config.reopen_port_on_comm_fault:
+            self.bus.reopen()
+            self._log(None, kind, "reopen-port", attempt, "ok")
+        if affected:
+            self._wait_boot(sorted(affected), kind, attempt)
+            for sid in sorted(affected):
+                self._configure(sid)
+            self._log(None, kind, "restore-settings", attempt, "ok", f"servos {sorted(affected)}")
+        report = self._move_to_steps(np.asarray(self.rig.home_step, dtype=np.int64))
+        if not report.converged:
+            raise BusFault(f"homing did not reach the home pose within {self.rig.step_timeout_s} s", "home-timeout")
+        self._log(None, kind, "home", attempt, "ok", f"{report.duration_s:.2f} s")
+        silent, errors = self._scan()
+        if silent or errors:
+            raise BusFault(f"after recovery: silent {silent}, hardware errors {errors}", "verify", (silent or list(errors))[0])
+        self._log(None, kind, "verify", attempt, "ok")
+
+    def _wait_boot(self, ids: list[int], kind: str, attempt: int | str) -> None:
+        cfg = self.config
+        deadline = time.monotonic() + cfg.boot_timeout_s
+        waiting = list(ids)
+        t0 = time.monotonic()
+        while waiting:
+            waiting = [sid for sid in waiting if self.bus.try_ping(sid) is None]
+            if not waiting:
+                break
+            if time.monotonic() >= deadline:
+                self._log(waiting[0], "silent", "wait-boot", attempt, "failed", f"no answer after {cfg.boot_timeout_s} s: {waiting}")
+                raise CommFault(f"servo(s) {waiting} did not answer within {cfg.boot_timeout_s} s of a reboot", "silent", waiting[0])
+            time.sleep(0.02)
+        time.sleep(cfg.boot_grace_s)
+        self._log(None, kind, "wait-boot", attempt, "ok", f"{time.monotonic() - t0:.2f} s")
+
+    def _manual_mode(self, fault: BackendFault) -> None:
+        kind, sid = fault_kind(fault), getattr(fault, "servo_id", None)
+        n = self.config.max_recovery_attempts
+        summary = f"{n} automatic recovery attempt(s) failed after: {fault}"
+        op = self.operator
+        if not op.available():
+            self._log(sid, kind, "given-up", "manual", "no-operator", summary)
+            raise RigUnavailableError(
+                f"{summary}. No terminal to ask an operator (manual mode needs one): check the servo "
+                f"{sid if sid is not None else ''} power and cables, run `gripper-twin rig-check`, then resume."
+            ) from fault
+        while True:
+            self._log(sid, kind, "manual", "manual", "asking", summary)
+            choice = op.choose(summary, self.config.manual_timeout_s)
+            self._log(sid, kind, "operator", "manual", choice or "no-answer")
+            if choice in (None, "quit"):
+                raise RigUnavailableError(f"the operator {'quit' if choice else 'did not answer'} after: {fault}") from fault
+            if choice == "continue":
+                return
+            try:
+                if choice == "reboot":
+                    self._recovery_attempt(fault, "manual")
+                    return
+                report = self._move_to_steps(np.asarray(self.rig.home_step, dtype=np.int64))
+                if report.converged:
+                    self._log(None, kind, "home", "manual", "ok")
+                    return
+                self._log(None, kind, "home", "manual", "failed", "did not converge")
+            except BackendFault as failure:
+                self._log(getattr(failure, "servo_id", None), fault_kind(failure), "attempt-failed", "manual", "failed", str(failure))
+                summary = f"manual {choice} failed: {failure}"
+
+
+__all__ = ["DynamixelBackend", "NoOperator", "RigConnectionError", "TerminalOperator"]

@@ -1,0 +1,146 @@
+"""`gripper-twin rig-check` and `gripper-twin virtual-rig`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from hardware.config import DEFAULT_BAUDRATE, DEFAULT_PORT, BusConfig
+from hardware.virtual.faults import SPEC_HELP
+from twin.rig import RigConfig
+
+log = logging.getLogger(__name__)
+
+
+def load_rig_config(path: str | None) -> RigConfig:
+    """RigConfig from a TOML file of its fields (e.g. joint_min_step = [...]), or the default rig."""
+    if path is None:
+        return RigConfig()
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"rig config {p} not found; give a TOML file of RigConfig fields")
+    with open(p, "rb") as fh:
+        data: dict[str, Any] = tomllib.load(fh)
+    return RigConfig.from_dict(data.get("rig", data))
+
+
+def _rig_check(args: argparse.Namespace) -> int:
+    from hardware.bus import RigConnectionError
+    from hardware.rigcheck import check_rig, format_rows
+
+    try:
+        rows = check_rig(BusConfig(port=args.port, baudrate=args.baudrate), load_rig_config(args.rig_config))
+    except RigConnectionError as exc:
+        print(f"gripper-twin rig-check: error: {exc}", file=sys.stderr)
+        return 2
+    print(format_rows(rows))
+    bad = [r for r in rows if not r.ok]
+    if bad:
+        print(f"\n{len(bad)} of {len(rows)} servos not ready: " + "; ".join(f"ID {r.servo_id}: {r.problem}" for r in bad),
+              file=sys.stderr)
+        return 1
+    print(f"\nall {len(rows)} servos ready")
+    return 0
+
+
+def _virtual_rig(args: argparse.Namespace) -> int:
+    from hardware.virtual.faults import FaultSpec
+    from hardware.virtual.rig import VirtualRig, make_world
+
+    spec = FaultSpec.parse(args.faults)  # bad syntax: a clean one-line error before anything starts
+    rig_config = load_rig_config(args.rig_config)
+    world = make_world(args.world, rig_config)
+    rig = VirtualRig(world, rig_config, spec, realtime=args.realtime, sim_dt_per_poll_s=args.sim_dt_per_poll)
+    done = threading.Event()
+
+    def _stop(signum: int, frame: object) -> None:
+        done.set()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        port = rig.start()
+        print(port, flush=True)  # the first line of stdout is the device path, for scripts
+        log.info("virtual rig on %s (%s world, %s clock%s); Ctrl-C to stop", port, args.world,
+                 "realtime" if args.realtime else f"{args.sim_dt_per_poll} s per poll",
+                 f", faults: {args.faults}" if args.faults else "")
+        deadline = time.monotonic() + args.duration if args.duration else None
+        while not done.is_set() and rig.running:
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            done.wait(0.2)
+    finally:
+        rig.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
+    events = rig.injector.events
+    print(f"virtual rig stopped: {sum(rig.stats.instructions.values())} instructions, "
+          f"{rig.stats.status_packets} status packets, {len(events)} injected faults", file=sys.stderr)
+    for e in events:
+        print(f"  fault {e.kind} on servo {e.servo_id} at goal write {e.goal_write}", file=sys.stderr)
+    if rig.error is not None:
+        print(f"virtual rig error: {rig.error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "rig-check",
+        help="ping every servo and print its state (exit 1 if anything is missing or out of order)",
+        description="Ping the 9 XL-320 joints and the XL330 valve encoder; one row per servo with model, "
+        "firmware, voltage, temperature, hardware error, present position and whether it is inside "
+        "the joint limits. Exits non-zero when anything is missing or out of order.",
+    )
+    p.add_argument("--port", default=DEFAULT_PORT, help=f"serial device of the U2D2 (default {DEFAULT_PORT})")
+    p.add_argument("--baudrate", type=int, default=DEFAULT_BAUDRATE, help=f"bus baud rate (default {DEFAULT_BAUDRATE})")
+    p.add_argument("--rig-config", default=None, help="TOML file of RigConfig fields (IDs, joint limits, ...)")
+    p.set_defaults(handler=_rig_check)
+
+    v = subparsers.add_parser(
+        "virtual-rig",
+        help="serve a virtual rig (9 XL-320 + XL330, Protocol 2.0) on a pseudo-terminal",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Open a pseudo-terminal, print its device path (first line of stdout) and answer "
+        "Dynamixel Protocol 2.0 on it as the rig's 9 XL-320s and XL330-M077 would, with the MuJoCo "
+        "twin moving behind them. Then e.g.: gripper-twin train --backend real --port <that path>. "
+        "Stops on Ctrl-C / SIGTERM (or after --duration).",
+        epilog="fault spec (--faults):\n" + SPEC_HELP,
+    )
+    v.add_argument("--faults", default=None, metavar="SPEC", help="faults to inject (syntax below)")
+    v.add_argument("--realtime", action="store_true",
+                   help="tie simulated time to wall time and delay status packets like a 1 Mbaud bus "
+                   "(default: the simulation advances --sim-dt-per-poll per position poll)")
+    v.add_argument("--sim-dt-per-poll", type=float, default=0.1, metavar="S",
+                   help="simulated seconds per position poll in the default clock (default 0.1)")
+    v.add_argument("--world", choices=("mujoco", "kinematic"), default="mujoco",
+                   help="what moves behind the servos: the MuJoCo twin (default) or a contact-free stand-in")
+    v.add_argument("--rig-config", default=None, help="TOML file of RigConfig fields (IDs, joint limits, ...)")
+    v.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    v.set_defaults(handler=_virtual_rig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m hardware.commands rig-check|virtual-rig ...`: the hardware subcommands alone."""
+    parser = argparse.ArgumentParser(prog="python -m hardware.commands")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    register(sub)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.handler(args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"{args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

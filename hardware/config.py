@@ -1,0 +1,87 @@
+"""Bus and recovery settings of the real rig (the rig's geometry and limits live in twin.rig).
+
+Defaults are the lab's rig (../shared/FACTS.md, "The rig"): U2D2 on /dev/ttyUSB0 at 1,000,000
+baud, Protocol 2.0; the lab's reboot sequence reboots each servo ~0.5 s apart, reopens the port,
+waits ~5 s and homes, up to 5 times, then hands over to an operator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from hardware.control_table import XL320
+
+DEFAULT_PORT = "/dev/ttyUSB0"
+DEFAULT_BAUDRATE = 1_000_000
+SUPPORTED_BAUDRATES = (9600, 57600, 115200, 1_000_000)  # XL-320 Baud Rate register values 0..3
+
+# XL-320 LED colours (e-Manual, LED(25)): 1 red, 2 green, 4 blue. One per finger, so a look at
+# the rig tells which finger is which (and a servo that rebooted shows up dark).
+LED_RED, LED_GREEN, LED_BLUE = 1, 2, 4
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    port: str = DEFAULT_PORT
+    baudrate: int = DEFAULT_BAUDRATE
+    protocol_version: float = 2.0
+    # Recovery (FACTS.md: reboot each servo ~0.5 s apart, reopen the port, wait ~5 s, home; 5 tries).
+    max_recovery_attempts: int = 5
+    reboot_interval_s: float = 0.5
+    boot_timeout_s: float = 5.0  # after rebooting, wait at most this long for every servo to answer
+    boot_grace_s: float = 0.1  # once they all answer, let them settle this long
+    reopen_port_on_comm_fault: bool = True
+    # Manual mode after the last automatic attempt: the operator answers within this time.
+    manual_timeout_s: float = 120.0
+    # Settings written at connect and after every reboot.
+    finger_leds: tuple[int, int, int] = (LED_RED, LED_GREEN, LED_BLUE)
+    valve_led: int = 1
+    write_angle_limits: bool = True  # copy RigConfig's joint limits into CW/CCW Angle Limit (EEPROM)
+    return_delay_time_raw: int | None = None  # write Return Delay Time (2 us units) if set
+    verify_writes: bool = True  # read settings back after writing them
+    verify_sync_read: bool = True  # at connect, check the Sync Read against per-servo reads
+    joint_read: str = "sync"  # "sync" (Sync Read) or "single" (one READ per servo)
+    # End a step early when no joint moved more than 1 step over this many polls (stalled on the
+    # valve or a limit: waiting changes nothing). None: derived from the speed limit; 0: never
+    # (the lab's plain "within 10 steps or 2 s").
+    stall_polls: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.protocol_version != 2.0:
+            raise ValueError(
+                f"protocol_version {self.protocol_version}: the XL-320 and XL330 speak Protocol 2.0 only"
+            )
+        if self.baudrate not in SUPPORTED_BAUDRATES:
+            raise ValueError(
+                f"baudrate {self.baudrate} is not one the XL-320 supports; use one of "
+                f"{', '.join(map(str, SUPPORTED_BAUDRATES))} (the rig runs at 1000000)"
+            )
+        if int(self.max_recovery_attempts) < 0:
+            raise ValueError(f"max_recovery_attempts must be >= 0, got {self.max_recovery_attempts}")
+        for name in ("reboot_interval_s", "boot_timeout_s", "boot_grace_s", "manual_timeout_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 seconds, got {getattr(self, name)}")
+        if len(self.finger_leds) != 3 or any(v not in XL320.led_values for v in self.finger_leds):
+            raise ValueError(f"finger_leds needs 3 XL-320 LED values in 0..7, got {self.finger_leds}")
+        if self.joint_read not in ("sync", "single"):
+            raise ValueError(f"joint_read must be 'sync' or 'single', got {self.joint_read!r}")
+        if self.stall_polls is not None and self.stall_polls < 0:
+            raise ValueError(f"stall_polls must be >= 0 (0 = off) or None (auto), got {self.stall_polls}")
+        if self.return_delay_time_raw is not None and not 0 <= self.return_delay_time_raw <= 254:
+            raise ValueError(f"return_delay_time_raw must be in 0..254, got {self.return_delay_time_raw}")
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in dataclasses.fields(cls)]
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any], **base: Any) -> tuple["BusConfig", dict[str, Any]]:
+        """Split `options` into a BusConfig (its fields) and the rest."""
+        names = set(cls.field_names())
+        mine = {k: v for k, v in options.items() if k in names}
+        rest = {k: v for k, v in options.items() if k not in names}
+        if "finger_leds" in mine:
+            mine["finger_leds"] = tuple(mine["finger_leds"])
+        return cls(**{**base, **mine}), rest

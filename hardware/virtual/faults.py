@@ -1,0 +1,175 @@
+"""Fault injection for the virtual rig: the `--faults SPEC` syntax, parsed and seeded.
+
+    SPEC  := ITEM[,ITEM...]
+    ITEM  := seed=N                    seed of every random draw below (default 0)
+           | drop=P | drop=ID@K        lose status packets: each with probability P, or the next
+                                       one servo ID sends after the K-th goal Sync Write
+           | crc=P  | crc=ID@K         corrupt the CRC of status packets (same two forms)
+           | overload=P | overload=ID@K   hardware-error bit: servo ID (or, at each goal Sync Write
+           | overheat=... | voltage=...    with probability P, a random joint) sets that error bit
+                                       from the K-th goal Sync Write on; its torque drops to 0 and
+                                       goals are ignored until it gets a REBOOT
+           | vanish=P:S | vanish=ID@K:S   the servo stops answering for S wall-clock seconds
+           | encoder-delay=S           the XL330 reports where the valve was S simulated seconds ago
+           | first-reboot-silent=0|1   the first REBOOT each servo gets sends no status packet
+                                       although the servo reboots (default 1, as the rig does)
+
+K counts the goal-position Sync Writes the rig has received since it started, from 1 (one per
+control step). Example: "seed=3,drop=0.001,overload=5@40,vanish=2@80:1.5,encoder-delay=0.05".
+Every injected fault is recorded in `FaultInjector.events` so tests can compare it with what the
+backend logged.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+ERROR_KINDS = ("overload", "overheat", "voltage")
+PACKET_KINDS = ("drop", "crc")
+SPEC_HELP = __doc__.split("\n\n")[1] if __doc__ else ""
+
+
+@dataclass(frozen=True)
+class Scheduled:
+    kind: str  # drop, crc, overload, overheat, voltage, vanish
+    servo_id: int
+    at_write: int  # the K-th goal Sync Write (1-based)
+    duration_s: float = 0.0  # vanish only
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    seed: int = 0
+    rates: dict[str, float] = field(default_factory=dict)  # kind -> probability
+    vanish_rate_duration_s: float = 0.0
+    scheduled: tuple[Scheduled, ...] = ()
+    encoder_delay_s: float = 0.0
+    first_reboot_silent: bool = True
+
+    @classmethod
+    def parse(cls, spec: str | None) -> "FaultSpec":
+        """Parse the `--faults` syntax (see the module docstring); raise ValueError naming the bad item."""
+        if spec is None or not spec.strip():
+            return cls()
+        seed = 0
+        rates: dict[str, float] = {}
+        vanish_s = 0.0
+        scheduled: list[Scheduled] = []
+        delay_s = 0.0
+        silent = True
+        for item in (s.strip() for s in spec.split(",")):
+            if not item:
+                continue
+            key, sep, value = item.partition("=")
+            key = key.strip().lower().replace("_", "-")
+            value = value.strip()
+            if not sep or not value:
+                raise ValueError(f"fault spec item {item!r} needs the form KEY=VALUE; see `gripper-twin virtual-rig --help`")
+            try:
+                if key == "seed":
+                    seed = int(value)
+                elif key == "encoder-delay":
+                    delay_s = _non_negative(float(value), item)
+                elif key == "first-reboot-silent":
+                    if value not in ("0", "1"):
+                        raise ValueError
+                    silent = value == "1"
+                elif key in PACKET_KINDS + ERROR_KINDS + ("vanish",):
+                    duration = 0.0
+                    if key == "vanish":
+                        value, colon, dur = value.partition(":")
+                        if not colon:
+                            raise ValueError
+                        duration = _non_negative(float(dur), item)
+                    if "@" in value:
+                        sid, _, k = value.partition("@")
+                        servo_id, at_write = int(sid), int(k)
+                        if not (0 <= servo_id <= 252 and at_write >= 1):
+                            raise ValueError
+                        scheduled.append(Scheduled(key, servo_id, at_write, duration))
+                    else:
+                        p = float(value)
+                        if not 0.0 <= p <= 1.0:
+                            raise ValueError
+                        rates[key] = p
+                        if key == "vanish":
+                            vanish_s = duration
+                else:
+                    raise KeyError(key)
+            except KeyError:
+                raise ValueError(
+                    f"unknown fault kind {key!r} in {item!r}; valid: seed, drop, crc, "
+                    f"{', '.join(ERROR_KINDS)}, vanish, encoder-delay, first-reboot-silent"
+                ) from None
+            except ValueError:
+                raise ValueError(
+                    f"bad fault spec item {item!r}: rates are probabilities in [0, 1], one-shot faults "
+                    "are ID@K (K >= 1), vanish needs :SECONDS; e.g. drop=0.01, overload=5@40, vanish=2@80:1.5"
+                ) from None
+        return cls(seed, rates, vanish_s, tuple(scheduled), delay_s, silent)
+
+
+def _non_negative(x: float, item: str) -> float:
+    if not x >= 0:
+        raise ValueError(item)
+    return x
+
+
+@dataclass(frozen=True)
+class InjectedFault:
+    wall_s: float
+    goal_write: int  # how many goal Sync Writes the rig had seen
+    servo_id: int
+    kind: str
+
+
+class FaultInjector:
+    """Draws the faults of a `FaultSpec` with its own seeded generator (reproducible sequences)."""
+
+    def __init__(self, spec: FaultSpec | str | None, joint_ids: tuple[int, ...]) -> None:
+        self.spec = spec if isinstance(spec, FaultSpec) else FaultSpec.parse(spec)
+        self.rng = np.random.default_rng(self.spec.seed)
+        self.joint_ids = tuple(joint_ids)
+        self.goal_writes = 0
+        self.events: list[InjectedFault] = []
+        self._pending_packet: dict[tuple[str, int], int] = {}  # (kind, id) -> count of packets to hit
+
+    def _record(self, servo_id: int, kind: str) -> None:
+        self.events.append(InjectedFault(time.monotonic(), self.goal_writes, servo_id, kind))
+
+    def on_goal_write(self) -> list[Scheduled]:
+        """Count a goal Sync Write; return the servo faults (error bits, vanish) that start now."""
+        self.goal_writes += 1
+        starting: list[Scheduled] = []
+        for s in self.spec.scheduled:
+            if s.at_write == self.goal_writes:
+                if s.kind in PACKET_KINDS:
+                    self._pending_packet[(s.kind, s.servo_id)] = self._pending_packet.get((s.kind, s.servo_id), 0) + 1
+                else:
+                    starting.append(s)
+        for kind in ERROR_KINDS + ("vanish",):
+            p = self.spec.rates.get(kind, 0.0)
+            if p > 0 and self.rng.random() < p:
+                sid = int(self.joint_ids[int(self.rng.integers(len(self.joint_ids)))])
+                starting.append(Scheduled(kind, sid, self.goal_writes, self.spec.vanish_rate_duration_s))
+        for s in starting:
+            self._record(s.servo_id, s.kind)
+        return starting
+
+    def packet_fault(self, servo_id: int) -> str | None:
+        """For a status packet about to go out from `servo_id`: None, "drop" or "crc"."""
+        for kind in PACKET_KINDS:
+            n = self._pending_packet.get((kind, servo_id), 0)
+            if n:
+                self._pending_packet[(kind, servo_id)] = n - 1
+                self._record(servo_id, kind)
+                return kind
+        for kind in PACKET_KINDS:
+            p = self.spec.rates.get(kind, 0.0)
+            if p > 0 and self.rng.random() < p:
+                self._record(servo_id, kind)
+                return kind
+        return None

@@ -1,0 +1,49 @@
+"""The virtual rig's --faults syntax and its seeded draws."""
+
+import pytest
+
+from hardware.virtual.faults import FaultInjector, FaultSpec, Scheduled
+
+
+def test_parse_every_item():
+    spec = FaultSpec.parse("seed=3, drop=0.01, crc=2@5, overload=5@40, overheat=0.1, vanish=2@80:1.5, "
+                           "vanish=0.2:0.5, encoder-delay=0.05, first-reboot-silent=0")
+    assert spec.seed == 3 and spec.rates == {"drop": 0.01, "overheat": 0.1, "vanish": 0.2}
+    assert spec.vanish_rate_duration_s == 0.5 and spec.encoder_delay_s == 0.05 and not spec.first_reboot_silent
+    assert Scheduled("crc", 2, 5) in spec.scheduled
+    assert Scheduled("overload", 5, 40) in spec.scheduled
+    assert Scheduled("vanish", 2, 80, 1.5) in spec.scheduled
+    assert FaultSpec.parse("") == FaultSpec() and FaultSpec().first_reboot_silent
+
+
+@pytest.mark.parametrize("bad", ["drop", "drop=2", "bogus=1", "vanish=1@3", "overload=5@0", "seed=x",
+                                 "first-reboot-silent=yes", "encoder-delay=-1"])
+def test_bad_items_are_named(bad):
+    with pytest.raises(ValueError, match="fault"):
+        FaultSpec.parse(bad)
+
+
+def test_scheduled_faults_fire_at_their_write():
+    inj = FaultInjector("overload=4@2,drop=3@1", joint_ids=tuple(range(1, 10)))
+    assert inj.on_goal_write() == []  # write 1 arms the drop for servo 3
+    assert inj.packet_fault(2) is None and inj.packet_fault(3) == "drop" and inj.packet_fault(3) is None
+    assert [s.servo_id for s in inj.on_goal_write()] == [4]
+    assert [(e.servo_id, e.kind, e.goal_write) for e in inj.events] == [(3, "drop", 1), (4, "overload", 2)]
+
+
+def test_random_faults_reproduce_with_the_seed_and_differ_without():
+    def run(seed):
+        inj = FaultInjector(f"seed={seed},drop=0.05,crc=0.05,overload=0.05", joint_ids=tuple(range(1, 10)))
+        for _ in range(200):
+            inj.on_goal_write()
+            for sid in range(1, 11):
+                inj.packet_fault(sid)
+        return [(e.goal_write, e.servo_id, e.kind) for e in inj.events]
+
+    a, b, c = run(7), run(7), run(8)
+    assert a == b and a != c
+    kinds = {k for _, _, k in a}
+    assert kinds == {"drop", "crc", "overload"}
+    n_packets = 200 * 10
+    drops = sum(k == "drop" for _, _, k in a)
+    assert 0.02 * n_packets < drops < 0.08 * n_packets
