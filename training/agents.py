@@ -1,0 +1,51 @@
+"""One agent interface for TD3, DDPG and SAC, and the factory that builds it.
+
+Interface (both implementations):
+    act(obs (obs_dim,), explore: bool) -> action (act_dim,) in [-1, 1]
+    random_action() -> action drawn uniformly (the exploration phase)
+    policy(obs (B, obs_dim)) -> deterministic actions (B, act_dim)
+    update(rows (G, B, width)) -> None: G gradient updates, one per batch, in sequence
+    state_dict() / load_state_dict(state); n_updates; timer (losses / optimiser seconds)
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import torch
+
+from training.config import TrainConfig
+from training.timing import Timer
+
+
+class Agent(Protocol):
+    algo: str
+    n_updates: int
+    timer: Timer
+    last_losses: dict[str, torch.Tensor]
+
+    def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor: ...
+    def random_action(self) -> torch.Tensor: ...
+    def policy(self, obs: torch.Tensor) -> torch.Tensor: ...
+    def update(self, rows: torch.Tensor) -> None: ...
+    def state_dict(self) -> dict[str, Any]: ...
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+    def policy_fingerprint(self) -> torch.Tensor: ...
+
+
+def make_agent(cfg: TrainConfig, obs_dim: int, act_dim: int, generator: torch.Generator | None = None) -> Agent:
+    """Build the agent of `cfg.algo` with `cfg.impl` ("fused" or "torchrl").
+
+    Initial weights come from the global torch RNG (seed it first); acting noise and target-policy
+    noise come from `generator` (a fresh one seeded with cfg.seed if None).
+    """
+    cfg = cfg if cfg.policy_delay is not None else cfg.resolved()
+    if generator is None:
+        generator = torch.Generator().manual_seed(int(cfg.seed))
+    if cfg.impl == "torchrl":
+        from training.torchrl_agents import TorchRLAgent
+
+        return TorchRLAgent(cfg, obs_dim, act_dim, generator)
+    from training.fused import FUSED_AGENTS
+
+    return FUSED_AGENTS[cfg.algo](cfg, obs_dim, act_dim, generator)

@@ -1,0 +1,229 @@
+"""Training configuration: the paper's table, each algorithm's standard defaults, one resolved record.
+
+The paper (../shared/seed/, Table "Hyperparameters for all algorithms"; ../shared/FACTS.md) fixes:
+actor lr 1e-4, critic lr 1e-3, batch 32, buffer 1e6, G = 7 gradient updates per environment step,
+seed 10, 50 steps per episode, 1000 random exploration steps, 60,000 training steps, one 50-step
+evaluation episode every 10 training episodes, a 1000-step final test.
+
+What the paper leaves open takes each algorithm's standard default (`ALGO_DEFAULTS`, sources in
+`SOURCES`); `TrainConfig.resolved()` fills them in and the run writes every value to config.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+ALGOS = ("td3", "ddpg", "sac")
+IMPLS = ("fused", "torchrl")
+CRITIC_LOSSES = ("l2", "smooth_l1")
+
+# Values the paper leaves open, per algorithm. TD3/DDPG: Fujimoto et al. 2018's reference
+# implementation (github.com/sfujim/TD3, TD3.py and OurDDPG.py): 256x256 ReLU MLPs, gamma 0.99,
+# tau 0.005, Gaussian exploration noise 0.1, MSE critic loss, target actor and target critic;
+# TD3 adds target policy noise 0.2 clipped at 0.5 and a policy delay of 2.
+# SAC: Haarnoja et al. 2018b ("Soft Actor-Critic Algorithms and Applications", Table 1): 256x256,
+# gamma 0.99, tau 0.005, automatic entropy tuning with target entropy -|A| = -9, alpha lr 3e-4,
+# initial alpha 1 (TorchRL's SACLoss default), MSE critic loss, target critics only, tanh-squashed
+# Gaussian with TorchRL's default scale mapping (NormalParamExtractor: biased softplus, bias 1.0).
+ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "td3": {
+        "exploration_noise": 0.1,
+        "policy_noise": 0.2,
+        "noise_clip": 0.5,
+        "policy_delay": 2,
+        "target_actor": True,
+        "alpha_init": None,
+        "alpha_lr": None,
+        "target_entropy": None,
+    },
+    "ddpg": {
+        "exploration_noise": 0.1,
+        "policy_noise": None,
+        "noise_clip": None,
+        "policy_delay": 1,
+        "target_actor": True,
+        "alpha_init": None,
+        "alpha_lr": None,
+        "target_entropy": None,
+    },
+    "sac": {
+        "exploration_noise": None,  # SAC explores by sampling its own stochastic policy
+        "policy_noise": None,
+        "noise_clip": None,
+        "policy_delay": 1,
+        "target_actor": False,
+        "alpha_init": 1.0,
+        "alpha_lr": 3e-4,
+        "target_entropy": -9.0,  # -|A|, the action has 9 values
+    },
+}
+
+SOURCES: dict[str, str] = {
+    "actor_lr": "paper, Table 'Hyperparameters for all algorithms'",
+    "critic_lr": "paper",
+    "batch_size": "paper",
+    "buffer_size": "paper",
+    "updates_per_step": "paper (G)",
+    "seed": "paper",
+    "max_episode_steps": "paper",
+    "exploration_steps": "paper",
+    "total_steps": "paper (training steps)",
+    "eval_every_episodes": "paper: 1 evaluation episode of 50 steps every 10 training episodes",
+    "final_test_steps": "paper: final test of 1000 steps with the last policy",
+    "eps_deg": "lab setting (FACTS.md: the lab used 5)",
+    "hidden_sizes": "Fujimoto et al. TD3 reference / Haarnoja et al. SAC (256x256)",
+    "gamma": "standard default (TD3 reference, SAC paper)",
+    "tau": "standard default (TD3 reference, SAC paper)",
+    "exploration_noise": "TD3 reference (Gaussian, std 0.1 of the action range)",
+    "policy_noise": "TD3 reference",
+    "noise_clip": "TD3 reference",
+    "policy_delay": "TD3 reference (2); DDPG and SAC update the actor every step",
+    "target_actor": "TD3/DDPG reference use a target actor; SAC does not",
+    "critic_loss": "MSE, as in the TD3 reference and the SAC paper (TorchRL 'l2')",
+    "alpha_init": "TorchRL SACLoss default",
+    "alpha_lr": "SAC paper (3e-4)",
+    "target_entropy": "SAC paper: -|A|",
+    "sac_scale_mapping": "TorchRL NormalParamExtractor default",
+    "impl": "'fused': lean update path proven equal to TorchRL's loss modules (tests/test_train_agents.py)",
+    "num_threads": "measured on 2 cores by benchmarks/train_speed.py",
+}
+
+
+@dataclass
+class TrainConfig:
+    """Every setting of one training run. `resolved()` fills the per-algorithm defaults."""
+
+    algo: str = "td3"
+    task: str = "90"
+    backend: str = "sim"
+    seed: int = 10
+    total_steps: int = 60_000
+    exploration_steps: int = 1_000
+    max_episode_steps: int = 50
+    eps_deg: float = 5.0
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    batch_size: int = 32
+    buffer_size: int = 1_000_000
+    updates_per_step: int = 7
+    eval_every_episodes: int = 10
+    eval_episodes: int = 1
+    final_test_steps: int = 1_000
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    gamma: float = 0.99
+    tau: float = 0.005
+    critic_loss: str = "l2"
+    exploration_noise: float | None = None
+    policy_noise: float | None = None
+    noise_clip: float | None = None
+    policy_delay: int | None = None
+    target_actor: bool | None = None
+    alpha_init: float | None = None
+    alpha_lr: float | None = None
+    target_entropy: float | None = None
+    sac_scale_mapping: str = "biased_softplus_1.0"
+    sac_scale_lb: float = 1e-4
+    impl: str = "fused"
+    num_threads: int = 2
+    checkpoint_every_episodes: int = 5
+    rolling_window_episodes: int = 20
+    backend_options: dict[str, Any] = field(default_factory=dict)
+
+    def resolved(self) -> "TrainConfig":
+        """A copy with every open value filled from the algorithm's defaults, then validated."""
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown algorithm {self.algo!r}; valid: {', '.join(ALGOS)}")
+        values = dataclasses.asdict(self)
+        values["hidden_sizes"] = tuple(int(h) for h in values["hidden_sizes"])
+        for key, default in ALGO_DEFAULTS[self.algo].items():
+            if values[key] is None:
+                values[key] = default
+            elif default is None:
+                raise ValueError(f"{key} does not apply to {self.algo}; leave it out of the config")
+        cfg = TrainConfig(**values)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        from twin.tasks import TASKS
+
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASKS)}")
+        if self.impl not in IMPLS:
+            raise ValueError(f"unknown impl {self.impl!r}; valid: {', '.join(IMPLS)}")
+        if self.critic_loss not in CRITIC_LOSSES:
+            raise ValueError(f"unknown critic_loss {self.critic_loss!r}; valid: {', '.join(CRITIC_LOSSES)}")
+        positive = ("total_steps", "max_episode_steps", "batch_size", "buffer_size", "updates_per_step",
+                    "eval_every_episodes", "checkpoint_every_episodes", "num_threads", "rolling_window_episodes")
+        for name in positive:
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("exploration_steps", "eval_episodes", "final_test_steps"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not all(h >= 1 for h in self.hidden_sizes) or not self.hidden_sizes:
+            raise ValueError(f"hidden_sizes must be positive layer widths, got {self.hidden_sizes}")
+        if not 0.0 <= self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"need 0 <= gamma <= 1 and 0 < tau <= 1, got gamma={self.gamma}, tau={self.tau}")
+        if self.buffer_size < self.batch_size:
+            raise ValueError(f"buffer_size ({self.buffer_size}) must hold at least one batch ({self.batch_size})")
+
+    # --- files --------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+    def write(self, path: Path) -> None:
+        """config.json: every value used, and where each came from."""
+        from training.io import atomic_write_text
+
+        doc = {"config": self.to_dict(), "sources": SOURCES}
+        atomic_write_text(Path(path), json.dumps(doc, indent=2, sort_keys=False) + "\n")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], origin: str = "config") -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(
+                f"{origin}: unknown setting(s) {', '.join(unknown)}; valid settings: {', '.join(sorted(names))}"
+            )
+        values = dict(values)
+        if "hidden_sizes" in values:
+            values["hidden_sizes"] = tuple(int(h) for h in values["hidden_sizes"])
+        return cls(**values)
+
+    @classmethod
+    def read(cls, path: Path) -> "TrainConfig":
+        """Read a .json (a run's config.json, or a flat dict) or .toml file of settings."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"config file {path} does not exist")
+        text = path.read_text()
+        if path.suffix == ".toml":
+            values = tomllib.loads(text)
+        elif path.suffix == ".json":
+            values = json.loads(text)
+        else:
+            raise ValueError(f"config file {path}: use a .json or .toml file")
+        if "config" in values and isinstance(values["config"], dict):
+            values = values["config"]  # a run's config.json
+        return cls.from_dict(values, origin=str(path))
+
+
+def load_overrides(path: Path | None) -> dict[str, Any]:
+    """The settings a --config file sets (validated names), as a plain dict."""
+    if path is None:
+        return {}
+    cfg = TrainConfig.read(path)
+    text = Path(path).read_text()
+    raw = tomllib.loads(text) if Path(path).suffix == ".toml" else json.loads(text)
+    if "config" in raw and isinstance(raw["config"], dict):
+        raw = raw["config"]
+    return {k: getattr(cfg, k) for k in raw}

@@ -1,0 +1,127 @@
+"""Crash-safe files: atomic whole-file writes and CSV logs written one whole, fsynced row at a time."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write to a temporary file in the same folder, fsync, then os.replace: all or nothing."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+class CsvLog:
+    """An append-only CSV whose every row is written whole: one write, flush and fsync per row.
+
+    `truncate_to(n)` cuts the file back to its header and first n data rows (used on resume, so
+    that rows written after the last checkpoint are not counted twice). A torn last line (the
+    process died inside a write) is dropped on open.
+    """
+
+    def __init__(self, path: Path, columns: Sequence[str]) -> None:
+        self.path = Path(path)
+        self.columns = list(columns)
+        self.header = self._format(self.columns)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.path.exists() or self.path.stat().st_size == 0:
+            atomic_write_text(self.path, self.header)
+        else:
+            self._check_header_and_tail()
+        self._file = open(self.path, "a", encoding="utf-8", newline="")
+
+    @staticmethod
+    def _format(values: Sequence[Any]) -> str:
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow(values)
+        return buf.getvalue()
+
+    def _check_header_and_tail(self) -> None:
+        text = self.path.read_text(encoding="utf-8")
+        if not text.startswith(self.header):
+            first = text.splitlines()[0] if text else ""
+            raise ValueError(
+                f"{self.path} has columns {first!r}, expected {self.header.strip()!r}: "
+                "it belongs to another program or version; move it away or pick another --run-dir"
+            )
+        if not text.endswith("\n"):
+            # A torn row from a crash inside a write: drop it (it is re-run after a resume).
+            atomic_write_text(self.path, text[: text.rfind("\n") + 1])
+
+    def append(self, row: Sequence[Any]) -> None:
+        if len(row) != len(self.columns):
+            raise ValueError(f"{self.path.name}: row has {len(row)} values, expected {len(self.columns)}")
+        self._file.write(self._format(row))
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def n_rows(self) -> int:
+        return len(read_csv(self.path))
+
+    def truncate_to(self, n_rows: int) -> None:
+        """Keep the header and the first `n_rows` data rows (atomically)."""
+        lines = self.path.read_text(encoding="utf-8").splitlines(keepends=True)
+        have = len(lines) - 1
+        if have < n_rows:
+            raise ValueError(
+                f"{self.path} has {have} rows but the checkpoint expects at least {n_rows}: "
+                "the log and the checkpoint do not belong together"
+            )
+        self._file.close()
+        atomic_write_text(self.path, "".join(lines[: n_rows + 1]))
+        self._file = open(self.path, "a", encoding="utf-8", newline="")
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+    def __enter__(self) -> "CsvLog":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    """All complete rows of a CSV log as dicts (a torn last line is ignored)."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    text = path.read_text(encoding="utf-8")
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    return list(csv.DictReader(io.StringIO(text)))
