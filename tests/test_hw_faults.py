@@ -1,0 +1,189 @@
+"""Each fault kind the virtual rig injects, and the real backend's recovery from it, end to end
+over the pty and dynamixel_sdk; every fault and recovery action must reach faults.csv."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hardware.backend import DynamixelBackend
+from hardware.fault_log import COLUMNS, read_fault_log
+from hardware.operator import NoOperator, ScriptedOperator
+from hardware.virtual.rig import VirtualRig
+from twin.backend import RigUnavailableError
+from twin.units import angular_distance_deg
+
+FAST = dict(reboot_interval_s=0.01, boot_grace_s=0.01, boot_timeout_s=1.0)
+TARGET = np.array([10.0, -40.0, 40.0, -10.0, -40.0, 40.0, 5.0, -40.0, 40.0])
+
+
+@pytest.fixture
+def make(tmp_path):
+    made = []
+
+    def _make(faults, **options):
+        rig = VirtualRig(faults=faults)
+        rig.start()
+        opts = {**FAST, "operator": NoOperator(), **options}
+        be = DynamixelBackend(port=rig.port, fault_log=tmp_path / "faults.csv", **opts)
+        made.append((rig, be))
+        return rig, be
+
+    yield _make
+    for rig, be in made:
+        be.close()
+        rig.stop()
+
+
+def rows(tmp_path):
+    return read_fault_log(tmp_path / "faults.csv")
+
+
+def actions(log_rows, servo_id=None):
+    return [r["action"] for r in log_rows if servo_id is None or r["servo_id"] == str(servo_id)]
+
+
+def test_overload_is_flagged_rebooted_restored_and_homed(make, tmp_path):
+    rig, be = make("overload=5@2")
+    assert be.home().fault is None  # goal write 1
+    report = be.move_joints(TARGET)  # goal write 2: servo 5 overloads
+    assert report.fault is not None and "overload" in report.fault and not report.converged
+    servo = rig.servo(5)
+    assert servo.hardware_error == 0 and servo.reboots_received == 1
+    assert servo.peek("torque_enable") == 1 and servo.peek("torque_limit") == be.rig.torque_limit_raw
+    log_rows = rows(tmp_path)
+    assert tuple(log_rows[0]) == COLUMNS
+    seq = actions(log_rows)
+    assert seq[0] == "detected" and log_rows[0]["kind"] == "overload" and log_rows[0]["servo_id"] == "5"
+    for step in ("reboot", "restore-settings", "home", "verify", "recovered"):
+        assert step in seq
+    reboot = next(r for r in log_rows if r["action"] == "reboot")
+    assert reboot["servo_id"] == "5" and reboot["outcome"] == "no-status"  # FACTS: the first reboot is silent
+    assert be.move_joints(TARGET).fault is None  # and the rig works again
+    assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(5, "overload")]
+
+
+def test_a_lost_status_packet_reboots_that_servo_and_reopens_the_port(make, tmp_path):
+    rig, be = make("drop=3@2")
+    be.home()
+    report = be.move_joints(TARGET)
+    assert report.fault is not None and "servo 3" in report.fault
+    log_rows = rows(tmp_path)
+    assert log_rows[0]["kind"] == "lost" and log_rows[0]["servo_id"] == "3"
+    assert "reopen-port" in actions(log_rows) and "reboot" in actions(log_rows, 3)
+    assert actions(log_rows)[-1] == "recovered"
+    assert rig.servo(3).reboots_received == 1
+    assert be.move_joints(TARGET).fault is None
+
+
+def test_a_corrupt_status_packet_is_a_fault(make, tmp_path):
+    rig, be = make("crc=7@2")
+    be.home()
+    report = be.move_joints(TARGET)
+    assert report.fault is not None
+    log_rows = rows(tmp_path)
+    assert (log_rows[0]["kind"], log_rows[0]["servo_id"]) == ("corrupt", "7")
+    assert actions(log_rows)[-1] == "recovered"
+
+
+def test_a_vanished_servo_takes_several_attempts(make, tmp_path):
+    rig, be = make("vanish=4@2:0.6", boot_timeout_s=0.25)
+    be.home()
+    report = be.move_joints(TARGET)
+    assert report.fault is not None
+    log_rows = rows(tmp_path)
+    failed = [r for r in log_rows if r["action"] == "attempt-failed"]
+    assert failed, "the first attempt must fail while the servo is gone"
+    recovered = [r for r in log_rows if r["action"] == "recovered"]
+    assert len(recovered) == 1 and int(recovered[0]["attempt"]) >= 2
+    assert any(r["action"] == "detected" and r["kind"] == "silent" and r["servo_id"] == "4" for r in log_rows)
+    assert be.move_joints(TARGET).fault is None
+
+
+def test_recovery_that_keeps_failing_without_a_terminal_stops_the_run(make, tmp_path):
+    rig, be = make("vanish=6@2:30", boot_timeout_s=0.05, max_recovery_attempts=2)
+    be.home()
+    with pytest.raises(RigUnavailableError, match="No terminal"):
+        be.move_joints(TARGET)
+    log_rows = rows(tmp_path)
+    assert len([r for r in log_rows if r["action"] == "attempt-failed"]) == 2
+    assert log_rows[-1]["action"] == "given-up" and log_rows[-1]["outcome"] == "no-operator"
+
+
+def test_manual_mode_quit_and_reboot(make, tmp_path):
+    rig, be = make("vanish=6@2:30,vanish=2@4:0.5", boot_timeout_s=0.05, max_recovery_attempts=1,
+                   operator=ScriptedOperator(["home", "quit"]))
+    be.home()
+    with pytest.raises(RigUnavailableError, match="operator quit"):
+        be.move_joints(TARGET)  # servo 6 is gone for good: home fails, then the operator quits
+    assert len(be.operator.asked) == 2
+    ops = [r["outcome"] for r in rows(tmp_path) if r["action"] == "operator"]
+    assert ops == ["home", "quit"]
+
+
+class WaitThenReboot:
+    """An operator who fixes the cable (waits), then asks for a reboot."""
+
+    def __init__(self, wait_s):
+        self.wait_s, self.asked = wait_s, 0
+
+    def available(self):
+        return True
+
+    def choose(self, summary, timeout_s):
+        self.asked += 1
+        time.sleep(self.wait_s)
+        return "reboot"
+
+
+def test_manual_reboot_brings_the_rig_back(make, tmp_path):
+    rig, be = make("vanish=2@2:0.4", boot_timeout_s=0.05, max_recovery_attempts=1, operator=WaitThenReboot(0.5))
+    be.home()
+    report = be.move_joints(TARGET)
+    assert report.fault is not None and be.operator.asked == 1
+    assert be.move_joints(TARGET).fault is None
+    assert [r["outcome"] for r in rows(tmp_path) if r["action"] == "operator"] == ["reboot"]
+
+
+def test_faults_during_reset_and_homing_are_recovered_inside_the_backend(make, tmp_path):
+    rig, be = make("drop=10@1")
+    be.home()  # goal write 1 arms a drop of the valve's next status packet
+    reading = be.reset_valve(120.0)  # ... which hits the valve reset: recovered and retried
+    assert angular_distance_deg(reading, 120.0) <= be.rig.valve_reset_tolerance_deg
+    log_rows = rows(tmp_path)
+    assert (log_rows[0]["servo_id"], log_rows[0]["kind"], log_rows[0]["action"]) == ("10", "lost", "detected")
+    assert actions(log_rows).count("recovered") == 1
+
+    rig2, be2 = make("drop=8@1")
+    report = be2.home()  # servo 8's status is lost in the first poll: recovered, homed again
+    assert report.fault is None and report.converged
+    assert rig2.injector.events[0].servo_id == 8
+    assert be2.recovery_count == 1
+
+
+def test_encoder_delay_makes_the_reading_lag_the_valve(make):
+    rig, be = make("encoder-delay=0.5")
+    be.home()
+    true_angle = lambda: rig.world.valve_step() * 360.0 / 4096  # noqa: E731
+    be._set_valve_torque(True)
+    be._write_valve_goal_deg(180.0)
+    reading = be.read_valve_deg()  # one poll later: the encoder still shows the old angle
+    assert angular_distance_deg(reading, true_angle()) > 10.0
+    be._set_valve_torque(False)
+    assert angular_distance_deg(be.reset_valve(90.0), 90.0) <= be.rig.valve_reset_tolerance_deg
+
+
+def test_fault_log_rows_are_whole_lines_even_when_written_from_threads(tmp_path):
+    from hardware.fault_log import FaultLog
+
+    log = FaultLog(tmp_path)
+    threads = [threading.Thread(target=lambda i=i: [log.append(i, "lost", "detected", 0, "fault", "x" * 50) for _ in range(50)])
+               for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    log.close()
+    got = read_fault_log(tmp_path)
+    assert len(got) == 200 and all(r["detail"] == "x" * 50 and r["kind"] == "lost" for r in got)
