@@ -125,7 +125,11 @@ class DynamixelBackend(ServoBackend):
         self.recovery_count = 0
         self.connected = False
         if connect:
-            self.connect()
+            try:
+                self.connect()
+            except BaseException:
+                self.close()
+                raise
 
     # --- names ----------------------------------------------------------------------------------
     def role(self, servo_id: int) -> str:
