@@ -64,6 +64,7 @@ log = logging.getLogger(__name__)
 POSITION_MODE = 3  # XL330 Operating Mode(11): position control within one turn
 COMM_KINDS = ("lost", "corrupt", "port", "silent")
 XL320_NO_LOAD_RAD_S = 114.0 * 2.0 * math.pi / 60.0  # FACTS.md: 114 rpm at 7.4 V
+BUS_SETTLE_S = 0.01
 MIN_STALL_POLLS = 5
 STALL_MOTION_STEPS = 3  # a moving joint covers at least this much within the stall window
 
@@ -411,7 +412,8 @@ class DynamixelBackend(ServoBackend):
         if not self.bus.is_open:
             self.bus.open()
             self._log(None, kind, "reopen-port", attempt, "ok")
-        self.bus.clear_input()
+        time.sleep(BUS_SETTLE_S)  # let late status packets of the failed transaction arrive...
+        self.bus.clear_input()  # ...and drop them, so no ping mistakes one for its answer
         silent, errors = self._scan()
         affected = set(silent) | set(errors)
         if fault_sid is not None and (comm or isinstance(fault, HardwareErrorFault)):

@@ -84,7 +84,9 @@ def test_status_return_level_and_reg_write_action(bus):
     assert ph.read1ByteTxRx(port, 5, XL320["led"].address)[:2] == (2, COMM_SUCCESS)
     assert ph.regWriteTxRx(port, 6, XL320["led"].address, 1, [4]) == (COMM_SUCCESS, 0)
     assert ph.read1ByteTxRx(port, 6, XL320["led"].address)[0] == 0
-    assert ph.action(port, 6) == COMM_SUCCESS
+    # Broadcast ACTION (no status). A unicast one does get a status, which the SDK never reads:
+    # it relies on the next clearPort to drop it, a race on any bus.
+    assert ph.action(port, 0xFE) == COMM_SUCCESS
     assert ph.read1ByteTxRx(port, 6, XL320["registered_instruction"].address)[0] == 0
     assert ph.read1ByteTxRx(port, 6, XL320["led"].address)[0] == 4
 
