@@ -95,3 +95,28 @@ def test_virtual_rig_command_in_a_subprocess_serves_the_backend():
         _, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
     assert "fault overload on servo 3 at goal write 2" in err
+
+
+def test_terminal_operator_reads_a_choice_from_a_tty_and_times_out():
+    import io
+    import pty
+
+    from hardware.operator import TerminalOperator, parse_choice
+
+    master, slave = pty.openpty()
+    try:
+        with open(slave, "r", closefd=False) as tty_in:
+            out = io.StringIO()
+            op = TerminalOperator(stdin=tty_in, stdout=out)
+            assert op.available()
+            os.write(master, b"bogus\nr\n")
+            assert op.choose("servo 5 overload", timeout_s=2.0) == "reboot"
+            assert "servo 5 overload" in out.getvalue() and "'bogus' is not one of" in out.getvalue()
+            t0 = time.monotonic()
+            assert op.choose("again", timeout_s=0.2) is None  # nobody answers: quit
+            assert time.monotonic() - t0 < 2.0
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert not TerminalOperator(stdin=io.StringIO()).available()
+    assert parse_choice("Q") == "quit" and parse_choice("cont") == "continue" and parse_choice("x") is None

@@ -78,6 +78,13 @@ def make_world(kind: str = "mujoco", rig: RigConfig | None = None) -> ServoWorld
     raise ValueError(f"unknown virtual rig world {kind!r}; valid: mujoco, kinematic")
 
 
+def _instruction_name(code: int) -> str:
+    try:
+        return Instruction(code).name
+    except ValueError:
+        return hex(code)
+
+
 @dataclass
 class RigStats:
     instructions: collections.Counter = field(default_factory=collections.Counter)
@@ -312,7 +319,7 @@ class VirtualRig:
             return
         if item.is_status:
             return  # another device's status packet (none on this bus): ignore
-        self.stats.instructions[Instruction(item.instruction).name if item.instruction in Instruction._value2member_map_ else hex(item.instruction)] += 1
+        self.stats.instructions[_instruction_name(item.instruction)] += 1
         if item.servo_id == BROADCAST_ID:
             self._handle_broadcast(item)
             return
