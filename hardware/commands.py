@@ -83,7 +83,8 @@ def _virtual_rig(args: argparse.Namespace) -> int:
     print(f"virtual rig stopped: {sum(rig.stats.instructions.values())} instructions, "
           f"{rig.stats.status_packets} status packets, {len(events)} injected faults", file=sys.stderr)
     for e in events:
-        print(f"  fault {e.kind} on servo {e.servo_id} at goal write {e.goal_write}", file=sys.stderr)
+        print(f"  fault {e.kind} on servo {e.servo_id} at goal write {e.goal_write} (monotonic {e.wall_s:.3f} s)",
+              file=sys.stderr)
     if rig.error is not None:
         print(f"virtual rig error: {rig.error}", file=sys.stderr)
         return 1

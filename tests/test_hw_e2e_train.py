@@ -1,0 +1,132 @@
+"""End to end: `gripper-twin train --backend real --port <pty>` on the virtual rig, faults injected.
+
+The virtual rig runs as its own process (`gripper-twin virtual-rig --faults ...`), training runs
+through the real backend and dynamixel_sdk. The run must complete, log every injected fault and
+its recovery in faults.csv, and its CSVs must show no lost or duplicated episode.
+"""
+
+import csv
+import re
+import shutil
+import signal
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from hardware.fault_log import read_fault_log
+
+GRIPPER_TWIN = shutil.which("gripper-twin") or str(Path(__file__).resolve().parents[1] / ".venv/bin/gripper-twin")
+
+CONFIG = """
+exploration_steps = 30
+max_episode_steps = 10
+eval_every_episodes = 3
+final_test_steps = 10
+updates_per_step = 1
+batch_size = 16
+hidden_sizes = [32, 32]
+checkpoint_every_episodes = 2
+
+[backend_options]
+reboot_interval_s = 0.05
+boot_grace_s = 0.02
+boot_timeout_s = 2.0
+"""
+
+FAULTS = "seed=4,overload=5@8,drop=3@20,crc=8@33,vanish=7@47:0.3"
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def start_rig(faults):
+    rig = subprocess.Popen([GRIPPER_TWIN, "virtual-rig", "--faults", faults],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    port = rig.stdout.readline().strip()
+    assert port.startswith("/dev/"), rig.stderr.read()
+    return rig, port
+
+
+def stop_rig(rig):
+    rig.send_signal(signal.SIGTERM)
+    _, err = rig.communicate(timeout=20)
+    assert rig.returncode == 0, err
+    found = re.findall(r"fault (\w+) on servo (\d+) at goal write (\d+) \(monotonic ([\d.]+) s\)", err)
+    return [(kind, int(sid), int(k), float(t)) for kind, sid, k, t in found]
+
+
+def train(port, run_dir, cfg_path, steps):
+    return subprocess.run(
+        [GRIPPER_TWIN, "train", "--algo", "td3", "--task", "90", "--backend", "real", "--port", port,
+         "--steps", str(steps), "--run-dir", str(run_dir), "--config", str(cfg_path), "--no-progress"],
+        capture_output=True, text=True, timeout=600,
+    )
+
+
+def check_run(run_dir, injected, steps, every_fault_its_own=True):
+    # Training: consecutive episodes, none lost or twice, steps adding up.
+    rows = read_csv(run_dir / "train.csv")
+    assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
+    assert sum(int(r["length"]) for r in rows) == int(rows[-1]["total_steps"]) == steps
+    totals = [int(r["total_steps"]) for r in rows]
+    assert totals == sorted(set(totals))
+    flagged = sum(int(r["fault"]) for r in rows)
+    for name in ("eval.csv", "final_test.csv"):
+        if (run_dir / name).exists():
+            flagged += sum(int(r["fault"]) for r in read_csv(run_dir / name))
+    # Faults: every injected one detected, every detection recovered.
+    log_rows = read_fault_log(run_dir / "faults.csv")
+    detections = [r for r in log_rows if r["action"] == "detected" and r["attempt"] == "0"]
+    recovered = [r for r in log_rows if r["action"] == "recovered"]
+    assert len(recovered) == len(detections) >= 1
+    windows = [(float(d["monotonic_s"]), float(r["monotonic_s"])) for d, r in zip(detections, recovered)]
+    for kind, servo, _, t in injected:
+        expected_kind = {"drop": "lost", "crc": "corrupt", "vanish": "lost"}.get(kind, kind)
+        own = any(r["servo_id"] == str(servo) and r["kind"] == expected_kind for r in detections)
+        # With random faults one may strike while a recovery is already under way (a ping in
+        # its scan, a poll of its homing): that recovery absorbs it.
+        absorbed = any(a - 0.05 <= t <= b + 0.05 for a, b in windows)
+        assert own or (absorbed and not every_fault_its_own), (kind, servo, t)
+    seq = [r["action"] for r in log_rows]
+    for i, r in enumerate(log_rows):  # each detection's recovery completes before the next fault
+        if r["action"] == "detected" and r["attempt"] == "0":
+            rest = seq[i + 1:]
+            nxt = next((j for j, x in enumerate(rest) if x == "detected" and log_rows[i + 1 + j]["attempt"] == "0"), len(rest))
+            assert "recovered" in rest[:nxt]
+    # Episodes the faults ended are flagged (faults during resets are recovered inside the backend).
+    assert 1 <= flagged <= len(detections)
+    return rows, log_rows
+
+
+def test_short_training_on_the_virtual_rig_with_faults(tmp_path):
+    check = subprocess.run([GRIPPER_TWIN, "train", "--help"], capture_output=True, text=True)
+    assert check.returncode == 0 and "--port" in check.stdout, check.stderr
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(CONFIG)
+    run_dir = tmp_path / "run"
+    rig, port = start_rig(FAULTS)
+    try:
+        result = train(port, run_dir, cfg, steps=60)
+    finally:
+        injected = stop_rig(rig)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert sorted(k for k, *_ in injected) == ["crc", "drop", "overload", "vanish"]
+    check_run(run_dir, injected, steps=60)
+
+
+@pytest.mark.slow
+def test_longer_training_with_random_faults(tmp_path):
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(CONFIG.replace("max_episode_steps = 10", "max_episode_steps = 25"))
+    run_dir = tmp_path / "run"
+    rig, port = start_rig("seed=9,drop=0.0003,crc=0.0003,overload=0.01")
+    try:
+        result = train(port, run_dir, cfg, steps=300)
+    finally:
+        injected = stop_rig(rig)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert len(injected) >= 5
+    check_run(run_dir, injected, steps=300, every_fault_its_own=False)
