@@ -1,0 +1,103 @@
+"""`SimBackend`: the rig's backend interface over the MuJoCo twin (`ServoSim`).
+
+The step semantics (write goals, poll every `rig.poll_interval_s` until within tolerance or the
+timeout, end early once everything is at rest) and the valve-reset procedure are the shared
+code in `twin.backend.ServoBackend`; this class supplies raw servo I/O and simulated time.
+Readings are quantised exactly as the servos report them (XL-320 and XL330 steps).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from twin.backend import ServoBackend, StepReport
+from twin.rig import N_JOINTS, RigConfig
+from twin.sim.physics import VALVE_INDEX, ServoSim
+from twin.units import xl320_step_to_deg, xl330_deg_to_step
+
+log = logging.getLogger(__name__)
+
+_FINGER_FLEXION = np.array([False, True, True] * (N_JOINTS // 3))  # middle and tip joints
+
+
+class SimBackend(ServoBackend):
+    """The MuJoCo twin behind the same interface as the real rig.
+
+    Options: none yet (the physics is deterministic: `seed` is accepted and recorded for the
+    day domain randomisation lands); unknown options are an error that lists the valid ones.
+    """
+
+    OPTIONS: tuple[str, ...] = ()
+
+    def __init__(self, rig: RigConfig | None = None, model_path: Path | str | None = None, **options: Any) -> None:
+        unknown = set(options) - set(self.OPTIONS)
+        if unknown:
+            raise ValueError(
+                f"unknown sim backend option(s) {sorted(unknown)}; valid: "
+                f"{', '.join(('rig', 'model_path', *self.OPTIONS))}"
+            )
+        super().__init__(rig)
+        self.sim = ServoSim(model_path=model_path, rig=self.rig)
+        self._seed: int | None = None
+        self.reset_state()
+
+    def reset_state(self, valve_angle_deg: float = 0.0) -> None:
+        """Back to the state after connecting (simulated clock at 0, joints home, valve free)."""
+        self.sim.reset(valve_angle_rad=float(np.deg2rad(valve_angle_deg)))
+        self._goal_step = np.asarray(self.rig.home_step, dtype=np.int64)
+
+    # --- raw I/O for ServoBackend ----------------------------------------------------------------
+    def _write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
+        self.sim.set_goal_steps(goal_step)
+
+    def _read_joint_steps(self) -> NDArray[np.int64]:
+        return self.sim.joint_steps()
+
+    def _set_valve_torque(self, enabled: bool) -> None:
+        self.sim.set_torque_enabled(VALVE_INDEX, enabled)
+
+    def _write_valve_goal_deg(self, angle_deg: float) -> None:
+        self.sim.set_goal_step(VALVE_INDEX, int(xl330_deg_to_step(angle_deg)))
+
+    def _read_valve_step(self) -> int:
+        return self.sim.valve_step()
+
+    def _now_s(self) -> float:
+        return self.sim.time_s
+
+    def _wait_s(self, duration_s: float) -> None:
+        self.sim.advance(duration_s)
+
+    def _at_rest(self) -> bool:
+        return self.sim.at_rest()
+
+    # --- Backend ---------------------------------------------------------------------------------
+    def home(self) -> StepReport:
+        """Lift the fingers clear of the valve first (middle and tip joints home, base joints
+        where they are), then swing the base joints home: a finger between the prongs is not
+        dragged across them. Returns one report covering both moves."""
+        present = self._read_joint_steps()
+        home = np.asarray(self.rig.home_step, dtype=np.int64)
+        t0 = self._now_s()
+        lift = np.where(_FINGER_FLEXION, home, present)
+        first = self._move_to_steps(self.rig.clamp_steps(lift))
+        second = self._move_to_steps(home)
+        fault = first.fault or second.fault
+        return StepReport(self._now_s() - t0, second.converged, second.goal_step, fault)
+
+    def read_joints_deg(self) -> NDArray[np.float64]:
+        return xl320_step_to_deg(self._read_joint_steps())
+
+    def seed(self, seed: int | None) -> None:
+        self._seed = seed
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+__all__ = ["SimBackend"]

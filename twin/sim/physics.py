@@ -1,0 +1,386 @@
+"""`ServoSim`: the MuJoCo twin with the servos' firmware emulated, in raw servo units.
+
+Used by `twin.sim.backend.SimBackend` and by the virtual rig (hardware.virtual), so it speaks the
+servos' language: goal positions in raw steps, torque enable, XL-320 torque limit (register 35)
+and moving speed (register 32), quantised present positions.
+
+Servo index 0..8 = the XL-320 joints in servo-ID order (twin.rig.JOINT_NAMES), 9 = the
+XL330-M077 under the valve. Actuator i of the model drives servo i (checked on load).
+
+Firmware emulation, per servo, updated every `control_interval_steps` physics steps (10 ms):
+- the firmware moves an internal setpoint towards the goal at the moving-speed limit (XL-320
+  register 32, 0.111 rpm/unit, 0 = no limit); the position actuator tracks that setpoint;
+- the torque limit scales the actuator's force range (a fraction of stall torque);
+- torque off: the actuator's gain and bias are zero (no force) and the joint keeps only its
+  passive damping and friction; torque on adds the motor's back-EMF damping (stall torque /
+  no-load speed), which with the force saturating at stall caps the speed at the no-load speed;
+- the XL330 in position mode: on torque enable its position is re-ranged into one turn
+  (0..4095) and goals are absolute within that turn, so a reset from 359 deg to 1 deg goes the
+  long way round, as the real servo does.
+All of that is a handful of vectorised numpy operations per control tick.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from models import SCENE_XML
+from twin.rig import JOINT_NAMES, N_JOINTS, RigConfig
+from twin.units import (
+    XL320_CENTER_STEP,
+    XL320_STEP_MAX,
+    XL320_STEP_MIN,
+    XL320_STEPS_PER_DEG,
+    XL320_TORQUE_LIMIT_MAX,
+    XL330_STEPS_PER_REV,
+    xl320_speed_raw_to_rad_s,
+    xl320_step_to_rad,
+    xl320_torque_raw_to_fraction,
+    xl330_deg_to_step,
+    xl330_step_to_deg,
+)
+
+log = logging.getLogger(__name__)
+
+N_SERVOS = N_JOINTS + 1
+VALVE_INDEX = N_JOINTS
+VALVE_JOINT = "valve"
+VALVE_ACTUATOR = "valve_servo"
+ACTUATOR_NAMES = (*JOINT_NAMES, VALVE_ACTUATOR)
+
+# at_rest(): below these, nothing visible changes any more (0.01 rad/s is 0.6 deg/s; a position
+# servo that slow is within a fraction of a raw step of its equilibrium).
+REST_SPEED_RAD_S = 0.01
+REST_ACCEL_RAD_S2 = 1.0
+SETTLE_TICKS_MAX = 100  # reset() settles for at most 1 s of simulated time
+
+# twin.units.xl320_rad_to_step, with its constants, in the form the per-poll hot path can afford
+# (np.clip alone costs more than a physics step here). tests/test_sim_physics.py checks that both
+# give the same steps across the whole range.
+_XL320_STEPS_PER_RAD = XL320_STEPS_PER_DEG * 180.0 / math.pi
+
+
+class ServoSim:
+    """The gripper and valve in MuJoCo, driven like ten Dynamixel servos.
+
+    Capabilities (all in raw servo units unless the name says otherwise):
+      reset(valve_angle_rad=0.0)          joints at home and at rest, rig's torque/speed limits
+      set_goal_steps(steps) / set_goal_step(i, step)
+      set_torque_enabled(i, on), set_torque_limit_raw(i, raw), set_speed_limit_raw(i, raw)
+      joint_steps() -> (9,) int           present positions, XL-320 steps
+      valve_step() -> int                 present position, XL330 steps in 0..4095
+      velocities_rad_s() -> (10,)         present speeds;  torques_nm() -> (10,) actuator torques
+      advance(duration_s)                 integrate physics with the firmware ticking every 10 ms
+      at_rest() -> bool                   nothing moves and every profile has reached its goal
+      render(width, height, camera)       RGB image (uint8, H x W x 3)
+    """
+
+    N_SERVOS = N_SERVOS
+    VALVE_INDEX = VALVE_INDEX
+
+    def __init__(self, model_path: Path | str | None = None, rig: RigConfig | None = None) -> None:
+        path = Path(model_path) if model_path is not None else SCENE_XML
+        if not path.is_file():
+            raise FileNotFoundError(f"MJCF model {path} not found (the default is {SCENE_XML})")
+        self.rig = rig or RigConfig()
+        self.model = mujoco.MjModel.from_xml_path(str(path))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._check_contract()
+        jids = [m.joint(n).id for n in (*JOINT_NAMES, VALVE_JOINT)]
+        self._qadr = np.array([m.jnt_qposadr[j] for j in jids])
+        self._vadr = np.array([m.jnt_dofadr[j] for j in jids])
+        self._joint_qadr = self._qadr[:N_JOINTS]
+        self._valve_qadr = int(self._qadr[VALVE_INDEX])
+        # Views (no copies, no fancy indexing) where the servos' dofs are contiguous, as generated.
+        self._joint_q = _view(self.data.qpos, self._joint_qadr)
+        self._servo_v = _view(self.data.qvel, self._vadr)
+        self._servo_a = _view(self.data.qacc, self._vadr)
+        self._steps_buf = np.empty(N_JOINTS)
+        self._steps_int = np.empty(N_JOINTS, dtype=np.int64)
+        self._ctrl = self.data.ctrl[:N_SERVOS]
+
+        # The rig's limits are the only joint limits (the model's are the default rig's).
+        lo = xl320_step_to_rad(self.rig.joint_min_step)
+        hi = xl320_step_to_rad(self.rig.joint_max_step)
+        for i in range(N_JOINTS):
+            m.jnt_range[jids[i]] = (lo[i], hi[i])
+            m.actuator_ctrlrange[i] = (lo[i], hi[i])
+        self._home_rad = xl320_step_to_rad(self.rig.home_step)
+
+        self._stall_nm = self._numeric("servo_stall_torque", N_SERVOS)
+        self._no_load_rad_s = self._numeric("servo_no_load_speed", N_SERVOS)
+        self._damping_passive = self._numeric("servo_damping_passive", N_SERVOS)
+        self._damping_emf = self._numeric("servo_damping_emf", N_SERVOS)
+        self._substeps = int(self._numeric("control_interval_steps", 1)[0])
+        self.control_dt_s = self._substeps * m.opt.timestep
+        # Nominal actuator gains (kv already resolved from dampratio by the compiler).
+        self._gain0 = m.actuator_gainprm[:N_SERVOS, 0].copy()
+        self._bias0 = m.actuator_biasprm[:N_SERVOS, :3].copy()
+        self._renderer: mujoco.Renderer | None = None
+        self.reset()
+
+    # --- set-up ----------------------------------------------------------------------------------
+    def _check_contract(self) -> None:
+        m = self.model
+        names = tuple(m.actuator(i).name for i in range(m.nu))
+        if names[:N_SERVOS] != ACTUATOR_NAMES:
+            raise ValueError(
+                f"model actuators must be {ACTUATOR_NAMES} in this order (servo-ID order), got {names}; "
+                "regenerate the model with `python -m twin.modelgen`"
+            )
+        for name in (*JOINT_NAMES, VALVE_JOINT):
+            if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name) < 0:
+                raise ValueError(f"model has no joint {name!r}; regenerate it with `python -m twin.modelgen`")
+
+    def _numeric(self, name: str, size: int) -> NDArray[np.float64]:
+        m = self.model
+        i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, name)
+        if i < 0 or m.numeric_size[i] != size:
+            raise ValueError(f"model lacks <custom><numeric name={name!r}> with {size} values; regenerate it")
+        adr = m.numeric_adr[i]
+        return m.numeric_data[adr : adr + size].astype(np.float64)
+
+    # --- state -----------------------------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        """Simulated time since the last reset (s)."""
+        return float(self.data.time)
+
+    def reset(self, valve_angle_rad: float = 0.0) -> None:
+        """The state after the rig connects: joints at home and at rest, torque on at the rig's
+        torque and speed limits, valve torque off at `valve_angle_rad`. Deterministic."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[self._joint_qadr] = self._home_rad
+        d.qpos[self._valve_qadr] = float(valve_angle_rad)
+        self._goal = np.zeros(N_SERVOS)
+        self._goal[:N_JOINTS] = self._home_rad
+        self._goal[VALVE_INDEX] = float(valve_angle_rad)
+        self._setpoint = self._goal.copy()
+        self._torque_on = np.zeros(N_SERVOS, dtype=bool)
+        self._force_frac = np.ones(N_SERVOS)
+        self._ramp_rad = np.full(N_SERVOS, np.inf)  # setpoint change per control tick
+        self._valve_turn_rad = 0.0
+        # The planned profile (see _plan): per-tick setpoint change, the tick on which each servo
+        # arrives (inf: not moving), the tick counter and the next arrival.
+        self._step = np.zeros(N_SERVOS)
+        self._arrive_tick = np.full(N_SERVOS, np.inf)
+        self._tick = 0
+        self._next_arrival = math.inf
+        for i in range(N_JOINTS):
+            self.set_torque_limit_raw(i, self.rig.torque_limit_raw)
+            self.set_speed_limit_raw(i, self.rig.speed_limit_raw)
+            self.set_torque_enabled(i, True)
+        self._ramp_rad[VALVE_INDEX] = self._no_load_rad_s[VALVE_INDEX] * self.control_dt_s  # profile velocity 0
+        self._set_force_range(VALVE_INDEX)
+        self.set_torque_enabled(VALVE_INDEX, False)
+        d.ctrl[:N_SERVOS] = self._setpoint
+        mujoco.mj_forward(m, d)
+        # Let the servos take up their links' weight (a fraction of a step), then start the clock.
+        for _ in range(SETTLE_TICKS_MAX):
+            if self.at_rest():
+                break
+            self.advance(self.control_dt_s)
+        d.time = 0.0
+
+    # --- registers -------------------------------------------------------------------------------
+    def set_goal_steps(self, steps: ArrayLike) -> None:
+        """Goal positions of the 9 joints, XL-320 raw steps (clamped into the rig's limits)."""
+        s = np.asarray(steps, dtype=np.int64)
+        if s.shape != (N_JOINTS,):
+            raise ValueError(f"expected {N_JOINTS} joint goals, got shape {s.shape}")
+        self._goal[:N_JOINTS] = xl320_step_to_rad(self.rig.clamp_steps(s))
+        self._plan()
+
+    def set_goal_step(self, index: int, step: int) -> None:
+        """One servo's goal: XL-320 steps (0..1023, clamped to the rig's limits) or, for the valve
+        servo, an XL330 step (0..4095) within the turn it was in at torque enable."""
+        i = self._index(index)
+        if i == VALVE_INDEX:
+            if not 0 <= int(step) < XL330_STEPS_PER_REV:
+                raise ValueError(f"XL330 goal position must be 0..{XL330_STEPS_PER_REV - 1}, got {step}")
+            self._goal[i] = self._valve_turn_rad + math.radians(float(xl330_step_to_deg(int(step))))
+        else:
+            if not XL320_STEP_MIN <= int(step) <= XL320_STEP_MAX:
+                raise ValueError(f"XL-320 goal position must be {XL320_STEP_MIN}..{XL320_STEP_MAX}, got {step}")
+            lo, hi = self.rig.joint_min_step[i], self.rig.joint_max_step[i]
+            self._goal[i] = float(xl320_step_to_rad(min(max(int(step), lo), hi)))
+        self._plan()
+
+    def _plan(self) -> None:
+        """Plan every servo's profile from its present setpoint to its goal: full moving speed
+        (`_ramp_rad` per tick) until the tick on which it arrives, where it lands on the goal
+        exactly. Called whenever a goal, a speed limit or a torque enable changes, so that a
+        control tick is one addition. A servo without torque runs no profile: its setpoint is
+        its goal (it produces no force either way) and it never keeps `at_rest()` waiting."""
+        off = ~self._torque_on
+        self._setpoint[off] = self._goal[off]
+        d = self._goal - self._setpoint
+        dist = np.abs(d)
+        ticks = np.ceil(dist / self._ramp_rad)  # inf ramp (no limit): 0 ticks, arrives on the next
+        ticks = np.where(dist > 0, np.maximum(ticks, 1.0), np.inf)
+        self._step = np.sign(d) * np.minimum(dist, self._ramp_rad)
+        self._arrive_tick = self._tick + ticks
+        self._next_arrival = float(self._arrive_tick.min())
+
+    def set_torque_enabled(self, index: int, enabled: bool) -> None:
+        """Torque on: the servo holds its present position until a new goal arrives. Off: no
+        actuator force, only the passive gearbox damping and friction remain."""
+        i = self._index(index)
+        m, d = self.model, self.data
+        on = bool(enabled)
+        if on and not self._torque_on[i]:
+            q = float(d.qpos[self._qadr[i]])
+            if i == VALVE_INDEX:
+                self._valve_turn_rad = 2.0 * math.pi * math.floor(q / (2.0 * math.pi))
+            self._goal[i] = self._setpoint[i] = q
+            d.ctrl[i] = q
+        self._torque_on[i] = on
+        self._plan()
+        m.actuator_gainprm[i, 0] = self._gain0[i] if on else 0.0
+        m.actuator_biasprm[i, :3] = self._bias0[i] if on else 0.0
+        m.dof_damping[self._vadr[i]] = self._damping_passive[i] + (self._damping_emf[i] if on else 0.0)
+
+    def set_torque_limit_raw(self, index: int, raw: int) -> None:
+        """XL-320 register 35 (0..1023, fraction of stall torque). The XL330 has none."""
+        i = self._index(index)
+        if i == VALVE_INDEX:
+            raise ValueError("the XL330 valve servo has no torque-limit register (XL-320 register 35)")
+        if not 0 <= int(raw) <= XL320_TORQUE_LIMIT_MAX:
+            raise ValueError(f"torque limit must be 0..{XL320_TORQUE_LIMIT_MAX}, got {raw}")
+        self._force_frac[i] = xl320_torque_raw_to_fraction(int(raw))
+        self._set_force_range(i)
+
+    def set_speed_limit_raw(self, index: int, raw: int) -> None:
+        """XL-320 register 32 (0..1023, 0.111 rpm/unit, 0 = no limit: the motor's no-load speed)."""
+        i = self._index(index)
+        if i == VALVE_INDEX:
+            raise ValueError("the sim's XL330 runs at profile velocity 0 (no limit); register 32 is the XL-320's")
+        if not 0 <= int(raw) <= 1023:
+            raise ValueError(f"moving speed must be 0..1023, got {raw}")
+        self._ramp_rad[i] = xl320_speed_raw_to_rad_s(int(raw), float(self._no_load_rad_s[i])) * self.control_dt_s
+        self._plan()
+
+    set_moving_speed_raw = set_speed_limit_raw  # the control table's name for register 32
+
+    def _set_force_range(self, i: int) -> None:
+        f = self._force_frac[i] * self._stall_nm[i]
+        self.model.actuator_forcerange[i] = (-f, f)
+
+    def _index(self, index: int) -> int:
+        i = int(index)
+        if not 0 <= i < N_SERVOS:
+            raise ValueError(f"servo index must be 0..{N_SERVOS - 1} (9 = valve), got {index}")
+        return i
+
+    # --- readings --------------------------------------------------------------------------------
+    def joint_steps(self) -> NDArray[np.int64]:
+        """Present positions of the 9 joints, XL-320 raw steps (quantised like the servos:
+        `twin.units.xl320_rad_to_step`, evaluated without its per-call overhead)."""
+        b, out = self._steps_buf, self._steps_int
+        np.multiply(self._joint_q, _XL320_STEPS_PER_RAD, out=b)
+        b += XL320_CENTER_STEP
+        np.rint(b, out=out, casting="unsafe")
+        np.minimum(out, XL320_STEP_MAX, out=out)
+        np.maximum(out, XL320_STEP_MIN, out=out)
+        return out.copy()
+
+    def joint_angles_rad(self) -> NDArray[np.float64]:
+        """Exact joint angles (rad), for tests and analysis; a servo reports `joint_steps()`."""
+        return self.data.qpos[self._joint_qadr].copy()
+
+    def valve_step(self) -> int:
+        """Present position of the XL330 encoder, 0..4095 (12 bit, one turn)."""
+        return int(xl330_deg_to_step(math.degrees(float(self.data.qpos[self._valve_qadr]))))
+
+    def valve_angle_rad(self) -> float:
+        """Exact, unwrapped valve angle (rad): counts whole turns, for tests and analysis."""
+        return float(self.data.qpos[self._valve_qadr])
+
+    def velocities_rad_s(self) -> NDArray[np.float64]:
+        """Present speeds of the 10 servos (rad/s)."""
+        return self.data.qvel[self._vadr].copy()
+
+    def torques_nm(self) -> NDArray[np.float64]:
+        """Actuator torques of the 10 servos (N m): what the present-load registers report."""
+        return self.data.actuator_force[:N_SERVOS].copy()
+
+    def torque_enabled(self, index: int) -> bool:
+        return bool(self._torque_on[self._index(index)])
+
+    # --- time --------------------------------------------------------------------------------------
+    def advance(self, duration_s: float) -> None:
+        """Integrate the physics for `duration_s` (rounded to whole 10 ms control ticks, at least
+        one), the firmware moving each setpoint towards its goal once per tick."""
+        if duration_s <= 0:
+            return
+        ticks = max(1, int(round(duration_s / self.control_dt_s)))
+        m, d, nstep, sp = self.model, self.data, self._substeps, self._setpoint
+        for _ in range(ticks):
+            if self._next_arrival < math.inf:  # a profile is running
+                self._tick += 1
+                sp += self._step
+                if self._tick >= self._next_arrival:
+                    self._arrive()
+                self._ctrl[:] = sp
+            mujoco.mj_step(m, d, nstep=nstep)
+
+    def _arrive(self) -> None:
+        arrived = self._arrive_tick <= self._tick
+        self._setpoint[arrived] = self._goal[arrived]
+        self._step[arrived] = 0.0
+        self._arrive_tick[arrived] = np.inf
+        self._next_arrival = float(self._arrive_tick.min())
+
+    def at_rest(self) -> bool:
+        """True when waiting changes nothing: every joint and the valve have stopped (speed and
+        acceleration ~0) and every powered servo's profile has reached its goal."""
+        if self._next_arrival < math.inf:
+            return False
+        v, a = self._servo_v, self._servo_a
+        if np.dot(v, v) > REST_SPEED_RAD_S**2:
+            return False
+        return bool(np.dot(a, a) <= REST_ACCEL_RAD_S2**2)
+
+    # --- pictures ----------------------------------------------------------------------------------
+    def render(self, width: int = 640, height: int = 480, camera: str = "overview") -> NDArray[np.uint8]:
+        """An RGB picture of the present state (needs an OpenGL context: MUJOCO_GL=egl headless)."""
+        if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+            cams = [self.model.camera(i).name for i in range(self.model.ncam)]
+            raise ValueError(f"no camera {camera!r} in the model; cameras: {', '.join(cams) or 'none'}")
+        if width < 1 or height < 1:
+            raise ValueError(f"picture size must be positive, got {width} x {height}")
+        r = self._renderer
+        if r is None or (r.width, r.height) != (width, height):
+            if r is not None:
+                r.close()
+            vis = self.model.vis.global_
+            vis.offwidth, vis.offheight = max(vis.offwidth, width), max(vis.offheight, height)
+            r = self._renderer = mujoco.Renderer(self.model, height=height, width=width)
+        r.update_scene(self.data, camera=camera)
+        return r.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def _view(array: NDArray[np.float64], index: NDArray[np.int64]) -> NDArray[np.float64]:
+    """`array[index]` as a live view (the indices must be contiguous)."""
+    if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
+        return array[index[0] : index[0] + len(index)]
+    raise ValueError(
+        "the servos' joints must be consecutive in the model (as twin.modelgen writes them); "
+        "regenerate the model with `python -m twin.modelgen`"
+    )
+
+
+__all__ = ["ACTUATOR_NAMES", "N_SERVOS", "VALVE_INDEX", "ServoSim"]
