@@ -162,3 +162,19 @@ def test_steps_on_the_virtual_rig_take_a_fraction_of_a_second(rig, backend):
     reports = [backend.move_joints(rng.uniform(backend.rig.joint_min_deg, backend.rig.joint_max_deg)) for _ in range(8)]
     assert time.perf_counter() - t0 < 8 * 1.0
     assert all(r.fault is None for r in reports)
+
+
+def test_realtime_rig_ties_simulated_time_to_wall_time():
+    import time
+
+    with VirtualRig(realtime=True) as rig:
+        be = DynamixelBackend(port=rig.port, **FAST_RECOVERY)
+        try:
+            be.home()
+            t_sim0, t0 = rig.world.time_s, time.monotonic()
+            report = be.move_joints(np.array([30.0, -40.0, 40.0, -30.0, -40.0, 40.0, 30.0, -40.0, 40.0]))
+            wall, sim = time.monotonic() - t0, rig.world.time_s - t_sim0
+        finally:
+            be.close()
+    assert report.fault is None and report.duration_s > 0.1  # a 30 deg move at 133 deg/s takes real time
+    assert abs(sim - wall) < 0.02 + 0.05 * wall  # within a 10 ms tick or so

@@ -135,6 +135,7 @@ class VirtualRig:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._last_wall = time.monotonic()
+        self._owed_s = 0.0  # realtime clock: wall time not yet simulated
         self.port: str | None = None
         self.error: BaseException | None = None  # an exception that stopped the serving thread
 
@@ -273,10 +274,18 @@ class VirtualRig:
             self._advance(self.sim_dt_per_poll_s)
 
     def _catch_up(self) -> None:
+        """Realtime clock: advance the world by the wall time since the last packet, in whole
+        ticks of the world's control interval (ServoSim integrates 10 ms ticks), keeping the rest."""
         now = time.monotonic()
         elapsed, self._last_wall = now - self._last_wall, now
-        if self.realtime:
-            self._advance(min(elapsed, REALTIME_MAX_CATCH_UP_S))
+        if not self.realtime:
+            return
+        self._owed_s = min(self._owed_s + elapsed, REALTIME_MAX_CATCH_UP_S)
+        tick = float(getattr(self.world, "control_dt_s", 0.0) or 0.0)
+        step = self._owed_s if tick <= 0 else tick * int(self._owed_s / tick + 1e-9)
+        if step > 0:
+            self._advance(step)
+            self._owed_s -= step
 
     def _valve_step_seen(self) -> int:
         """The encoder reading, `encoder_delay_s` of simulated time late when that fault is on."""
