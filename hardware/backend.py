@@ -46,7 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from hardware.bus import BusFault, CommFault, DynamixelBus, HardwareErrorFault, RigConnectionError
 from hardware.config import DEFAULT_BAUDRATE, DEFAULT_PORT, BusConfig
-from hardware.control_table import XL320, XL330_M077, ControlTable, model_name
+from hardware.control_table import XL320, XL320_NO_LOAD_RAD_S, XL330_M077, ControlTable, model_name
 from hardware.fault_log import FaultLog
 from hardware.operator import NoOperator, Operator, TerminalOperator
 from twin.backend import BackendFault, RigUnavailableError, ServoBackend, StepReport
@@ -63,7 +63,6 @@ log = logging.getLogger(__name__)
 
 POSITION_MODE = 3  # XL330 Operating Mode(11): position control within one turn
 COMM_KINDS = ("lost", "corrupt", "port", "silent")
-XL320_NO_LOAD_RAD_S = 114.0 * 2.0 * math.pi / 60.0  # FACTS.md: 114 rpm at 7.4 V
 BUS_SETTLE_S = 0.01
 MIN_STALL_POLLS = 5
 STALL_MOTION_STEPS = 3  # a moving joint covers at least this much within the stall window

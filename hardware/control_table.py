@@ -12,7 +12,16 @@ bare number, and the virtual rig builds each emulated servo's memory from the sa
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
+
+# Datasheet figures (../shared/FACTS.md, "Servos"; e-Manual specifications).
+XL320_STALL_NM = 0.39  # at 7.4 V
+XL320_NO_LOAD_RAD_S = 114.0 * 2.0 * math.pi / 60.0  # 114 rpm at 7.4 V
+XL330_STALL_NM = 0.215  # at 5.0 V, 1.47 A
+XL330_STALL_CURRENT_MA = 1470.0
+XL330_NO_LOAD_RAD_S = 383.0 * 2.0 * math.pi / 60.0  # 383 rpm at 5.0 V
+XL330_VELOCITY_RPM_PER_UNIT = 0.229  # Present Velocity / Profile Velocity unit
 
 
 class Access(enum.Enum):

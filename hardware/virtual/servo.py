@@ -16,18 +16,24 @@ import logging
 
 import numpy as np
 
-from hardware.control_table import XL320, Access, Area, ControlTable, Register, fault_bit
+from hardware.control_table import (
+    XL320,
+    XL320_STALL_NM,
+    XL330_STALL_CURRENT_MA,
+    XL330_STALL_NM,
+    XL330_VELOCITY_RPM_PER_UNIT,
+    Access,
+    Area,
+    ControlTable,
+    Register,
+    fault_bit,
+)
 from hardware.protocol import ALERT_BIT, ErrorNumber
 from hardware.virtual.world import ServoWorld
 from twin.units import XL320_SPEED_RPM_PER_UNIT, XL330_STEPS_PER_REV
 
 log = logging.getLogger(__name__)
 
-# Stall torques (../shared/FACTS.md, "Servos"), for Present Load / Present Current.
-XL320_STALL_NM = 0.39
-XL330_STALL_NM = 0.215
-XL330_STALL_CURRENT_MA = 1470.0  # e-Manual: 0.215 N m at 5.0 V, 1.47 A
-XL330_VELOCITY_RPM_PER_UNIT = 0.229
 BUS_VOLTAGE_DECIVOLT_XL320 = 77  # the rig's OpenCM 485 board at 7.7 V (FACTS.md, "Bus")
 BUS_VOLTAGE_DECIVOLT_XL330 = 50
 IDLE_TEMPERATURE_C = 32

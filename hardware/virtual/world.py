@@ -16,6 +16,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from hardware.control_table import XL320_NO_LOAD_RAD_S, XL330_NO_LOAD_RAD_S
 from twin.rig import N_JOINTS, RigConfig
 from twin.units import (
     XL320_STEP_MAX,
@@ -28,9 +29,6 @@ from twin.units import (
 N_SERVOS = N_JOINTS + 1
 VALVE_INDEX = N_JOINTS
 
-# Datasheet speeds (../shared/FACTS.md, "Servos"): XL-320 114 rpm at 7.4 V, XL330-M077 383 rpm at 5 V.
-XL320_NO_LOAD_RAD_S = 114.0 * 2.0 * np.pi / 60.0
-XL330_NO_LOAD_RAD_S = 383.0 * 2.0 * np.pi / 60.0
 
 
 @runtime_checkable
