@@ -44,24 +44,25 @@ def actions(log_rows, servo_id=None):
     return [r["action"] for r in log_rows if servo_id is None or r["servo_id"] == str(servo_id)]
 
 
-def test_overload_is_flagged_rebooted_restored_and_homed(make, tmp_path):
-    rig, be = make("overload=5@2")
+@pytest.mark.parametrize("kind", ["overload", "overheat", "voltage"])
+def test_a_hardware_error_is_flagged_rebooted_restored_and_homed(make, tmp_path, kind):
+    rig, be = make(f"{kind}=5@2")
     assert be.home().fault is None  # goal write 1
-    report = be.move_joints(TARGET)  # goal write 2: servo 5 overloads
-    assert report.fault is not None and "overload" in report.fault and not report.converged
+    report = be.move_joints(TARGET)  # goal write 2: servo 5 sets its error bit
+    assert report.fault is not None and kind in report.fault and not report.converged
     servo = rig.servo(5)
     assert servo.hardware_error == 0 and servo.reboots_received == 1
     assert servo.peek("torque_enable") == 1 and servo.peek("torque_limit") == be.rig.torque_limit_raw
     log_rows = rows(tmp_path)
     assert tuple(log_rows[0]) == COLUMNS
     seq = actions(log_rows)
-    assert seq[0] == "detected" and log_rows[0]["kind"] == "overload" and log_rows[0]["servo_id"] == "5"
+    assert seq[0] == "detected" and log_rows[0]["kind"] == kind and log_rows[0]["servo_id"] == "5"
     for step in ("reboot", "restore-settings", "home", "verify", "recovered"):
         assert step in seq
     reboot = next(r for r in log_rows if r["action"] == "reboot")
     assert reboot["servo_id"] == "5" and reboot["outcome"] == "no-status"  # FACTS: the first reboot is silent
     assert be.move_joints(TARGET).fault is None  # and the rig works again
-    assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(5, "overload")]
+    assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(5, kind)]
 
 
 def test_a_lost_status_packet_reboots_that_servo_and_reopens_the_port(make, tmp_path):
