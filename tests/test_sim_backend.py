@@ -165,6 +165,16 @@ def test_reset_state_repeats_a_trajectory(backend: SimBackend) -> None:
     assert _episode_like_calls(backend, 11) == first
 
 
+def test_seeding_restarts_the_twin(backend: SimBackend) -> None:
+    backend.seed(5)
+    first = _episode_like_calls(backend, 12)
+    backend.seed(None)  # no seed: the state is left alone
+    assert backend.sim.time_s > 0
+    backend.seed(5)
+    assert backend.sim.time_s == 0.0
+    assert _episode_like_calls(backend, 12) == first
+
+
 def test_custom_rig_limits_reach_the_simulation() -> None:
     rig = RigConfig(joint_max_step=(700,) + RigConfig().joint_max_step[1:])
     be = SimBackend(rig=rig)

@@ -28,8 +28,9 @@ _FINGER_FLEXION = np.array([False, True, True] * (N_JOINTS // 3))  # middle and 
 class SimBackend(ServoBackend):
     """The MuJoCo twin behind the same interface as the real rig.
 
-    Options: none yet (the physics is deterministic: `seed` is accepted and recorded for the
-    day domain randomisation lands); unknown options are an error that lists the valid ones.
+    Options: none yet; unknown options are an error that lists the valid ones. The physics is
+    deterministic: the same calls from the same state give the same readings, and `seed()`
+    restarts from the connect state.
     """
 
     OPTIONS: tuple[str, ...] = ()
@@ -94,7 +95,12 @@ class SimBackend(ServoBackend):
         return xl320_step_to_deg(self._read_joint_steps())
 
     def seed(self, seed: int | None) -> None:
+        """Seeding restarts the twin from its connect state (`reset_state`): the physics has no
+        randomness of its own, so this is what makes "same seed, same trajectory" hold on one
+        instance too (Gymnasium's reset(seed=...) check). `None` leaves the state alone."""
         self._seed = seed
+        if seed is not None:
+            self.reset_state()
 
     def close(self) -> None:
         self.sim.close()
