@@ -129,7 +129,7 @@ class TrainConfig:
     sac_scale_mapping: str = "biased_softplus_1.0"
     sac_scale_lb: float = 1e-4
     impl: str = "fused"
-    num_threads: int = 2
+    num_threads: int = 1
     checkpoint_every_episodes: int = 5
     rolling_window_episodes: int = 20
     backend_options: dict[str, Any] = field(default_factory=dict)

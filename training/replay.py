@@ -80,6 +80,11 @@ class ReplayBuffer:
         self._episode_start = (self.size, self.cursor, self.total_added)
         self._overwritten = []
 
+    def end_episode(self) -> None:
+        """The episode finished normally: its rows stay."""
+        self._episode_start = None
+        self._overwritten = []
+
     def rollback_episode(self) -> int:
         """Withdraw every row added since `begin_episode` (restoring rows it overwrote). Returns the count."""
         if self._episode_start is None:

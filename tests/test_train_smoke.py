@@ -1,0 +1,179 @@
+"""Smoke tests in the MuJoCo twin: each algorithm trains a few hundred steps and writes every output;
+the command line; a killed-then-resumed sim run equals an uninterrupted one; grid tables."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from training import checkpoint as ckpt
+from training.cli import main
+from training.config import TrainConfig
+from training.grid import GridSpec, find_runs, run_grid, write_report
+from training.io import read_csv
+from training.loop import EVAL_COLUMNS, TEST_COLUMNS, TRAIN_COLUMNS, Trainer
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def sim_cfg(algo: str = "td3", **kw) -> TrainConfig:
+    base = dict(algo=algo, total_steps=200, exploration_steps=100, eval_every_episodes=2,
+                checkpoint_every_episodes=2, final_test_steps=50)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def rows_without_wall(path: Path) -> list[dict[str, str]]:
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in read_csv(path)]
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
+def test_each_algorithm_trains_in_sim_and_writes_every_output(tmp_path: Path, algo: str) -> None:
+    run = tmp_path / algo
+    assert Trainer(sim_cfg(algo), run, progress=False).run() == 0
+    for name in ("config.json", "train.csv", "eval.csv", "final_test.csv", "summary.json", "learning_curves.png",
+                 ckpt.CHECKPOINT_NAME, ckpt.PREVIOUS_NAME):
+        assert (run / name).is_file(), name
+    train, evals, test = read_csv(run / "train.csv"), read_csv(run / "eval.csv"), read_csv(run / "final_test.csv")
+    assert list(train[0]) == list(TRAIN_COLUMNS) and list(evals[0]) == list(EVAL_COLUMNS)
+    assert list(test[0]) == list(TEST_COLUMNS) and len(test) == 1
+    assert int(train[-1]["total_steps"]) == 200 and len(evals) == len(train) // 2
+    for r in evals:
+        assert abs(float(r["mean_reward"]) * int(r["length"]) - float(r["return"])) < 1e-3
+    cfg = json.loads((run / "config.json").read_text())["config"]
+    assert cfg["algo"] == algo and cfg["updates_per_step"] == 7 and cfg["batch_size"] == 32
+    summary = json.loads((run / "summary.json").read_text())
+    for key in ("final_success_rate", "wall_s", "env_steps_per_s", "gradient_updates_per_s", "backend", "versions",
+                "git_commit", "paper_real_rig_success_rate"):
+        assert key in summary, key
+    assert summary["gradient_updates"] == 7 * 100 and summary["backend"] == "sim"
+    assert summary["versions"]["torchrl"].startswith("0.14")
+
+
+def test_cli_train_then_evaluate_reproduces_the_final_test(tmp_path: Path, capsys) -> None:
+    settings = tmp_path / "quick.toml"
+    settings.write_text("exploration_steps = 60\neval_every_episodes = 2\nfinal_test_steps = 100\nhidden_sizes = [64, 64]\n")
+    run = tmp_path / "run"
+    assert main(["train", "--algo", "td3", "--task", "30-330", "--steps", "120", "--seed", "3", "--config",
+                 str(settings), "--run-dir", str(run), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "final test: success rate" in out and "gripper-twin benchmark" in out
+    assert main(["evaluate", str(run), "--steps", "100"]) == 0
+    again = json.loads((run / "evaluate-sim.json").read_text())
+    summary = json.loads((run / "summary.json").read_text())
+    assert again["success_rate"] == summary["final_test"]["success_rate"]
+    assert rows_without_wall(run / "evaluate-sim.csv") == rows_without_wall(run / "final_test.csv")
+    # bad input: one clean line, exit code 2
+    assert main(["train", "--task", "90", "--port", "/dev/ttyUSB0", "--run-dir", str(tmp_path / "x")]) == 2
+    assert "--backend real" in capsys.readouterr().err
+    assert main(["train", "--run-dir", str(run), "--steps", "120", "--no-progress"]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main(["compare", str(run), "--out", str(tmp_path / "cmp.png")]) == 0
+    assert (tmp_path / "cmp.png").stat().st_size > 10_000
+
+
+class Killed(BaseException):
+    pass
+
+
+def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path) -> None:
+    cfg = sim_cfg(total_steps=260, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50)
+    assert Trainer(cfg, tmp_path / "ref", progress=False).run() == 0
+    victim = Trainer(cfg, tmp_path / "run", progress=False)
+    calls = [0]
+    real_build = victim._build
+
+    def build(payload):
+        real_build(payload)
+        env_step = victim.env.step
+
+        def step(td):
+            calls[0] += 1
+            if calls[0] == 187:  # mid-episode, after a checkpoint (episodes 2 and 4 ended at steps 100 and 200)
+                raise Killed
+            return env_step(td)
+
+        victim.env.step = step
+
+    victim._build = build
+    with pytest.raises(Killed):
+        victim.run()
+    victim.close()
+    assert Trainer(cfg, tmp_path / "run", resume=True, progress=False).run() == 0
+    for name in ("train.csv", "eval.csv", "final_test.csv"):
+        assert rows_without_wall(tmp_path / "run" / name) == rows_without_wall(tmp_path / "ref" / name), name
+    a, _ = ckpt.load(tmp_path / "ref", {})
+    b, _ = ckpt.load(tmp_path / "run", {})
+    assert torch.equal(a["agent"]["actor"], b["agent"]["actor"]) and torch.equal(a["agent"]["critic"], b["agent"]["critic"])
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_equals_uninterrupted(tmp_path: Path) -> None:
+    """A real SIGKILL of the training process at a random moment, then --resume."""
+    settings = tmp_path / "s.toml"
+    settings.write_text("exploration_steps = 100\ncheckpoint_every_episodes = 1\nfinal_test_steps = 50\n")
+    args = ["train", "--steps", "600", "--config", str(settings), "--no-progress"]
+    assert main([*args, "--run-dir", str(tmp_path / "ref")]) == 0
+    proc = subprocess.Popen([sys.executable, "-m", "training.cli", *args, "--run-dir", str(tmp_path / "run")],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and len(read_csv(tmp_path / "run" / "train.csv")) < 6:
+        time.sleep(0.05)
+    time.sleep(0.37)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert main([*args, "--run-dir", str(tmp_path / "run"), "--resume"]) == 0
+    for name in ("train.csv", "eval.csv", "final_test.csv"):
+        assert rows_without_wall(tmp_path / "run" / name) == rows_without_wall(tmp_path / "ref" / name), name
+
+
+def _fake_run(root: Path, algo: str, task: str, seed: int, rate: float) -> None:
+    d = root / f"{algo}-{task}-seed{seed}"
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"config": {"algo": algo, "task": task, "seed": seed, "backend": "sim"}}))
+    lines = ["episode,total_steps,return,success,length,wall_s,fault"]
+    lines += [f"{i},{50 * i},{-50 + i * rate},{int(i % 3 == 0)},50,{i},0" for i in range(1, 41)]
+    (d / "train.csv").write_text("\n".join(lines) + "\n")
+    ev = ["episode,total_steps,mean_reward,return,success,length,fault"]
+    ev += [f"{i},{50 * i},{-1 + i * rate / 40},{-50 + i},0,50,0" for i in range(10, 41, 10)]
+    (d / "eval.csv").write_text("\n".join(ev) + "\n")
+    (d / "summary.json").write_text(json.dumps({"final_success_rate": rate, "total_steps": 2000}))
+
+
+def test_grid_table_in_the_papers_layout(tmp_path: Path) -> None:
+    spec = GridSpec.parse("td3,sac", "90,30-330", "10,11")
+    for algo, task, seed, rate in [("td3", "90", 10, 0.9), ("td3", "90", 11, 0.7), ("sac", "30-330", 10, 0.2)]:
+        _fake_run(tmp_path, algo, task, seed, rate)
+    write_report(spec, tmp_path)
+    md = (tmp_path / "success_table.md").read_text()
+    assert "| Algorithm | 90 | 30-330 |" in md
+    assert "| TD3 | 0.80 ± 0.14 [0.70-0.90], n=2 (paper 1.00) | - (paper 0.93) |" in md
+    assert "| SAC | - (paper 0.88) | 0.20 ± 0.00 [0.20-0.20], n=1 (paper 0.55) |" in md
+    csv_rows = read_csv(tmp_path / "success_table.csv")
+    assert {(r["algo"], r["task"], r["n_seeds"]) for r in csv_rows} >= {("td3", "90", "2"), ("sac", "30-330", "1")}
+    assert (tmp_path / "learning_curves_grid.png").stat().st_size > 20_000
+    assert len(find_runs(tmp_path)) == 3
+    # finished runs are skipped: nothing is started, the report is rebuilt
+    assert run_grid(GridSpec.parse("td3", "90", "10,11"), tmp_path, jobs=2) == 0
+    with pytest.raises(ValueError, match="valid: td3, ddpg, sac"):
+        GridSpec.parse("td4", "90", "10")
+    with pytest.raises(ValueError, match="unknown task.*valid: 90, 90-180-270, 30-330"):
+        GridSpec.parse("td3", "45", "10")
+
+
+@pytest.mark.slow
+def test_grid_runs_processes_and_resumes(tmp_path: Path) -> None:
+    settings = tmp_path / "s.toml"
+    settings.write_text("exploration_steps = 50\nfinal_test_steps = 50\nhidden_sizes = [32, 32]\n")
+    spec = GridSpec.parse("td3,ddpg", "90", "10", steps=100, config=settings)
+    assert run_grid(spec, tmp_path / "g", jobs=2) == 0
+    assert len(read_csv(tmp_path / "g" / "success_table.csv")) == 2
+    assert run_grid(spec, tmp_path / "g", jobs=2) == 0  # all finished: skipped

@@ -1,0 +1,109 @@
+"""Checkpoints written atomically, checked on load, with the previous good one kept as a fallback.
+
+File format: a magic line, the SHA-256 of the payload, then the payload (torch.save of plain
+dicts, tensors and numbers; loaded with weights_only=True, so a foreign file cannot run code).
+Writing: the new file goes to a temporary name and is fsynced, the current checkpoint becomes
+checkpoint.prev.pt, the temporary file becomes checkpoint.pt. A crash at any point leaves at
+least one complete, verifiable checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from training.io import _fsync_dir, atomic_write_bytes
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"GRIPPER-TWIN-CHECKPOINT v1\n"
+CHECKPOINT_NAME = "checkpoint.pt"
+PREVIOUS_NAME = "checkpoint.prev.pt"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, truncated, corrupt or belongs to another run."""
+
+
+def encode(payload: dict[str, Any]) -> bytes:
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    body = buf.getvalue()
+    return MAGIC + hashlib.sha256(body).hexdigest().encode("ascii") + b"\n" + body
+
+
+def decode(data: bytes, origin: str) -> dict[str, Any]:
+    if not data.startswith(MAGIC):
+        raise CheckpointError(f"{origin} is not a gripper-twin checkpoint (wrong header)")
+    rest = data[len(MAGIC):]
+    digest, sep, body = rest.partition(b"\n")
+    if not sep or len(digest) != 64:
+        raise CheckpointError(f"{origin} is truncated (no checksum line)")
+    if hashlib.sha256(body).hexdigest().encode("ascii") != digest:
+        raise CheckpointError(f"{origin} is corrupt or truncated (checksum mismatch)")
+    try:
+        payload = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means the same to the user
+        raise CheckpointError(f"{origin} could not be read: {exc}") from exc
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"{origin} does not hold a checkpoint record")
+    return payload
+
+
+def save(run_dir: Path, payload: dict[str, Any]) -> Path:
+    """Write checkpoint.pt atomically, keeping the one it replaces as checkpoint.prev.pt."""
+    run_dir = Path(run_dir)
+    current, previous = run_dir / CHECKPOINT_NAME, run_dir / PREVIOUS_NAME
+    data = encode(payload)
+    staged = run_dir / f".{CHECKPOINT_NAME}.staged"
+    atomic_write_bytes(staged, data)
+    if current.exists():
+        os.replace(current, previous)
+    os.replace(staged, current)
+    _fsync_dir(run_dir)
+    return current
+
+
+def load(run_dir: Path, expect: dict[str, Any]) -> tuple[dict[str, Any], Path]:
+    """The newest good checkpoint of this run among checkpoint.pt, checkpoint.prev.pt and a staged one.
+
+    `expect` holds identity fields (algo, task, seed, ...) that the checkpoint must match. A corrupt
+    or foreign file is reported (logged) and skipped. Raises FileNotFoundError if there is no
+    checkpoint at all, CheckpointError if none is usable.
+    """
+    run_dir = Path(run_dir)
+    candidates = [run_dir / CHECKPOINT_NAME, run_dir / PREVIOUS_NAME, run_dir / f".{CHECKPOINT_NAME}.staged"]
+    problems: list[str] = []
+    good: list[tuple[int, dict[str, Any], Path]] = []
+    for path in candidates:
+        if not path.exists():
+            continue
+        try:
+            payload = decode(path.read_bytes(), str(path))
+            identity = payload.get("identity", {})
+            mismatch = {k: (identity.get(k), v) for k, v in expect.items() if identity.get(k) != v}
+            if mismatch:
+                detail = ", ".join(f"{k}: checkpoint {a!r} vs run {b!r}" for k, (a, b) in mismatch.items())
+                raise CheckpointError(f"{path} belongs to another run ({detail})")
+        except CheckpointError as exc:
+            log.warning("%s; falling back to an older checkpoint", exc)
+            problems.append(str(exc))
+            continue
+        good.append((int(payload.get("counters", {}).get("episodes", -1)), payload, path))
+    if good:
+        _, payload, path = max(good, key=lambda item: item[0])
+        if problems:
+            log.warning("using %s", path)
+        return payload, path
+    if not problems:
+        raise FileNotFoundError(f"no checkpoint in {run_dir}")
+    raise CheckpointError(
+        "no usable checkpoint: " + "; ".join(problems)
+        + ". Start the run again in a new --run-dir (or delete this one)."
+    )

@@ -1,0 +1,178 @@
+"""`gripper-twin train | evaluate | benchmark | compare`: the training subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from training.config import ALGOS, IMPLS, TrainConfig, load_overrides
+
+log = logging.getLogger(__name__)
+
+FULL_BENCHMARK_HINT = (
+    "Full benchmark (the paper's grid, 60,000 steps per run, resumable):\n"
+    "  gripper-twin benchmark --algos td3,ddpg,sac --tasks 90,90-180-270,30-330 --seeds 10,11,12 --out grid/\n"
+    "One full run: gripper-twin train --algo td3 --task 90 --backend sim --run-dir runs/td3-90-seed10"
+)
+
+
+def _task_names() -> list[str]:
+    from twin.tasks import TASKS
+
+    return list(TASKS)
+
+
+def _backend_options(args: argparse.Namespace) -> dict[str, Any]:
+    options: dict[str, Any] = {}
+    if getattr(args, "port", None) is not None:
+        options["port"] = args.port
+    if getattr(args, "baudrate", None) is not None:
+        options["baudrate"] = args.baudrate
+    if options and getattr(args, "backend", "sim") == "sim":
+        raise ValueError("--port/--baudrate are options of the real rig; add --backend real")
+    return options
+
+
+def _add_backend_args(p: argparse.ArgumentParser, default: str | None = "sim") -> None:
+    p.add_argument("--backend", default=default, help="sim or real (default: sim, or the run's own with --resume)")
+    p.add_argument("--port", default=None, help="serial port of the rig, e.g. /dev/ttyUSB0 (backend real)")
+    p.add_argument("--baudrate", type=int, default=None, help="bus baud rate, e.g. 1000000 (backend real)")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    tasks = _task_names()
+    p = subparsers.add_parser("train", help="train TD3, DDPG or SAC on a task (sim or real)",
+                              description="Train one agent at the paper's settings. " + FULL_BENCHMARK_HINT,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algo", choices=ALGOS, default=None, help="td3 (default), ddpg or sac")
+    p.add_argument("--task", choices=tasks, default=None, help="90 (default), 90-180-270 or 30-330")
+    _add_backend_args(p, default=None)
+    p.add_argument("--steps", type=int, default=None, help="training steps (default 60000, the paper's)")
+    p.add_argument("--seed", type=int, default=None, help="seed (default 10, the paper's)")
+    p.add_argument("--run-dir", type=Path, default=None, help="output folder (default runs/<algo>-<task>-seed<seed>)")
+    p.add_argument("--config", type=Path, default=None, help="a .json or .toml file of settings (see config.json of a run)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default from config: 1)")
+    p.add_argument("--impl", choices=IMPLS, default=None, help="update path: fused (default) or torchrl")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (logs only)")
+    p.set_defaults(handler=cmd_train)
+
+    p = subparsers.add_parser("evaluate", help="rerun the final test of a run's last policy on any backend")
+    p.add_argument("run_dir", type=Path, help="a training run folder")
+    p.add_argument("--steps", type=int, default=1000, help="test steps (default 1000 = 20 episodes of 50)")
+    _add_backend_args(p, default=None)
+    p.add_argument("--seed", type=int, default=None, help="seed of the test episodes (default: the run's)")
+    p.set_defaults(handler=cmd_evaluate)
+
+    p = subparsers.add_parser("benchmark", help="run the paper's grid (algorithms x tasks x seeds) and tabulate")
+    p.add_argument("--algos", default="td3,ddpg,sac")
+    p.add_argument("--tasks", default=",".join(tasks))
+    p.add_argument("--seeds", default="10,11,12")
+    p.add_argument("--steps", type=int, default=None, help="training steps per run (default 60000)")
+    p.add_argument("--jobs", type=int, default=None, help="runs at a time (default: the number of CPU cores)")
+    p.add_argument("--backend", default="sim")
+    p.add_argument("--config", type=Path, default=None, help="settings file passed to every run")
+    p.add_argument("--out", type=Path, required=True, help="grid folder (one subfolder per run)")
+    p.add_argument("--report-only", action="store_true", help="only rebuild the table and figures")
+    p.set_defaults(handler=cmd_benchmark)
+
+    p = subparsers.add_parser("compare", help="overlay the learning curves of runs or grids (e.g. sim vs real)")
+    p.add_argument("runs", nargs="+", type=Path, help="run folders or grid folders")
+    p.add_argument("--out", type=Path, required=True, help="output .png")
+    p.add_argument("--window", type=int, default=20, help="rolling-mean window in episodes")
+    p.set_defaults(handler=cmd_compare)
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    values: dict[str, Any] = load_overrides(args.config)
+    for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("steps", "total_steps"),
+                     ("seed", "seed"), ("threads", "num_threads"), ("impl", "impl")):
+        v = getattr(args, arg, None)
+        if v is not None:
+            values[key] = v
+    options = _backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
+                                                  backend=values.get("backend", "sim")))
+    if options:
+        values["backend_options"] = {**values.get("backend_options", {}), **options}
+    return TrainConfig.from_dict(values, origin="command line").resolved()
+
+
+def default_run_dir(cfg: TrainConfig) -> Path:
+    suffix = "" if cfg.backend == "sim" else f"-{cfg.backend}"
+    return Path("runs") / f"{cfg.algo}-{cfg.task}-seed{cfg.seed}{suffix}"
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from training.loop import Trainer
+
+    run_dir = args.run_dir
+    if args.resume and run_dir is not None and (run_dir / "config.json").exists():
+        # a resumed run keeps its own settings; only what the command line names explicitly is checked
+        saved = TrainConfig.read(run_dir / "config.json")
+        values = saved.to_dict()
+        for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("seed", "seed"),
+                         ("impl", "impl"), ("steps", "total_steps"), ("threads", "num_threads")):
+            v = getattr(args, arg, None)
+            if v is not None:
+                values[key] = v
+        if args.config is not None:
+            values.update(load_overrides(args.config))
+        if args.port is not None or args.baudrate is not None:
+            values["backend_options"] = {**values.get("backend_options", {}),
+                                         **_backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
+                                                                               backend=values["backend"]))}
+        cfg = TrainConfig.from_dict(values, origin=str(run_dir / "config.json")).resolved()
+    else:
+        cfg = config_from_args(args)
+    run_dir = run_dir or default_run_dir(cfg)
+    print(f"training {cfg.algo.upper()} on task {cfg.task} ({cfg.backend}), {cfg.total_steps} steps, "
+          f"seed {cfg.seed} -> {run_dir}", file=sys.stderr)
+    trainer = Trainer(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
+    code = trainer.run()
+    if code == 0 and trainer.final is not None:
+        rate = trainer.final.get("success_rate")
+        from training.paper import paper_success
+
+        ref = paper_success(cfg.algo, cfg.task)
+        print(f"final test: success rate {rate if rate is None else f'{rate:.2f}'} over "
+              f"{trainer.final.get('episodes')} episodes (paper, real rig: {ref})")
+        print(f"outputs in {run_dir}/: config.json train.csv eval.csv final_test.csv summary.json "
+              "learning_curves.png checkpoint.pt")
+        print(FULL_BENCHMARK_HINT)
+    return code
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from training.evaluate import evaluate_run
+
+    result = evaluate_run(args.run_dir, steps=args.steps, backend=args.backend, seed=args.seed,
+                          backend_options=_backend_options(args) if args.backend not in (None, "sim") else {})
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    from training.grid import GridSpec, run_grid
+
+    spec = GridSpec.parse(args.algos, args.tasks, args.seeds, steps=args.steps, backend=args.backend,
+                          config=args.config)
+    return run_grid(spec, args.out, jobs=args.jobs, report_only=args.report_only)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from training.grid import find_runs
+    from training.plots import load_curves, plot_compare
+
+    curves = []
+    for path in args.runs:
+        runs = find_runs(path)
+        if not runs:
+            raise FileNotFoundError(f"{path} holds no training run (no train.csv)")
+        curves.extend(load_curves(r) for r in runs)
+    out = plot_compare(curves, args.out, window=args.window)
+    print(f"wrote {out} ({len(curves)} runs)")
+    return 0

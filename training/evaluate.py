@@ -1,0 +1,48 @@
+"""`gripper-twin evaluate RUN_DIR`: the final test (deterministic last policy) again, on any backend."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+from training.io import atomic_write_text
+from training.loop import KIND_TEST, Trainer, _find_restart, default_env_factory, load_agent_from_run, run_test
+
+
+def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, seed: int | None = None,
+                 backend_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run `steps // max_episode_steps` test episodes with the run's newest checkpointed policy.
+
+    In sim with the run's own seed this reproduces the run's final test episode for episode.
+    Writes evaluate-<backend>.csv and .json into the run folder and returns the summary.
+    """
+    run_dir = Path(run_dir)
+    if steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {steps}")
+    cfg, agent, payload = load_agent_from_run(run_dir)
+    changes: dict[str, Any] = {}
+    if backend is not None and backend != cfg.backend:
+        changes["backend"] = backend
+        changes["backend_options"] = dict(backend_options or {})
+    elif backend_options:
+        changes["backend_options"] = {**cfg.backend_options, **backend_options}
+    if seed is not None:
+        changes["seed"] = seed
+    eval_cfg = dataclasses.replace(cfg, **changes)
+    trainer = Trainer(eval_cfg, run_dir, resume=True, progress=False)
+    trainer.agent = agent
+    trainer.env = default_env_factory(eval_cfg, None)
+    trainer._restart = _find_restart(trainer.env) if eval_cfg.backend == "sim" else None
+    n = max(1, steps // eval_cfg.max_episode_steps)
+    try:
+        result = run_test(trainer, n, run_dir / f"evaluate-{eval_cfg.backend}.csv")
+    finally:
+        trainer.close()
+    result.update({
+        "run_dir": str(run_dir), "backend": eval_cfg.backend, "seed": eval_cfg.seed, "algo": cfg.algo,
+        "task": cfg.task, "checkpoint_steps": payload["counters"]["total_steps"], "episode_kind": KIND_TEST,
+    })
+    atomic_write_text(run_dir / f"evaluate-{eval_cfg.backend}.json", json.dumps(result, indent=2) + "\n")
+    return result

@@ -1,0 +1,207 @@
+"""`gripper-twin benchmark`: the paper's grid as separate processes, resumable, with its table and figures.
+
+Each run lives in OUT/<algo>-<task>-seed<seed>/ and is started as its own `gripper-twin train
+--resume` process (J at a time, one torch thread each by default), so a killed grid picks up where
+it stopped: finished runs (summary.json present) are skipped, unfinished ones resume from their
+last checkpoint. success_table.md/.csv hold the mean and spread over seeds of the final test's
+success rate in the paper's layout (algorithms x tasks), with the paper's real-rig numbers beside.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from training.io import atomic_write_text
+from training.paper import ALGO_LABELS, ALGO_ORDER, TASK_ORDER, paper_success
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    algos: tuple[str, ...]
+    tasks: tuple[str, ...]
+    seeds: tuple[int, ...]
+    steps: int | None = None
+    backend: str = "sim"
+    config: Path | None = None
+
+    @classmethod
+    def parse(cls, algos: str, tasks: str, seeds: str, steps: int | None = None, backend: str = "sim",
+              config: Path | None = None) -> "GridSpec":
+        from training.config import ALGOS
+        from twin.tasks import TASKS
+
+        a = tuple(x.strip() for x in algos.split(",") if x.strip())
+        t = tuple(x.strip() for x in tasks.split(",") if x.strip())
+        bad = [x for x in a if x not in ALGOS]
+        if bad:
+            raise ValueError(f"unknown algorithm(s) {', '.join(bad)} in --algos; valid: {', '.join(ALGOS)}")
+        bad = [x for x in t if x not in TASKS]
+        if bad:
+            raise ValueError(f"unknown task(s) {', '.join(bad)} in --tasks; valid: {', '.join(TASKS)}")
+        try:
+            s = tuple(int(x) for x in seeds.split(",") if x.strip())
+        except ValueError:
+            raise ValueError(f"--seeds takes comma-separated integers, got {seeds!r}") from None
+        if not (a and t and s):
+            raise ValueError("--algos, --tasks and --seeds must each name at least one value")
+        if steps is not None and steps < 1:
+            raise ValueError(f"--steps must be >= 1, got {steps}")
+        if backend != "sim":
+            raise ValueError("the grid runs in sim only (one rig cannot run parallel jobs); "
+                             "train on the rig with `gripper-twin train --backend real`")
+        return cls(a, t, s, steps, backend, config)
+
+    def runs(self) -> list[tuple[str, str, int]]:
+        return [(a, t, s) for a in self.algos for t in self.tasks for s in self.seeds]
+
+
+def run_name(algo: str, task: str, seed: int) -> str:
+    return f"{algo}-{task}-seed{seed}"
+
+
+def is_finished(run_dir: Path, steps: int | None) -> bool:
+    summary = run_dir / "summary.json"
+    if not summary.exists():
+        return False
+    try:
+        done = json.loads(summary.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return steps is None or int(done.get("total_steps", -1)) >= steps
+
+
+def _command(spec: GridSpec, algo: str, task: str, seed: int, run_dir: Path, threads: int) -> list[str]:
+    cmd = [sys.executable, "-m", "training.cli", "train", "--algo", algo, "--task", task, "--seed", str(seed),
+           "--backend", spec.backend, "--run-dir", str(run_dir), "--resume", "--no-progress",
+           "--threads", str(threads)]
+    if spec.steps is not None:
+        cmd += ["--steps", str(spec.steps)]
+    if spec.config is not None:
+        cmd += ["--config", str(spec.config)]
+    return cmd
+
+
+def run_grid(spec: GridSpec, out: Path, jobs: int | None = None, report_only: bool = False) -> int:
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = max(1, jobs or os.cpu_count() or 1)
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    todo = [(a, t, s) for a, t, s in spec.runs() if not is_finished(out / run_name(a, t, s), spec.steps)]
+    failed: list[str] = []
+    if not report_only and todo:
+        print(f"benchmark: {len(spec.runs())} runs, {len(spec.runs()) - len(todo)} finished, {len(todo)} to run "
+              f"({jobs} at a time); logs in {out}/<run>/train.log", file=sys.stderr)
+        running: list[tuple[str, subprocess.Popen, object]] = []
+        queue = list(todo)
+        with tqdm(total=len(todo), unit="run", desc="benchmark") as bar:
+            while queue or running:
+                while queue and len(running) < jobs:
+                    a, t, s = queue.pop(0)
+                    run_dir = out / run_name(a, t, s)
+                    run_dir.mkdir(parents=True, exist_ok=True)
+                    logf = open(run_dir / "train.log", "a")
+                    proc = subprocess.Popen(_command(spec, a, t, s, run_dir, threads), stdout=logf,
+                                            stderr=subprocess.STDOUT, cwd=Path.cwd())
+                    running.append((run_name(a, t, s), proc, logf))
+                time.sleep(1.0)
+                still = []
+                for name, proc, logf in running:
+                    if proc.poll() is None:
+                        still.append((name, proc, logf))
+                        continue
+                    logf.close()
+                    if proc.returncode != 0:
+                        failed.append(name)
+                        log.error("run %s failed (exit %d); see %s", name, proc.returncode, out / name / "train.log")
+                    bar.update(1)
+                    bar.set_postfix(failed=len(failed))
+                running = still
+    write_report(spec, out)
+    if failed:
+        print(f"benchmark: {len(failed)} run(s) failed: {', '.join(failed)}; rerun the same command to resume them",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def collect(spec: GridSpec, out: Path) -> dict[tuple[str, str], list[tuple[int, float]]]:
+    results: dict[tuple[str, str], list[tuple[int, float]]] = {}
+    for a, t, s in spec.runs():
+        path = out / run_name(a, t, s) / "summary.json"
+        if not path.exists():
+            continue
+        rate = json.loads(path.read_text()).get("final_success_rate")
+        if rate is not None:
+            results.setdefault((a, t), []).append((s, float(rate)))
+    return results
+
+
+def write_report(spec: GridSpec, out: Path) -> None:
+    from training.plots import load_curves, plot_grid
+
+    results = collect(spec, out)
+    algos = [a for a in ALGO_ORDER if a in spec.algos]
+    tasks = [t for t in TASK_ORDER if t in spec.tasks]
+    rows = ["algo,task,n_seeds,seeds,mean,std,min,max,paper_real_rig"]
+    md = [
+        "# Success rate of the final policies (final test: 20 episodes of 50 steps)",
+        "",
+        "Twin (sim): mean ± standard deviation over seeds [min-max], n seeds; paper: the real rig "
+        "(../shared/FACTS.md). Empty: no finished run.",
+        "",
+        "| Algorithm | " + " | ".join(tasks) + " |",
+        "|---|" + "---|" * len(tasks),
+    ]
+    for a in algos:
+        cells = []
+        for t in tasks:
+            vals = [v for _, v in results.get((a, t), [])]
+            seeds = [s for s, _ in results.get((a, t), [])]
+            ref = paper_success(a, t)
+            ref_txt = "n/a" if ref is None else f"{ref:.2f}"
+            if vals:
+                m, sd = float(np.mean(vals)), float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+                cells.append(f"{m:.2f} ± {sd:.2f} [{min(vals):.2f}-{max(vals):.2f}], n={len(vals)} (paper {ref_txt})")
+                rows.append(f"{a},{t},{len(vals)},{' '.join(map(str, seeds))},{m:.4f},{sd:.4f},{min(vals):.4f},"
+                            f"{max(vals):.4f},{'' if ref is None else ref}")
+            else:
+                cells.append(f"- (paper {ref_txt})")
+                rows.append(f"{a},{t},0,,,,,,{'' if ref is None else ref}")
+        md.append(f"| {ALGO_LABELS[a]} | " + " | ".join(cells) + " |")
+    atomic_write_text(out / "success_table.md", "\n".join(md) + "\n")
+    atomic_write_text(out / "success_table.csv", "\n".join(rows) + "\n")
+    groups: dict[tuple[str, str], list] = {}
+    for a, t, s in spec.runs():
+        d = out / run_name(a, t, s)
+        if (d / "train.csv").exists():
+            c = load_curves(d)
+            if c.train_steps.size >= 2:
+                groups.setdefault((a, t), []).append(c)
+    if groups:
+        plot_grid(groups, out / "learning_curves_grid.png")
+    print(f"wrote {out / 'success_table.md'}, {out / 'success_table.csv'}"
+          + (f", {out / 'learning_curves_grid.png'}" if groups else ""), file=sys.stderr)
+
+
+def find_runs(path: Path) -> list[Path]:
+    """A run folder itself, or every run folder inside a grid folder."""
+    path = Path(path)
+    if (path / "train.csv").exists():
+        return [path]
+    return sorted(p.parent for p in path.glob("*/train.csv"))
+
+
+__all__ = ["GridSpec", "run_grid", "write_report", "find_runs"]

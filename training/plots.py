@@ -1,0 +1,202 @@
+"""Figures: a run's learning curves (the paper's three views), grid panels and run comparisons.
+
+The paper's views: training reward (per training episode), success rate, evaluation reward (mean
+reward per step of each evaluation episode). Raw values are drawn faintly, rolling means boldly.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from training.io import read_csv
+
+log = logging.getLogger(__name__)
+
+VIEWS = (
+    ("train_return", "training reward (episode return)"),
+    ("success", "success rate (training episodes)"),
+    ("eval_reward", "evaluation reward (mean per step)"),
+)
+
+
+@dataclass
+class Curves:
+    label: str
+    train_steps: np.ndarray
+    train_return: np.ndarray
+    train_success: np.ndarray
+    eval_steps: np.ndarray
+    eval_reward: np.ndarray
+    eval_success: np.ndarray
+    meta: dict
+
+
+def rolling_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over up to `window` values (shorter at the start), same length as x."""
+    x = np.asarray(x, dtype=float)
+    if x.size == 0:
+        return x
+    c = np.cumsum(np.insert(x, 0, 0.0))
+    idx = np.arange(1, x.size + 1)
+    lo = np.maximum(0, idx - window)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def load_curves(run_dir: Path, label: str | None = None) -> Curves:
+    import json
+
+    run_dir = Path(run_dir)
+    train = [r for r in read_csv(run_dir / "train.csv") if r.get("fault", "0") != "1"]
+    ev = [r for r in read_csv(run_dir / "eval.csv") if r.get("fault", "0") != "1"]
+    meta = {}
+    cfg_path = run_dir / "config.json"
+    if cfg_path.exists():
+        meta = json.loads(cfg_path.read_text()).get("config", {})
+    if label is None:
+        label = f"{meta.get('backend', '?')} {meta.get('algo', '?').upper()} {meta.get('task', '?')} s{meta.get('seed', '?')}"
+    f = lambda rows, k: np.array([float(r[k]) for r in rows], dtype=float)  # noqa: E731
+    return Curves(label, f(train, "total_steps"), f(train, "return"), f(train, "success"),
+                  f(ev, "total_steps"), f(ev, "mean_reward"), f(ev, "success"), meta)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_run(run_dir: Path, window: int | None = None) -> Path:
+    """learning_curves.png of one run."""
+    run_dir = Path(run_dir)
+    c = load_curves(run_dir)
+    window = window or int(c.meta.get("rolling_window_episodes", 20))
+    eval_window = max(1, window // 4)
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
+    k = 1e3
+    ax = axes[0]
+    ax.plot(c.train_steps / k, c.train_return, color="tab:blue", alpha=0.2, lw=0.8, label="per episode")
+    ax.plot(c.train_steps / k, rolling_mean(c.train_return, window), color="tab:blue", lw=2,
+            label=f"rolling mean ({window} episodes)")
+    ax.set_title("Training reward")
+    ax.set_ylabel("episode return")
+    ax = axes[1]
+    ax.plot(c.train_steps / k, rolling_mean(c.train_success, window), color="tab:green", lw=2,
+            label=f"training, rolling mean ({window})")
+    if c.eval_steps.size:
+        ax.plot(c.eval_steps / k, rolling_mean(c.eval_success, eval_window), color="tab:orange", lw=1.5,
+                ls="--", label=f"evaluation, rolling mean ({eval_window})")
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_title("Success rate")
+    ax.set_ylabel("fraction of episodes reaching the goal")
+    ax = axes[2]
+    if c.eval_steps.size:
+        ax.plot(c.eval_steps / k, c.eval_reward, "o", color="tab:red", alpha=0.3, ms=3, label="per evaluation")
+        ax.plot(c.eval_steps / k, rolling_mean(c.eval_reward, eval_window), color="tab:red", lw=2,
+                label=f"rolling mean ({eval_window} evaluations)")
+    ax.set_title("Evaluation reward (1 episode every 10 training episodes)")
+    ax.set_ylabel("mean reward per step")
+    for ax in axes:
+        ax.set_xlabel("environment steps (thousands)")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8, loc="best")
+    m = c.meta
+    fig.suptitle(f"{str(m.get('algo', '')).upper()} on task {m.get('task', '')} ({m.get('backend', '')}, "
+                 f"seed {m.get('seed', '')})", fontsize=12)
+    out = run_dir / "learning_curves.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _series(c: Curves, view: str, window: int) -> tuple[np.ndarray, np.ndarray]:
+    if view == "train_return":
+        return c.train_steps, rolling_mean(c.train_return, window)
+    if view == "success":
+        return c.train_steps, rolling_mean(c.train_success, window)
+    return c.eval_steps, rolling_mean(c.eval_reward, max(1, window // 4))
+
+
+def _on_grid(curves: Sequence[Curves], view: str, window: int, n: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """Each curve's rolling mean interpolated onto a common step grid: (grid, values (runs, n))."""
+    series = [_series(c, view, window) for c in curves]
+    series = [(x, y) for x, y in series if x.size >= 2]
+    if not series:
+        return np.array([]), np.zeros((0, 0))
+    end = min(x[-1] for x, _ in series)
+    start = max(x[0] for x, _ in series)
+    grid = np.linspace(start, end, n)
+    return grid, np.stack([np.interp(grid, x, y) for x, y in series])
+
+
+def plot_grid(groups: dict[tuple[str, str], list[Curves]], out: Path, window: int = 20) -> Path:
+    """Panels: rows = the three views, columns = tasks; per algorithm the mean across seeds and
+    the spread (min to max) as a band."""
+    from training.paper import ALGO_LABELS, ALGO_ORDER, TASK_ORDER
+
+    tasks = [t for t in TASK_ORDER if any(k[1] == t for k in groups)]
+    algos = [a for a in ALGO_ORDER if any(k[0] == a for k in groups)]
+    plt = _plt()
+    fig, axes = plt.subplots(len(VIEWS), max(1, len(tasks)), figsize=(5.2 * max(1, len(tasks)), 3.6 * len(VIEWS)),
+                             squeeze=False, constrained_layout=True)
+    colors = {"td3": "tab:blue", "ddpg": "tab:orange", "sac": "tab:green"}
+    for j, task in enumerate(tasks):
+        for i, (view, title) in enumerate(VIEWS):
+            ax = axes[i][j]
+            for algo in algos:
+                curves = groups.get((algo, task), [])
+                grid, vals = _on_grid(curves, view, window)
+                if grid.size == 0:
+                    continue
+                mean = vals.mean(0)
+                ax.plot(grid / 1e3, mean, color=colors.get(algo), lw=2, label=f"{ALGO_LABELS[algo]} (n={len(vals)})")
+                if len(vals) > 1:
+                    ax.fill_between(grid / 1e3, vals.min(0), vals.max(0), color=colors.get(algo), alpha=0.2)
+            ax.set_title(f"task {task}: {title}", fontsize=10)
+            ax.grid(alpha=0.3)
+            if view == "success":
+                ax.set_ylim(-0.03, 1.03)
+            if i == len(VIEWS) - 1:
+                ax.set_xlabel("environment steps (thousands)")
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=8)
+    fig.suptitle("Learning curves: mean across seeds, band = min..max", fontsize=12)
+    out = Path(out)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def plot_compare(curves: Sequence[Curves], out: Path, window: int = 20) -> Path:
+    """Overlay the learning curves of any runs (e.g. sim against real), one colour per run."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.5), constrained_layout=True)
+    for idx, c in enumerate(curves):
+        color = f"C{idx % 10}"
+        style = "--" if c.meta.get("backend") == "real" else "-"
+        for ax, (view, _) in zip(axes, VIEWS):
+            x, y = _series(c, view, window)
+            if x.size:
+                ax.plot(x / 1e3, y, style, color=color, lw=1.8, label=c.label)
+    for ax, (view, title) in zip(axes, VIEWS):
+        ax.set_title(title)
+        ax.set_xlabel("environment steps (thousands)")
+        ax.grid(alpha=0.3)
+        if view == "success":
+            ax.set_ylim(-0.03, 1.03)
+    axes[0].legend(fontsize=8, loc="best")
+    fig.suptitle(f"Comparison (rolling means, window {window}; dashed = real rig)", fontsize=12)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
