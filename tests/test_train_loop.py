@@ -40,6 +40,9 @@ class ToyBackend(Backend):
         self.joints = np.asarray(self.rig.home_deg, dtype=float).copy()
         self.valve = 0.0
 
+    def seed(self, seed) -> None:  # like SimBackend: a seed restarts the toy from its initial state
+        self.reset_state()
+
     def home(self) -> StepReport:
         self._homing = True
         try:

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from training.io import atomic_write_text
-from training.loop import KIND_TEST, Trainer, _find_restart, default_env_factory, load_agent_from_run, run_test
+from training.loop import KIND_TEST, Trainer, default_env_factory, load_agent_from_run, run_test
 
 
 def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, seed: int | None = None,
@@ -34,7 +34,6 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     trainer = Trainer(eval_cfg, run_dir, resume=True, progress=False)
     trainer.agent = agent
     trainer.env = default_env_factory(eval_cfg, None)
-    trainer._restart = _find_restart(trainer.env) if eval_cfg.backend == "sim" else None
     n = max(1, steps // eval_cfg.max_episode_steps)
     try:
         result = run_test(trainer, n, run_dir / f"evaluate-{eval_cfg.backend}.csv")

@@ -6,10 +6,10 @@ reference's order: act, step, store, train). Every 10 training episodes one 50-s
 episode with the frozen deterministic policy; a checkpoint every few episodes and at the end; a
 final test of 1000 steps (20 episodes) with the last policy.
 
-Reproducibility: each episode's environment randomness comes from `env.set_seed(seed for (run
-seed, kind, index))`, and in sim the physics restarts at every episode start (the backend's
-`reset_state`), so episodes do not depend on what ran before them: an evaluation does not shift
-the training stream, and a resumed run replays exactly what an uninterrupted one does. The
+Reproducibility: every episode starts with `env.set_seed(seed for (run seed, kind, index))`; in
+sim that also restarts the physics from its connect state (SimBackend.seed), so episodes do not
+depend on what ran before them: an evaluation does not shift the training stream, and a resumed
+run replays exactly what an uninterrupted one does. The
 agent, the replay buffer and the initial weights use their own seeded torch generators; all of
 them are in the checkpoint.
 """
@@ -56,16 +56,6 @@ class RunExistsError(ValueError):
 def episode_seed(run_seed: int, kind: int, index: int) -> int:
     """A 32-bit env seed for episode `index` of `kind` (train / eval / test), independent of history."""
     return int(np.random.SeedSequence([int(run_seed), kind, int(index)]).generate_state(1)[0])
-
-
-def _find_restart(env: Any) -> Callable[[], None] | None:
-    """The sim backend's `reset_state` (physics back to its initial state), through any wrappers."""
-    base = env
-    for _ in range(10):
-        if hasattr(base, "base_env"):
-            base = base.base_env
-    fn = getattr(getattr(base, "backend", None), "reset_state", None)
-    return fn if callable(fn) else None
 
 
 @dataclass
@@ -221,7 +211,6 @@ class Trainer:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.agent: Agent = make_agent(cfg, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed))
         self.buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed + 1))
-        self._restart = _find_restart(self.env) if cfg.backend == "sim" else None
         cfg.write(self.paths.config)
         self.train_log = CsvLog(self.paths.train_csv, TRAIN_COLUMNS)
         self.eval_log = CsvLog(self.paths.eval_csv, EVAL_COLUMNS)
@@ -260,8 +249,6 @@ class Trainer:
     # --- episodes -----------------------------------------------------------------------------
     def _reset(self, kind: int, index: int):
         self.env.set_seed(episode_seed(self.cfg.seed, kind, index))
-        if self._restart is not None:
-            self._restart()
         return self.env.reset()
 
     def run_episode(self, kind: int, index: int, explore: bool, learn: bool,
