@@ -29,7 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--model", type=Path, default=None, help="MJCF scene (default: the packaged models/scene.xml)")
     p.set_defaults(handler=_render)
 
-    e = subparsers.add_parser("export-valve-stl", help="write the printable valve (STL, mm) from models/gripper_params.toml")
+    e = subparsers.add_parser(
+        "export-valve-stl", help="write the printable valve (STL, mm) from models/gripper_params.toml"
+    )
     e.add_argument("path", type=Path, help="STL file to write")
     e.add_argument("--params", type=Path, default=None, help="parameter file (default models/gripper_params.toml)")
     e.set_defaults(handler=_export_valve_stl)

@@ -9,13 +9,20 @@ The same functions make the printable valve (`valve_stl_bytes`, used by
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from twin.modelgen.params import GripperParams, Param, ParamError
 
+if TYPE_CHECKING:
+    from twin.modelgen.export import Generated
+    from twin.rig import RigConfig
 
-def generate(*args, **kwargs):  # noqa: ANN002, ANN003 - thin re-export, see export.generate
+
+def generate(params: GripperParams | None = None, rig: "RigConfig | None" = None) -> "Generated":
+    """Every model file, in memory (see `twin.modelgen.export.generate`); imports dm_control lazily."""
     from twin.modelgen.export import generate as _generate
 
-    return _generate(*args, **kwargs)
+    return _generate(params, rig)
 
 
 def valve_stl_bytes(params: GripperParams | None = None) -> bytes:

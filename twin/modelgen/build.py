@@ -217,7 +217,8 @@ def finger_part(p: GripperParams, name: str, range_rad: NDArray[np.float64], tip
         part.contact.add("exclude", body1=b1, body2=b2)
 
     for joint_name in FINGER_PARTS:
-        part.actuator.add("position", name=joint_name, joint=joint_name, dclass="xl320", ctrlrange=_ctrlrange(part, joint_name))
+        part.actuator.add("position", name=joint_name, joint=joint_name, dclass="xl320",
+                          ctrlrange=_ctrlrange(part, joint_name))
     return part
 
 
@@ -315,8 +316,9 @@ def build_gripper(p: GripperParams, rig: RigConfig | None = None) -> Built:
     plate_z = v["prong_height_above_floor"] + f["plate_height_above_prongs"]
     plate = root.worldbody.add("body", name="base_plate", pos=[0.0, 0.0, plate_z])
     t = bp["thickness"]
-    plate.add("geom", dclass="visual", type="cylinder", size=[bp["radius"], t / 2], pos=[0, 0, t / 2], material=m["print"])
-    plate.add("geom", dclass="collision", type="cylinder", size=[bp["radius"], t / 2], pos=[0, 0, t / 2], name="base_plate")
+    disc = {"type": "cylinder", "size": [bp["radius"], t / 2], "pos": [0, 0, t / 2]}
+    plate.add("geom", dclass="visual", material=m["print"], **disc)
+    plate.add("geom", dclass="collision", name="base_plate", **disc)
     # Frame: two posts and a cross beam holding the plate (visual only: out of the fingers' reach).
     # The frame stands across the gap between fingers 2 and 3 and the one opposite (finger 1's
     # side stays open for the camera).
@@ -335,8 +337,9 @@ def build_gripper(p: GripperParams, rig: RigConfig | None = None) -> Built:
     names = []
     for k in range(N_FINGERS):
         phi = k * FINGER_SPACING_RAD
+        r = f["mount_radius"]
         site = plate.add("site", name=f"finger{k + 1}_attach",
-                         pos=[f["mount_radius"] * np.cos(phi), f["mount_radius"] * np.sin(phi), -f["base_axis_below_plate"]],
+                         pos=[r * np.cos(phi), r * np.sin(phi), -f["base_axis_below_plate"]],
                          quat=[np.cos(phi / 2), 0.0, 0.0, np.sin(phi / 2)])
         part = finger_part(p, f"finger{k + 1}", ranges[k], tip_mesh, assets["fingertip.obj"])
         site.attach(part)

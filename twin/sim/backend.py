@@ -45,6 +45,11 @@ class SimBackend(ServoBackend):
         super().__init__(rig)
         self.sim = ServoSim(model_path=model_path, rig=self.rig)
         self._seed: int | None = None
+        # The hooks ServoBackend polls every 10 ms, bound straight to the simulator: the step loop
+        # runs ~150 polls per environment step, so each saved call matters (benchmarks/env_speed.py).
+        self._read_joint_steps = self.sim.joint_steps  # type: ignore[method-assign]
+        self._wait_s = self.sim.advance  # type: ignore[method-assign]
+        self._at_rest = self.sim.at_rest  # type: ignore[method-assign]
         self.reset_state()
 
     def reset_state(self, valve_angle_deg: float = 0.0) -> None:

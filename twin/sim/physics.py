@@ -17,7 +17,8 @@ Firmware emulation, per servo, updated every `control_interval_steps` physics st
 - the XL330 in position mode: on torque enable its position is re-ranged into one turn
   (0..4095) and goals are absolute within that turn, so a reset from 359 deg to 1 deg goes the
   long way round, as the real servo does.
-All of that is a handful of vectorised numpy operations per control tick.
+Profiles are planned whenever a register changes (`_plan`), so a control tick costs one vector
+addition; the env's overhead over the raw physics stays small (benchmarks/env_speed.py).
 """
 
 from __future__ import annotations
