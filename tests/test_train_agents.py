@@ -174,7 +174,7 @@ def test_td3_ddpg_losses_and_gradients_match_torchrl(algo: str) -> None:
     ref.actor_opt.zero_grad()
     la_ref.backward()
     with torch.no_grad():
-        la = fused.actor_grads(s)
+        la = -fused.actor_grads(s).mean()
     torch.testing.assert_close(la, la_ref.detach(), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(fused.actor.grad, _grad_fused_layout(ref, fused, "actor"), rtol=1e-4, atol=1e-7)
 

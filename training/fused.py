@@ -322,7 +322,7 @@ class FusedTD3(FusedAgent):
     algo = "td3"
     n_critics = 2
 
-    def _target(self, r: torch.Tensor, s2: torch.Tensor, term: torch.Tensor,
+    def _target(self, r: torch.Tensor, s2: torch.Tensor, notdone: torch.Tensor,
                 noise: torch.Tensor | None) -> torch.Tensor:
         actor_p = self.actor_target_p if self.actor_target_p is not None else self.actor.p
         na = torch.tanh(mlp_forward(self.actor_spec, actor_p, s2)[0])
@@ -330,16 +330,20 @@ class FusedTD3(FusedAgent):
             na = (na + noise).clamp_(-1.0, 1.0)
         qt, _ = mlp_forward(self.critic_spec, self.critic_target_p, torch.cat((s2, na), 1))
         next_v = qt.amin(0) if self.n_critics > 1 else qt[0]
-        return torch.addcmul(r, 1.0 - term, next_v, value=self.cfg.gamma)
+        return torch.addcmul(r, notdone, next_v, value=self.cfg.gamma)
+
+    def _critic_grads(self, sa, r, s2, notdone, noise) -> torch.Tensor:
+        """Gradient of TorchRL's value_loss into self.critic.grad; returns pred - target."""
+        y = self._target(r, s2, notdone, noise)
+        q, acts = mlp_forward(self.critic_spec, self.critic.p, sa)
+        diff = q - y
+        mlp_backward(self.critic_spec, self.critic.p, self.critic.g, acts,
+                     _loss_grad(diff, self.cfg.critic_loss, sa.shape[0]))
+        return diff
 
     def critic_grads(self, s, a, r, s2, term, noise) -> torch.Tensor:
         """TorchRL value_loss: writes its gradient into self.critic.grad, returns the loss."""
-        y = self._target(r, s2, term, noise)
-        x = torch.cat((s, a), 1)
-        q, acts = mlp_forward(self.critic_spec, self.critic.p, x)
-        diff = q - y
-        mlp_backward(self.critic_spec, self.critic.p, self.critic.g, acts,
-                     _loss_grad(diff, self.cfg.critic_loss, s.shape[0]))
+        diff = self._critic_grads(torch.cat((s, a), 1), r, s2, 1.0 - term, noise)
         return _loss_value(diff, self.cfg.critic_loss)
 
     def actor_grads(self, s) -> torch.Tensor:
@@ -348,43 +352,60 @@ class FusedTD3(FusedAgent):
         pa = torch.tanh(out)
         q1 = self.critic_spec.net(self.critic.p, 0)
         q, c_acts = mlp_forward(self.critic_spec, q1, torch.cat((s, pa), 1), stacked=False)
-        dq = torch.full_like(q, -1.0 / s.shape[0])
+        dq = self._dq.get(s.shape[0])
+        if dq is None:
+            dq = self._dq[s.shape[0]] = torch.full((s.shape[0], 1), -1.0 / s.shape[0])
         da = mlp_backward(self.critic_spec, q1, None, c_acts, dq, input_rows=slice(self.obs_dim, None),
                           stacked=False)
         dz = da.mul_(1.0 - pa * pa)  # tanh'
         mlp_backward(self.actor_spec, self.actor.p, self.actor.g, a_acts, dz)
-        return -q.mean()
+        return q
 
     def _noise(self, g: int, b: int) -> torch.Tensor:
         c = self.cfg
         return (torch.randn(g, b, self.act_dim, generator=self.gen) * c.policy_noise).clamp_(-c.noise_clip, c.noise_clip)
 
+    @property
+    def last_losses(self) -> dict[str, torch.Tensor]:
+        """Loss values of the last update (computed on demand, not in the hot loop)."""
+        out = {}
+        if self._last_diff is not None:
+            out["loss_qvalue"] = _loss_value(self._last_diff, self.cfg.critic_loss)
+        if self._last_q is not None:
+            out["loss_actor"] = -self._last_q.mean()
+        return out
+
+    @last_losses.setter
+    def last_losses(self, value: dict) -> None:  # the base class initialises it
+        self._last_diff, self._last_q, self._dq = None, None, {}
+
     @torch.no_grad()
     def update(self, rows: torch.Tensor) -> None:
-        from training.replay import split_rows
-
-        s, a, r, s2, term = split_rows(rows, self.obs_dim, self.act_dim)
+        o, a = self.obs_dim, self.act_dim
         n_batches, b = rows.shape[0], rows.shape[1]
+        sa = rows[..., : o + a]  # observation | action: the critic's input, as stored
+        r = rows[..., o + a : o + a + 1]
+        s2 = rows[..., o + a + 1 : 2 * o + a + 1]
+        notdone = 1.0 - rows[..., 2 * o + a + 1 : 2 * o + a + 2]
         noise = self._noise(n_batches, b) if self.cfg.policy_noise else None
         t = self.timer
+        delay = self.cfg.policy_delay
         for i in range(n_batches):
             t0 = t.now()
-            lc = self.critic_grads(s[i], a[i], r[i], s2[i], term[i], None if noise is None else noise[i])
+            self._last_diff = self._critic_grads(sa[i], r[i], s2[i], notdone[i], None if noise is None else noise[i])
             t1 = t.now()
             self.critic_opt.step()
             self.n_updates += 1
             t2 = t.now()
             t.add("losses", t1 - t0)
             t.add("optimiser", t2 - t1)
-            if self.n_updates % self.cfg.policy_delay == 0:
-                la = self.actor_grads(s[i])
+            if self.n_updates % delay == 0:
+                self._last_q = self.actor_grads(rows[i, :, :o])
                 t3 = t.now()
                 self.actor_opt.step()
                 self.soft_update(actor=True)
                 t.add("losses", t3 - t2)
                 t.add("optimiser", t.now() - t3)
-                self.last_losses["loss_actor"] = la
-            self.last_losses["loss_qvalue"] = lc
 
 
 class FusedDDPG(FusedTD3):

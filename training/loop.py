@@ -372,7 +372,8 @@ class Trainer:
         finally:
             if bar is not None:
                 bar.close()
-        train_wall = time.perf_counter() - t_start
+        self.train_end_time = time.perf_counter()
+        train_wall = self.train_end_time - t_start
         steps_done, updates_done = c.total_steps - steps0, self.agent.n_updates - updates0
         try:
             self.final = self.final_test()

@@ -1,0 +1,203 @@
+"""Training speed at the paper's settings (batch 32, G = 7, 256x256 networks), per algorithm.
+
+For each algorithm, in one run of this script:
+  1. the project's loop (training.loop.Trainer, fused update path) on the MuJoCo twin: a short
+     exploration phase, then N training steps; prints gradient updates/s, env steps/s and where
+     the time goes (env, acting, sampling, losses, optimiser, evaluation, checkpoints, other);
+  2. a plain TorchRL loop on the same env: TorchRL ReplayBuffer (LazyTensorStorage) sampled once
+     per update, TD3Loss/DDPGLoss/SACLoss, torch.optim.Adam, SoftUpdate -- the straightforward
+     way to write it -- and the speed ratio of (1) against (2);
+  3. the projected wall time of the paper's full 60,000-step run from the measured rates.
+Updates-only rates on synthetic batches (no env) are printed too, for both paths.
+
+    .venv/bin/python benchmarks/train_speed.py [--algos td3,ddpg,sac] [--steps 300] [--threads 1]
+
+Figures depend on the machine and its load (2 shared cores here): compare numbers from one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from training.agents import make_agent
+from training.config import TrainConfig
+from training.loop import Trainer
+from training.timing import Timer
+
+PAPER_STEPS, PAPER_EXPLORATION = 60_000, 1_000
+
+
+def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str) -> dict:
+    cfg = TrainConfig(algo=algo, task=task, total_steps=exploration + steps, exploration_steps=exploration,
+                      final_test_steps=0, num_threads=threads, checkpoint_every_episodes=5)
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = Trainer(cfg, Path(tmp) / "run", progress=False)
+        # time the training phase only: reset the clocks when exploration ends
+        marks: dict[str, float] = {}
+        real_update = None
+
+        def build(payload):
+            nonlocal real_update
+            Trainer._build(tr, payload)
+            real_update = tr.agent.update
+
+            def update(rows):
+                if "t0" not in marks:
+                    marks["t0"] = time.perf_counter()
+                    marks["steps0"] = tr.counters.total_steps - 1
+                    tr.timer.reset()
+                    tr.agent.timer.reset()
+                    # the sampling of this first batch happened before the reset: count it again
+                return real_update(rows)
+
+            tr.agent.update = update  # type: ignore[method-assign]
+
+        tr._build = build  # type: ignore[method-assign]
+        tr.run()
+        wall = tr.train_end_time - marks["t0"]  # the training loop only, not the plots and summary after it
+        n_steps = tr.counters.total_steps - marks["steps0"]
+        t = tr.timer.as_dict()
+        u = tr.agent.timer.as_dict()
+        updates = tr.agent.n_updates
+    breakdown = {
+        "env": t.get("env", 0.0),
+        "acting": t.get("acting", 0.0),
+        "sampling": t.get("sampling", 0.0),
+        "losses": u.get("losses", 0.0),
+        "optimiser": u.get("optimiser", 0.0),
+        "evaluation": t.get("evaluation", 0.0),
+        "checkpoint": t.get("checkpoint", 0.0),
+    }
+    breakdown["other"] = max(0.0, wall - sum(breakdown.values()))
+    update_s = breakdown["sampling"] + breakdown["losses"] + breakdown["optimiser"]
+    return {"wall_s": wall, "steps": n_steps, "updates": updates, "breakdown": breakdown,
+            "updates_per_s": updates / update_s, "loop_updates_per_s": updates / wall,
+            "env_steps_per_s": n_steps / wall, "env_s_per_step": breakdown["env"] / n_steps}
+
+
+def plain_torchrl_loop(algo: str, steps: int, exploration: int, threads: int, task: str) -> dict:
+    """The straightforward TorchRL loop the fused path is compared with."""
+    import twin
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    torch.set_num_threads(threads)
+    cfg = TrainConfig(algo=algo, task=task, impl="torchrl").resolved()
+    torch.manual_seed(cfg.seed)
+    env = twin.make_env(task, backend="sim", seed=cfg.seed)
+    agent = make_agent(cfg, 19, 9)
+    rb = ReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size,
+                      generator=torch.Generator().manual_seed(cfg.seed))
+    timer = Timer()
+    total = 0
+    t_start = None
+    updates = 0
+    td = env.reset()
+    while total < exploration + steps:
+        if total == exploration:
+            t_start = time.perf_counter()
+            timer.reset()
+            agent.timer.reset()
+        t0 = timer.now()
+        a = agent.random_action() if total < exploration else agent.act(td["observation"], explore=True)
+        t1 = timer.now()
+        td["action"] = a
+        td = env.step(td)
+        t2 = timer.now()
+        timer.add("acting", t1 - t0)
+        timer.add("env", t2 - t1)
+        total += 1
+        nxt = td["next"]
+        rb.add(TensorDict({"observation": td["observation"], "action": a,
+                           "next": {"observation": nxt["observation"], "reward": nxt["reward"],
+                                    "terminated": nxt["terminated"], "done": nxt["terminated"].clone()}}, []))
+        if total > exploration:
+            for _ in range(cfg.updates_per_step):
+                t3 = timer.now()
+                batch = rb.sample()
+                timer.add("sampling", timer.now() - t3)
+                agent.update_one(batch)
+                updates += 1
+        t4 = timer.now()
+        td = env.reset() if bool(nxt["done"]) else env.step_mdp(td)
+        timer.add("env", timer.now() - t4)
+    wall = time.perf_counter() - t_start
+    t, u = timer.as_dict(), agent.timer.as_dict()
+    breakdown = {"env": t.get("env", 0.0), "acting": t.get("acting", 0.0), "sampling": t.get("sampling", 0.0),
+                 "losses": u.get("losses", 0.0), "optimiser": u.get("optimiser", 0.0)}
+    breakdown["other"] = max(0.0, wall - sum(breakdown.values()))
+    update_s = breakdown["sampling"] + breakdown["losses"] + breakdown["optimiser"]
+    env.close()
+    return {"wall_s": wall, "steps": steps, "updates": updates, "breakdown": breakdown,
+            "updates_per_s": updates / update_s, "loop_updates_per_s": updates / wall,
+            "env_steps_per_s": steps / wall, "env_s_per_step": breakdown["env"] / steps}
+
+
+def updates_only(algo: str, impl: str, n_env_steps: int, threads: int) -> float:
+    """Gradient updates/s on synthetic batches (no env): the update path alone."""
+    torch.set_num_threads(threads)
+    cfg = TrainConfig(algo=algo, impl=impl).resolved()
+    torch.manual_seed(0)
+    agent = make_agent(cfg, 19, 9)
+    g = torch.Generator().manual_seed(0)
+    rows = torch.rand(cfg.updates_per_step, cfg.batch_size, 2 * 19 + 9 + 2, generator=g) * 2 - 1
+    rows[..., -1] = (rows[..., -1] > 0.9).float()
+    for _ in range(5):
+        agent.update(rows)
+    t0 = time.perf_counter()
+    for _ in range(n_env_steps):
+        agent.update(rows)
+    return n_env_steps * cfg.updates_per_step / (time.perf_counter() - t0)
+
+
+def projected_full_run_s(explore_env_s: float, train_step_s: float) -> float:
+    return PAPER_EXPLORATION * explore_env_s + (PAPER_STEPS - PAPER_EXPLORATION) * train_step_s
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--algos", default="td3,ddpg,sac")
+    ap.add_argument("--task", default="90")
+    ap.add_argument("--steps", type=int, default=300, help="training steps measured in the fused loop")
+    ap.add_argument("--baseline-steps", type=int, default=100, help="training steps of the plain TorchRL loop")
+    ap.add_argument("--exploration", type=int, default=60, help="random steps before the measured phase")
+    ap.add_argument("--threads", default="1", help="comma-separated torch thread counts to measure")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures to this file")
+    args = ap.parse_args()
+    out = {}
+    for threads in [int(x) for x in args.threads.split(",")]:
+        for algo in args.algos.split(","):
+            fused = fused_loop(algo, args.steps, args.exploration, threads, args.task)
+            plain = plain_torchrl_loop(algo, args.baseline_steps, args.exploration, threads, args.task)
+            u_fused = updates_only(algo, "fused", 40, threads)
+            u_plain = updates_only(algo, "torchrl", 15, threads)
+            step_s = 1.0 / fused["env_steps_per_s"]
+            projected = projected_full_run_s(fused["env_s_per_step"], step_s)
+            out[f"{algo}/threads={threads}"] = {"fused": fused, "plain_torchrl": plain,
+                                                "updates_only": {"fused": u_fused, "torchrl": u_plain},
+                                                "projected_60k_run_s": projected}
+            print(f"\n=== {algo.upper()} (batch 32, G = 7, 256x256, {threads} torch thread(s), task {args.task}, sim)")
+            for name, r in (("fused loop (this project)", fused), ("plain TorchRL loop", plain)):
+                b = r["breakdown"]
+                share = ", ".join(f"{k} {v:.2f}s ({100 * v / r['wall_s']:.0f}%)" for k, v in b.items())
+                print(f"{name:27s} {r['loop_updates_per_s']:7.1f} updates/s in the loop "
+                      f"({r['updates_per_s']:6.1f}/s of update time), {r['env_steps_per_s']:5.1f} env steps/s; "
+                      f"{r['steps']} steps in {r['wall_s']:.1f}s: {share}")
+            print(f"{'ratio fused / plain':27s} {fused['loop_updates_per_s'] / plain['loop_updates_per_s']:7.2f}x updates/s "
+                  f"in the loop, {fused['env_steps_per_s'] / plain['env_steps_per_s']:.2f}x env steps/s")
+            print(f"{'updates only (no env)':27s} fused {u_fused:.1f}/s, TorchRL loss modules {u_plain:.1f}/s "
+                  f"({u_fused / u_plain:.2f}x)")
+            print(f"{'projected 60k-step run':27s} {projected / 60:.1f} min "
+                  f"(env {fused['env_s_per_step'] * 1e3:.1f} ms/step of {step_s * 1e3:.1f} ms/step)")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
