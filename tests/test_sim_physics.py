@@ -16,6 +16,7 @@ from twin.units import (
     xl320_deg_to_step,
     xl320_rad_to_step,
     xl320_speed_raw_to_rad_s,
+    xl320_step_to_rad,
     xl330_deg_to_step,
     xl330_step_to_deg,
 )
@@ -60,12 +61,23 @@ def test_reset_state_is_the_rigs_connect_state(sim: ServoSim) -> None:
     assert sim.valve_step() == int(xl330_deg_to_step(100.0))
 
 
-def test_joint_steps_are_twin_units_quantisation(sim: ServoSim) -> None:
+def _check_quantisation(sim: ServoSim, lo_rad: np.ndarray, hi_rad: np.ndarray) -> None:
     rng = np.random.default_rng(1)
     q = sim.data.qpos[sim.model.jnt_qposadr[0] : sim.model.jnt_qposadr[0] + 9]
-    for angles in [*rng.uniform(-3.0, 3.0, size=(2000, 9)), np.full(9, 10.0), np.full(9, -10.0)]:
+    for angles in [*rng.uniform(lo_rad, hi_rad, size=(3000, 9)), lo_rad, hi_rad]:
         q[:] = angles
         np.testing.assert_array_equal(sim.joint_steps(), xl320_rad_to_step(angles))
+
+
+def test_joint_steps_are_twin_units_quantisation(sim: ServoSim) -> None:
+    # Everywhere a joint can be: its limits plus far more than a limit constraint ever yields.
+    margin = np.deg2rad(8.0)
+    lo = xl320_step_to_rad(sim.rig.joint_min_step) - margin
+    hi = xl320_step_to_rad(sim.rig.joint_max_step) + margin
+    _check_quantisation(sim, lo, hi)
+    # A rig whose limits reach the ends of the XL-320's range: readings clip to 0..1023.
+    wide = ServoSim(rig=RigConfig(joint_min_step=(0,) * 9, joint_max_step=(1023,) * 9))
+    _check_quantisation(wide, np.full(9, -3.5), np.full(9, 3.5))
 
 
 def _step_60_deg(sim: ServoSim, torque_raw: int, speed_raw: int) -> tuple[float, float]:

@@ -8,6 +8,7 @@ Readings are quantised exactly as the servos report them (XL-320 and XL330 steps
 
 from __future__ import annotations
 
+import functools
 import logging
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,7 @@ class SimBackend(ServoBackend):
         # The hooks ServoBackend polls every 10 ms, bound straight to the simulator: the step loop
         # runs ~150 polls per environment step, so each saved call matters (benchmarks/env_speed.py).
         self._read_joint_steps = self.sim.joint_steps  # type: ignore[method-assign]
+        self._now_s = functools.partial(getattr, self.sim.data, "time")  # type: ignore[method-assign]
         self._wait_s = self.sim.advance  # type: ignore[method-assign]
         self._at_rest = self.sim.at_rest  # type: ignore[method-assign]
         self.reset_state()

@@ -61,10 +61,13 @@ REST_SPEED_RAD_S = 0.01
 REST_ACCEL_RAD_S2 = 1.0
 SETTLE_TICKS_MAX = 100  # reset() settles for at most 1 s of simulated time
 
-# twin.units.xl320_rad_to_step, with its constants, in the form the per-poll hot path can afford
-# (np.clip alone costs more than a physics step here). tests/test_sim_physics.py checks that both
-# give the same steps across the whole range.
-_XL320_STEPS_PER_RAD = XL320_STEPS_PER_DEG * 180.0 / math.pi
+# twin.units.xl320_rad_to_step, with its constants and in its order of operations (degrees, then
+# steps, then rint), in plain Python: for 9 numbers that is cheaper than numpy's per-call overhead on
+# the per-poll hot path. tests/test_sim_physics.py checks that both give the same steps. The clip
+# to 0..1023 is skipped when the rig's limits keep every joint more than CLIP_MARGIN_STEPS (9 deg)
+# inside that range: the joint-limit constraint never lets a joint overshoot that far.
+_DEG_PER_RAD = 180.0 / math.pi  # numpy's rad2deg factor
+CLIP_MARGIN_STEPS = 30
 
 
 class ServoSim:
@@ -103,8 +106,6 @@ class ServoSim:
         self._joint_q = _view(self.data.qpos, self._joint_qadr)
         self._servo_v = _view(self.data.qvel, self._vadr)
         self._servo_a = _view(self.data.qacc, self._vadr)
-        self._steps_buf = np.empty(N_JOINTS)
-        self._steps_int = np.empty(N_JOINTS, dtype=np.int64)
         self._ctrl = self.data.ctrl[:N_SERVOS]
 
         # The rig's limits are the only joint limits (the model's are the default rig's).
@@ -114,6 +115,10 @@ class ServoSim:
             m.jnt_range[jids[i]] = (lo[i], hi[i])
             m.actuator_ctrlrange[i] = (lo[i], hi[i])
         self._home_rad = xl320_step_to_rad(self.rig.home_step)
+        self._clip_steps = (
+            min(self.rig.joint_min_step) - XL320_STEP_MIN < CLIP_MARGIN_STEPS
+            or XL320_STEP_MAX - max(self.rig.joint_max_step) < CLIP_MARGIN_STEPS
+        )
 
         self._stall_nm = self._numeric("servo_stall_torque", N_SERVOS)
         self._no_load_rad_s = self._numeric("servo_no_load_speed", N_SERVOS)
@@ -285,13 +290,11 @@ class ServoSim:
     def joint_steps(self) -> NDArray[np.int64]:
         """Present positions of the 9 joints, XL-320 raw steps (quantised like the servos:
         `twin.units.xl320_rad_to_step`, evaluated without its per-call overhead)."""
-        b, out = self._steps_buf, self._steps_int
-        np.multiply(self._joint_q, _XL320_STEPS_PER_RAD, out=b)
-        b += XL320_CENTER_STEP
-        np.rint(b, out=out, casting="unsafe")
-        np.minimum(out, XL320_STEP_MAX, out=out)
-        np.maximum(out, XL320_STEP_MIN, out=out)
-        return out.copy()
+        k, c = _DEG_PER_RAD, XL320_CENTER_STEP
+        steps = [round(x * k * XL320_STEPS_PER_DEG + c) for x in self._joint_q.tolist()]  # round half even = rint
+        if self._clip_steps:
+            steps = [min(max(v, XL320_STEP_MIN), XL320_STEP_MAX) for v in steps]
+        return np.array(steps, dtype=np.int64)
 
     def joint_angles_rad(self) -> NDArray[np.float64]:
         """Exact joint angles (rad), for tests and analysis; a servo reports `joint_steps()`."""
@@ -322,16 +325,15 @@ class ServoSim:
         one), the firmware moving each setpoint towards its goal once per tick."""
         if duration_s <= 0:
             return
-        ticks = max(1, int(round(duration_s / self.control_dt_s)))
-        m, d, nstep, sp = self.model, self.data, self._substeps, self._setpoint
+        ticks = round(duration_s / self.control_dt_s) or 1
         for _ in range(ticks):
             if self._next_arrival < math.inf:  # a profile is running
                 self._tick += 1
-                sp += self._step
+                self._setpoint += self._step
                 if self._tick >= self._next_arrival:
                     self._arrive()
-                self._ctrl[:] = sp
-            mujoco.mj_step(m, d, nstep=nstep)
+                self._ctrl[:] = self._setpoint
+            mujoco.mj_step(self.model, self.data, nstep=self._substeps)
 
     def _arrive(self) -> None:
         arrived = self._arrive_tick <= self._tick
