@@ -179,8 +179,10 @@ def test_td3_ddpg_losses_and_gradients_match_torchrl(algo: str) -> None:
     torch.testing.assert_close(fused.actor.grad, _grad_fused_layout(ref, fused, "actor"), rtol=1e-4, atol=1e-7)
 
 
-def test_sac_losses_and_gradients_match_torchrl() -> None:
-    fused, ref = _pair("sac")
+@pytest.mark.parametrize("scale_mapping", ["biased_softplus_1.0", "exp"])
+def test_sac_losses_and_gradients_match_torchrl(scale_mapping: str) -> None:
+    """The default scale mapping has a hand-written derivative; others go through autograd."""
+    fused, ref = _pair("sac", sac_scale_mapping=scale_mapping)
     _perturb_targets(fused, ref)
     with torch.no_grad():  # alpha != 1 so that a missing alpha factor would show
         fused.log_alpha.fill_(-0.7)

@@ -13,7 +13,7 @@ overhead (autograd graph, TensorDict plumbing, Python optimiser loops) costs mor
 - gradients are written by hand (matmul + ReLU mask via `threshold_backward`) straight into the
   flat gradient buffer: no autograd graph, no zero_grad; target values run without any graph;
 - only the TD3 actor loss's critic 1 is evaluated for the actor update (TorchRL evaluates both and
-  keeps the first); SAC's small tanh-Gaussian head keeps autograd (a handful of elementwise ops).
+  keeps the first); SAC's tanh-Gaussian head is differentiated by hand too (autograd for other scale mappings).
 """
 
 from __future__ import annotations
@@ -428,23 +428,48 @@ class FusedSAC(FusedAgent):
         self.log_alpha = torch.tensor(math.log(cfg.alpha_init))
         self.log_alpha_grad = torch.zeros(())
         self.alpha_opt = FlatAdam(self.log_alpha, self.log_alpha_grad, cfg.alpha_lr)
-        from tensordict.nn.utils import mappings
+        from tensordict.nn.utils import biased_softplus, mappings
 
         self._scale_map = mappings(cfg.sac_scale_mapping)
+        sp = self._scale_map
+        self._softplus = (float(sp.bias), float(sp.min_val)) if isinstance(sp, biased_softplus) else None
 
     def actor_out_dim(self) -> int:
         return 2 * self.act_dim  # loc and (pre-mapping) scale, as NormalParamExtractor splits them
 
-    def _head(self, z: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """NormalParamExtractor + TanhNormal.rsample_and_log_prob, as TorchRL computes them."""
+    def _head(self, z: torch.Tensor, eps: torch.Tensor, keep: bool = False):
+        """NormalParamExtractor + TanhNormal.rsample_and_log_prob, as TorchRL computes them.
+
+        Returns (action, log_prob) and, with keep=True, what `_head_backward` needs.
+        """
         loc, raw = z.chunk(2, -1)
-        scale = self._scale_map(raw).clamp_min(self.cfg.sac_scale_lb)
+        if self._softplus is not None:  # biased softplus, written out so that its derivative is known
+            bias, min_val = self._softplus
+            pre = raw + bias
+            scale_u = F.softplus(pre) + min_val
+        else:
+            pre = None
+            scale_u = self._scale_map(raw)
+        scale = scale_u.clamp_min(self.cfg.sac_scale_lb)
         u = loc + eps * scale
         a = _safetanh(u)
+        diff = u - loc
         var = scale * scale
-        log_normal = -((u - loc) ** 2) / (2 * var) - scale.log() - _LOG_SQRT_2PI
+        log_normal = -(diff**2) / (2 * var) - scale.log() - _LOG_SQRT_2PI
         log_det = 2.0 * (_LOG2 - u - F.softplus(-2.0 * u))  # torch.distributions.TanhTransform
-        return a, (log_normal - log_det).sum(-1)
+        logp = (log_normal - log_det).sum(-1)
+        if not keep:
+            return a, logp
+        return a, logp, (pre, scale_u, scale, u, a, diff, var, eps)
+
+    def _head_backward(self, cache, da: torch.Tensor, w: float) -> torch.Tensor:
+        """d/dz of <da, action> + w * sum(log_prob): the chain rule through `_head`, by hand."""
+        pre, scale_u, scale, u, a, diff, var, eps = cache
+        g_u = da * (1.0 - a * a) + w * (2.0 * torch.tanh(u) - diff / var)  # safetanh', Normal, log-det
+        g_loc = g_u + w * diff / var
+        g_scale = g_u * eps + w * (diff * diff / (var * scale) - 1.0 / scale)
+        g_raw = g_scale * torch.sigmoid(pre) * (scale_u >= self.cfg.sac_scale_lb)
+        return torch.cat((g_loc, g_raw), -1)
 
     def policy(self, obs: torch.Tensor) -> torch.Tensor:
         out, _ = mlp_forward(self.actor_spec, self.actor.p, obs)
@@ -473,9 +498,12 @@ class FusedSAC(FusedAgent):
         loss_q = _loss_value(diff, self.cfg.critic_loss)
         # actor: reparameterised action, both critics at their current (pre-update) values
         z, a_acts = mlp_forward(self.actor_spec, self.actor.p, s)
-        with torch.enable_grad():
-            z_leaf = z.detach().requires_grad_(True)
-            a_rep, logp = self._head(z_leaf, eps_actor)
+        if self._softplus is not None:
+            a_rep, logp, head = self._head(z, eps_actor, keep=True)
+        else:  # another scale mapping: let autograd differentiate the head
+            with torch.enable_grad():
+                z_leaf = z.detach().requires_grad_(True)
+                a_rep, logp = self._head(z_leaf, eps_actor)
         qa, qa_acts = mlp_forward(self.critic_spec, self.critic.p, torch.cat((s, a_rep.detach()), 1))
         min_q, idx = qa.min(0)
         loss_actor = (alpha * logp.detach() - min_q.squeeze(-1)).mean()
@@ -484,8 +512,11 @@ class FusedSAC(FusedAgent):
         # critic gradients last: the actor's pass above reads the same (pre-update) critic weights
         mlp_backward(self.critic_spec, self.critic.p, self.critic.g, c_acts,
                      _loss_grad(diff, self.cfg.critic_loss, b))
-        with torch.enable_grad():
-            dz, = torch.autograd.grad((a_rep, logp), (z_leaf,), (da, torch.full_like(logp, float(alpha) / b)))
+        if self._softplus is not None:
+            dz = self._head_backward(head, da, float(alpha) / b)
+        else:
+            with torch.enable_grad():
+                dz, = torch.autograd.grad((a_rep, logp), (z_leaf,), (da, torch.full_like(logp, float(alpha) / b)))
         mlp_backward(self.actor_spec, self.actor.p, self.actor.g, a_acts, dz)
         # temperature: loss = mean(-log_alpha * (log_prob + target_entropy))
         shifted = logp.detach() + self.cfg.target_entropy
