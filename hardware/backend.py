@@ -14,9 +14,9 @@ asks, go out in ONE Sync Write; the positions come back by Sync Read, which the 
 (ROBOTIS's DynamixelSDK: the XL-320 does not support Bulk Read/Write; its sync_read_write
 example lists the XL-320), checked at connect against per-servo READs (falling back to those if
 the Sync Read disagrees or is not answered). The poll repeats until every joint is within 10
-steps of its goal or 2 s (wall time) passed, or, like the twin's at_rest(), until no joint has
-moved more than a step over the last `stall_polls` polls (a finger pressing on the valve: waiting
-changes nothing; `stall_polls=0` keeps the lab's plain rule). Then the valve encoder is read, so
+steps of its goal or 2 s (wall time) passed, or until no joint has
+moved more than a step over the stall window (`RigConfig.stall_window_s`, shared with the twin: a
+finger pressing on the valve, where waiting changes nothing). Then the valve encoder is read, so
 a step's bus traffic is Sync Write + Sync Read(s) + one READ, and the observation that follows
 comes from those reads without touching the bus again.
 
@@ -33,10 +33,8 @@ faults during home() and reset_valve() are recovered and retried inside the back
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import logging
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -46,14 +44,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from hardware.bus import BusFault, CommFault, DynamixelBus, HardwareErrorFault, RigConnectionError
 from hardware.config import DEFAULT_BAUDRATE, DEFAULT_PORT, BusConfig
-from hardware.control_table import XL320, XL320_NO_LOAD_RAD_S, XL330_M077, ControlTable, model_name
+from hardware.control_table import XL320, XL330_M077, ControlTable, model_name
 from hardware.fault_log import FaultLog
 from hardware.operator import NoOperator, Operator, TerminalOperator
 from twin.backend import BackendFault, RigUnavailableError, ServoBackend, StepReport
 from twin.rig import JOINT_NAMES, JOINTS_PER_FINGER, RigConfig
 from twin.units import (
-    XL320_STEPS_PER_DEG,
-    xl320_speed_raw_to_rad_s,
     xl320_step_to_deg,
     xl330_deg_to_step,
     xl330_step_to_deg,
@@ -64,17 +60,6 @@ log = logging.getLogger(__name__)
 POSITION_MODE = 3  # XL330 Operating Mode(11): position control within one turn
 COMM_KINDS = ("lost", "corrupt", "port", "silent")
 BUS_SETTLE_S = 0.01
-MIN_STALL_POLLS = 5
-STALL_MOTION_STEPS = 3  # a moving joint covers at least this much within the stall window
-
-
-def auto_stall_polls(rig: RigConfig) -> int:
-    """Polls long enough that a joint moving at the speed limit would cover STALL_MOTION_STEPS."""
-    steps_per_s = math.degrees(xl320_speed_raw_to_rad_s(rig.speed_limit_raw, XL320_NO_LOAD_RAD_S)) * XL320_STEPS_PER_DEG
-    per_poll = steps_per_s * max(rig.poll_interval_s, 1e-3)
-    return max(MIN_STALL_POLLS, math.ceil(STALL_MOTION_STEPS / per_poll))
-
-
 def fault_kind(fault: BaseException) -> str:
     return getattr(fault, "kind", None) or "backend"
 
@@ -114,9 +99,6 @@ class DynamixelBackend(ServoBackend):
         if fault_log is not None:
             self.set_fault_log(fault_log)
         self.joint_read = self.config.joint_read
-        polls = self.config.stall_polls
-        self.stall_polls = auto_stall_polls(self.rig) if polls is None else int(polls)
-        self._recent_reads: collections.deque[NDArray[np.int64]] = collections.deque(maxlen=max(1, self.stall_polls))
         self._fresh_joint_step: NDArray[np.int64] | None = None
         self._fresh_valve_step: int | None = None
         self._in_recovery = False
@@ -243,7 +225,6 @@ class DynamixelBackend(ServoBackend):
     def _write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
         goal = self.rig.clamp_steps(goal_step)  # clamped here too: nothing outside the limits goes out
         self._invalidate()
-        self._recent_reads.clear()
         self.bus.sync_write("goal_position", {sid: int(g) for sid, g in zip(self.rig.joint_ids, goal)})
 
     def _read_joint_steps(self) -> NDArray[np.int64]:
@@ -254,15 +235,7 @@ class DynamixelBackend(ServoBackend):
             values = self.bus.read_many("present_position", ids)
         steps = np.array([values[sid] for sid in ids], dtype=np.int64)
         self._fresh_joint_step = steps
-        self._recent_reads.append(steps)
         return steps
-
-    def _at_rest(self) -> bool:
-        """Stalled: over the last `stall_polls` reads no joint moved more than one step."""
-        if self.stall_polls <= 0 or len(self._recent_reads) < self.stall_polls:
-            return False
-        window = np.stack(self._recent_reads)
-        return bool(np.all(window.max(axis=0) - window.min(axis=0) <= 1))
 
     def _set_valve_torque(self, enabled: bool) -> None:
         self._invalidate()
@@ -320,8 +293,7 @@ class DynamixelBackend(ServoBackend):
             raise
 
     def home(self) -> StepReport:
-        home = np.asarray(self.rig.home_step, dtype=np.int64)
-        return self._retry("home", lambda: self._move_to_steps(home))
+        return self._retry("home", lambda: ServoBackend.home(self))
 
     def reset_valve(self, angle_deg: float) -> float:
         return self._retry("valve reset", lambda: ServoBackend.reset_valve(self, angle_deg))

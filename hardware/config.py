@@ -43,10 +43,6 @@ class BusConfig:
     verify_writes: bool = True  # read settings back after writing them
     verify_sync_read: bool = True  # at connect, check the Sync Read against per-servo reads
     joint_read: str = "sync"  # "sync" (Sync Read) or "single" (one READ per servo)
-    # End a step early when no joint moved more than 1 step over this many polls (stalled on the
-    # valve or a limit: waiting changes nothing). None: derived from the speed limit; 0: never
-    # (the lab's plain "within 10 steps or 2 s").
-    stall_polls: int | None = None
 
     def __post_init__(self) -> None:
         if self.protocol_version != 2.0:
@@ -67,8 +63,6 @@ class BusConfig:
             raise ValueError(f"finger_leds needs 3 XL-320 LED values in 0..7, got {self.finger_leds}")
         if self.joint_read not in ("sync", "single"):
             raise ValueError(f"joint_read must be 'sync' or 'single', got {self.joint_read!r}")
-        if self.stall_polls is not None and self.stall_polls < 0:
-            raise ValueError(f"stall_polls must be >= 0 (0 = off) or None (auto), got {self.stall_polls}")
         if self.return_delay_time_raw is not None and not 0 <= self.return_delay_time_raw <= 254:
             raise ValueError(f"return_delay_time_raw must be in 0..254, got {self.return_delay_time_raw}")
 

@@ -78,7 +78,7 @@ def test_bad_fault_spec_is_one_clean_line(capsys):
 
 def test_virtual_rig_command_in_a_subprocess_serves_the_backend():
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hardware.commands", "virtual-rig", "--faults", "seed=1,overload=3@2"],
+        [sys.executable, "-m", "hardware.commands", "virtual-rig", "--faults", "seed=1,overload=3@3"],  # home is 2 goal writes (lift, swing)
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
@@ -94,7 +94,7 @@ def test_virtual_rig_command_in_a_subprocess_serves_the_backend():
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
-    assert "fault overload on servo 3 at goal write 2" in err
+    assert "fault overload on servo 3 at goal write 3" in err
 
 
 def test_terminal_operator_reads_a_choice_from_a_tty_and_times_out():

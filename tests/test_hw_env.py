@@ -12,7 +12,7 @@ FAST = dict(reboot_interval_s=0.01, boot_grace_s=0.01, boot_timeout_s=1.0, opera
 
 
 def test_env_episodes_on_the_virtual_rig_end_and_flag_on_a_fault(tmp_path):
-    with VirtualRig(faults="overload=5@4") as rig:
+    with VirtualRig(faults="overload=5@5") as rig:
         env = twin.make_env("90", backend="real", seed=10, port=rig.port, fault_log=tmp_path / "faults.csv",
                             max_episode_steps=5, **FAST)
         try:
@@ -30,7 +30,7 @@ def test_env_episodes_on_the_virtual_rig_end_and_flag_on_a_fault(tmp_path):
                         break
         finally:
             env.close()
-    # goal writes: 1 = home of episode 1, 2..4 its steps: step 3 of episode 1 faults and ends it.
+    # goal writes: 1, 2 = home of episode 1 (lift, swing), 3..5 its steps: step 3 faults and ends it.
     assert flags[:3] == [False, False, True]
     assert not any(flags[3:])  # episode 2 runs clean after the recovery
     log_rows = read_fault_log(tmp_path / "faults.csv")

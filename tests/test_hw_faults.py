@@ -46,9 +46,9 @@ def actions(log_rows, servo_id=None):
 
 @pytest.mark.parametrize("kind", ["overload", "overheat", "voltage"])
 def test_a_hardware_error_is_flagged_rebooted_restored_and_homed(make, tmp_path, kind):
-    rig, be = make(f"{kind}=5@2")
-    assert be.home().fault is None  # goal write 1
-    report = be.move_joints(TARGET)  # goal write 2: servo 5 sets its error bit
+    rig, be = make(f"{kind}=5@3")
+    assert be.home().fault is None  # goal writes 1 and 2 (lift, then swing)
+    report = be.move_joints(TARGET)  # goal write 3: servo 5 sets its error bit
     assert report.fault is not None and kind in report.fault and not report.converged
     servo = rig.servo(5)
     assert servo.hardware_error == 0 and servo.reboots_received == 1
@@ -66,7 +66,7 @@ def test_a_hardware_error_is_flagged_rebooted_restored_and_homed(make, tmp_path,
 
 
 def test_a_lost_status_packet_reboots_that_servo_and_reopens_the_port(make, tmp_path):
-    rig, be = make("drop=3@2")
+    rig, be = make("drop=3@3")
     be.home()
     report = be.move_joints(TARGET)
     assert report.fault is not None and "servo 3" in report.fault
@@ -79,7 +79,7 @@ def test_a_lost_status_packet_reboots_that_servo_and_reopens_the_port(make, tmp_
 
 
 def test_a_corrupt_status_packet_is_a_fault(make, tmp_path):
-    rig, be = make("crc=7@2")
+    rig, be = make("crc=7@3")
     be.home()
     report = be.move_joints(TARGET)
     assert report.fault is not None
@@ -89,7 +89,7 @@ def test_a_corrupt_status_packet_is_a_fault(make, tmp_path):
 
 
 def test_a_vanished_servo_takes_several_attempts(make, tmp_path):
-    rig, be = make("vanish=4@2:0.6", boot_timeout_s=0.25)
+    rig, be = make("vanish=4@3:0.6", boot_timeout_s=0.25)
     be.home()
     report = be.move_joints(TARGET)
     assert report.fault is not None
@@ -103,7 +103,7 @@ def test_a_vanished_servo_takes_several_attempts(make, tmp_path):
 
 
 def test_recovery_that_keeps_failing_without_a_terminal_stops_the_run(make, tmp_path):
-    rig, be = make("vanish=6@2:30", boot_timeout_s=0.05, max_recovery_attempts=2)
+    rig, be = make("vanish=6@3:30", boot_timeout_s=0.05, max_recovery_attempts=2)
     be.home()
     with pytest.raises(RigUnavailableError, match="No terminal"):
         be.move_joints(TARGET)
@@ -113,7 +113,7 @@ def test_recovery_that_keeps_failing_without_a_terminal_stops_the_run(make, tmp_
 
 
 def test_manual_mode_quit_and_reboot(make, tmp_path):
-    rig, be = make("vanish=6@2:30,vanish=2@4:0.5", boot_timeout_s=0.05, max_recovery_attempts=1,
+    rig, be = make("vanish=6@3:30,vanish=2@5:0.5", boot_timeout_s=0.05, max_recovery_attempts=1,
                    operator=ScriptedOperator(["home", "quit"]))
     be.home()
     with pytest.raises(RigUnavailableError, match="operator quit"):
@@ -139,7 +139,7 @@ class WaitThenReboot:
 
 
 def test_manual_reboot_brings_the_rig_back(make, tmp_path):
-    rig, be = make("vanish=2@2:0.4", boot_timeout_s=0.05, max_recovery_attempts=1, operator=WaitThenReboot(0.5))
+    rig, be = make("vanish=2@3:0.4", boot_timeout_s=0.05, max_recovery_attempts=1, operator=WaitThenReboot(0.5))
     be.home()
     report = be.move_joints(TARGET)
     assert report.fault is not None and be.operator.asked == 1

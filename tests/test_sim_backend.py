@@ -76,7 +76,10 @@ def test_a_blocked_move_reports_and_ends_at_the_timeout_or_at_rest(backend: SimB
     assert not report.converged
     assert report.duration_s <= backend.rig.step_timeout_s + backend.rig.poll_interval_s + 1e-9
     if report.duration_s < backend.rig.step_timeout_s:
-        assert backend.sim.at_rest()
+        # Ended early (at rest or stalled): waiting the rest of the timeout would change nothing.
+        before = backend.sim.joint_steps()
+        backend.sim.advance(backend.rig.step_timeout_s - report.duration_s)
+        assert np.abs(backend.sim.joint_steps() - before).max() <= 2
 
 
 def test_random_moves_raise_no_simulator_warning(backend: SimBackend) -> None:

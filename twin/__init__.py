@@ -29,6 +29,7 @@ __all__ = [
     "RigConfig",
     "RigUnavailableError",
     "backend_names",
+    "get_task",
     "goal_reached",
     "make_env",
     "reward",

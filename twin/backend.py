@@ -12,6 +12,7 @@ rig, simulated time in MuJoCo.
 from __future__ import annotations
 
 import abc
+import collections
 import importlib
 import logging
 from dataclasses import dataclass
@@ -21,10 +22,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from twin.rig import N_JOINTS, RigConfig
+from twin.rig import JOINTS_PER_FINGER, N_JOINTS, N_FINGERS, RigConfig
 from twin.units import angular_distance_deg, xl320_step_to_deg, xl330_step_to_deg
 
 log = logging.getLogger(__name__)
+
+# Middle and tip joints of every finger: homed first, so the fingers lift off the valve.
+FLEXION_JOINTS = np.array([j % JOINTS_PER_FINGER != 0 for j in range(N_FINGERS * JOINTS_PER_FINGER)])
 
 
 class BackendFault(RuntimeError):
@@ -130,8 +134,22 @@ class ServoBackend(Backend):
         """Let `duration_s` pass: sleep on the rig, integrate the physics in the twin."""
 
     def _at_rest(self) -> bool:
-        """True when waiting longer cannot change anything (the sim knows; the rig says False)."""
+        """True when waiting longer cannot change anything (the sim knows; the rig says False).
+
+        Only a shortcut: the stall rule below ends such a step on both backends a few polls later.
+        """
         return False
+
+    @property
+    def stall_window_polls(self) -> int:
+        """How many consecutive polls make up the stall window (0: the stall rule is off)."""
+        if self.rig.stall_window_s <= 0:
+            return 0
+        return max(2, int(np.ceil(self.rig.stall_window_s / self.rig.poll_interval_s)))
+
+    def _stalled(self, window: "collections.deque[NDArray[np.int64]]") -> bool:
+        reads = np.stack(window)
+        return bool((reads.max(axis=0) - reads.min(axis=0) <= self.rig.stall_motion_step).all())
 
     def _recover(self, fault: BackendFault) -> None:
         """Bring the rig back after a fault; raise RigUnavailableError if that is impossible."""
@@ -143,6 +161,10 @@ class ServoBackend(Backend):
         return self._move_to_steps(goal)
 
     def _move_to_steps(self, goal: NDArray[np.int64]) -> StepReport:
+        rig = self.rig
+        lo, hi = goal - rig.goal_tolerance_step, goal + rig.goal_tolerance_step
+        stall_polls = self.stall_window_polls
+        window: collections.deque[NDArray[np.int64]] = collections.deque(maxlen=max(stall_polls, 1))
         t0 = self._now_s()
         try:
             self._write_goal_steps(goal)
@@ -150,17 +172,38 @@ class ServoBackend(Backend):
             converged = False
             while True:
                 present = self._read_joint_steps()
-                if np.all(np.abs(present - goal) <= self.rig.goal_tolerance_step):
+                if ((present >= lo) & (present <= hi)).all():
                     converged = True
                     break
-                if self._now_s() - t0 >= self.rig.step_timeout_s or self._at_rest():
+                if self._now_s() - t0 >= rig.step_timeout_s or self._at_rest():
                     break
-                self._wait_s(self.rig.poll_interval_s)
+                if stall_polls:
+                    window.append(present)
+                    if len(window) == stall_polls and self._stalled(window):
+                        break
+                self._wait_s(rig.poll_interval_s)
         except BackendFault as fault:
             log.warning("fault during a step: %s", fault)
             self._recover(fault)
             return StepReport(self._now_s() - t0, False, tuple(int(g) for g in goal), str(fault))
         return StepReport(self._now_s() - t0, converged, tuple(int(g) for g in goal))
+
+    def home(self) -> StepReport:
+        """Lift the fingers clear of the valve (middle and tip joints home, base joints where they
+        are), then swing the base joints home: a finger between the prongs is never dragged across
+        them. One report covers both moves."""
+        home = np.asarray(self.rig.home_step, dtype=np.int64)
+        t0 = self._now_s()
+        try:
+            present = self._read_joint_steps()
+        except BackendFault as fault:
+            self._recover(fault)
+            return StepReport(self._now_s() - t0, False, tuple(int(g) for g in home), str(fault))
+        lift = self._move_to_steps(self.rig.clamp_steps(np.where(FLEXION_JOINTS, home, present)))
+        if lift.fault is not None:
+            return lift
+        swing = self._move_to_steps(home)
+        return StepReport(self._now_s() - t0, swing.converged, swing.goal_step, swing.fault)
 
     def read_joints_deg(self) -> NDArray[np.float64]:
         return xl320_step_to_deg(self._read_joint_steps())
@@ -176,9 +219,16 @@ class ServoBackend(Backend):
         try:
             self._write_valve_goal_deg(target)
             t0 = self._now_s()
-            while angular_distance_deg(self.read_valve_deg(), target) > tol:
+            previous = None
+            while True:
+                step = self._read_valve_step()
+                # Release only once the valve is inside the window AND has stopped (two equal
+                # readings): released while still moving, it would coast on past the target.
+                if step == previous and angular_distance_deg(xl330_step_to_deg(step), target) <= tol:
+                    break
                 if self._now_s() - t0 >= self.rig.valve_reset_timeout_s:
                     break
+                previous = step
                 self._wait_s(self.rig.poll_interval_s)
         finally:
             self._set_valve_torque(False)

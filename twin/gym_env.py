@@ -7,7 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from twin.episode import EpisodeConfig, StepOutcome, ValveEpisode
+from twin.episode import StepOutcome, ValveEpisode
 from twin.observation import OBS_DIM
 from twin.rig import N_JOINTS
 

@@ -16,14 +16,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from twin.backend import ServoBackend, StepReport
-from twin.rig import N_JOINTS, RigConfig
+from twin.backend import ServoBackend
+from twin.rig import RigConfig
 from twin.sim.physics import VALVE_INDEX, ServoSim
-from twin.units import xl320_step_to_deg, xl330_deg_to_step
+from twin.units import xl330_deg_to_step
 
 log = logging.getLogger(__name__)
-
-_FINGER_FLEXION = np.array([False, True, True] * (N_JOINTS // 3))  # middle and tip joints
 
 
 class SimBackend(ServoBackend):
@@ -85,22 +83,6 @@ class SimBackend(ServoBackend):
         return self.sim.at_rest()
 
     # --- Backend ---------------------------------------------------------------------------------
-    def home(self) -> StepReport:
-        """Lift the fingers clear of the valve first (middle and tip joints home, base joints
-        where they are), then swing the base joints home: a finger between the prongs is not
-        dragged across them. Returns one report covering both moves."""
-        present = self._read_joint_steps()
-        home = np.asarray(self.rig.home_step, dtype=np.int64)
-        t0 = self._now_s()
-        lift = np.where(_FINGER_FLEXION, home, present)
-        first = self._move_to_steps(self.rig.clamp_steps(lift))
-        second = self._move_to_steps(home)
-        fault = first.fault or second.fault
-        return StepReport(self._now_s() - t0, second.converged, second.goal_step, fault)
-
-    def read_joints_deg(self) -> NDArray[np.float64]:
-        return xl320_step_to_deg(self._read_joint_steps())
-
     def seed(self, seed: int | None) -> None:
         """Seeding restarts the twin from its connect state (`reset_state`): the physics has no
         randomness of its own, so this is what makes "same seed, same trajectory" hold on one
