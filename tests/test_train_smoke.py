@@ -177,3 +177,26 @@ def test_grid_runs_processes_and_resumes(tmp_path: Path) -> None:
     assert run_grid(spec, tmp_path / "g", jobs=2) == 0
     assert len(read_csv(tmp_path / "g" / "success_table.csv")) == 2
     assert run_grid(spec, tmp_path / "g", jobs=2) == 0  # all finished: skipped
+
+
+@pytest.mark.slow
+def test_train_on_the_virtual_rig_through_the_real_backend(tmp_path: Path) -> None:
+    """`--backend real --port <pty>` against hardware's virtual rig: the same loop, over the bus."""
+    rig = subprocess.Popen([sys.executable, "-m", "training.cli", "virtual-rig", "--world", "kinematic"], cwd=REPO,
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        port = rig.stdout.readline().strip()
+        assert port.startswith("/dev/"), port
+        settings = tmp_path / "s.toml"
+        settings.write_text("exploration_steps = 30\nfinal_test_steps = 20\nmax_episode_steps = 10\n"
+                            "eval_every_episodes = 2\nhidden_sizes = [32, 32]\n")
+        run = tmp_path / "real"
+        assert main(["train", "--backend", "real", "--port", port, "--steps", "60", "--config", str(settings),
+                     "--run-dir", str(run), "--no-progress"]) == 0
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["backend"] == "real" and summary["total_steps"] == 60
+        cfg = json.loads((run / "config.json").read_text())["config"]
+        assert cfg["backend_options"] == {"port": port}
+    finally:
+        rig.terminate()
+        rig.wait(timeout=30)

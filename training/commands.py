@@ -148,9 +148,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from training.evaluate import evaluate_run
+    from twin.backend import RigUnavailableError
 
-    result = evaluate_run(args.run_dir, steps=args.steps, backend=args.backend, seed=args.seed,
-                          backend_options=_backend_options(args) if args.backend not in (None, "sim") else {})
+    try:
+        result = evaluate_run(args.run_dir, steps=args.steps, backend=args.backend, seed=args.seed,
+                              backend_options=_backend_options(args) if args.backend not in (None, "sim") else {})
+    except RigUnavailableError as exc:
+        print(f"gripper-twin evaluate: the rig is unavailable: {exc}", file=sys.stderr)
+        return 3
     print(json.dumps(result, indent=2))
     return 0
 

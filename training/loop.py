@@ -183,8 +183,8 @@ class Trainer:
             saved = TrainConfig.read(self.paths.config).resolved()
             mine = self.cfg.to_dict()
             theirs = saved.to_dict()
-            # total_steps may grow on resume (to extend a run); threads are a machine setting
-            ignore = {"total_steps", "num_threads"}
+            # total_steps may grow on resume (to extend a run); threads and the port are machine settings
+            ignore = {"total_steps", "num_threads", "backend_options"}
             diff = {k: (theirs[k], mine[k]) for k in mine if k not in ignore and mine[k] != theirs[k]}
             if diff:
                 detail = ", ".join(f"{k}: run has {a!r}, asked {b!r}" for k, (a, b) in diff.items())
@@ -228,7 +228,8 @@ class Trainer:
         # rows written after this checkpoint belong to episodes that are re-run now
         self.train_log.truncate_to(self.counters.train_rows)
         self.eval_log.truncate_to(self.counters.eval_rows)
-        for row in read_csv(self.paths.train_csv)[-self.recent.maxlen:]:
+        kept = [r for r in read_csv(self.paths.train_csv) if r["fault"] != "1"]
+        for row in kept[-self.recent.maxlen:]:
             self.recent.append((float(row["return"]), row["success"] == "1"))
 
     def _payload(self) -> dict[str, Any]:
@@ -332,7 +333,12 @@ class Trainer:
     # --- the run ------------------------------------------------------------------------------
     def run(self) -> int:
         payload = self._prepare_dir()
-        self._build(payload)
+        try:
+            self._build(payload)
+        except _rig_unavailable() as exc:
+            self.close()
+            print(f"gripper-twin train: cannot start on the {self.cfg.backend} backend: {exc}", file=sys.stderr)
+            return EXIT_RIG_UNAVAILABLE
         cfg, c = self.cfg, self.counters
         if c.training_done and c.total_steps >= cfg.total_steps and self.paths.summary.exists():
             log.info("%s has finished already (%d steps); nothing to do", self.paths.root, c.total_steps)
@@ -369,6 +375,10 @@ class Trainer:
                     self.save_checkpoint()
         except _rig_unavailable() as exc:
             return self._stop_for_rig(exc, bar)
+        except KeyboardInterrupt:
+            print(f"\nstopped at episode {c.episodes}; `--resume` continues from the last checkpoint "
+                  f"(every {cfg.checkpoint_every_episodes} episodes)", file=sys.stderr)
+            raise
         finally:
             if bar is not None:
                 bar.close()

@@ -102,7 +102,7 @@ def plot_run(run_dir: Path, window: int | None = None) -> Path:
         ax.plot(c.eval_steps / k, c.eval_reward, "o", color="tab:red", alpha=0.3, ms=3, label="per evaluation")
         ax.plot(c.eval_steps / k, rolling_mean(c.eval_reward, eval_window), color="tab:red", lw=2,
                 label=f"rolling mean ({eval_window} evaluations)")
-    ax.set_title("Evaluation reward (1 episode every 10 training episodes)")
+    ax.set_title("Evaluation reward (every 10 training episodes)")
     ax.set_ylabel("mean reward per step")
     for ax in axes:
         ax.set_xlabel("environment steps (thousands)")
