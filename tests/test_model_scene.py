@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from models import MODELS_DIR, SCENE_XML
+from twin.modelgen.params import GripperParams
 from twin.rig import JOINT_NAMES, RigConfig
 from twin.units import xl320_step_to_rad
 
@@ -91,7 +92,8 @@ def test_menagerie_conventions(model: mujoco.MjModel) -> None:
     assert opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     assert opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     assert opt.impratio == pytest.approx(10)
-    assert opt.timestep == pytest.approx(0.0025)
+    assert opt.timestep == pytest.approx(GripperParams.load()["simulation"]["timestep"])  # one place: the TOML
+    assert opt.timestep <= 0.005  # MuJoCo's usual range for contact-rich manipulation
     assert model.vis.quality.shadowsize == 0
     n_visual = n_collision = 0
     for g in range(model.ngeom):

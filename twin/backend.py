@@ -12,7 +12,6 @@ rig, simulated time in MuJoCo.
 from __future__ import annotations
 
 import abc
-import collections
 import importlib
 import logging
 from dataclasses import dataclass
@@ -147,9 +146,9 @@ class ServoBackend(Backend):
             return 0
         return max(2, int(np.ceil(self.rig.stall_window_s / self.rig.poll_interval_s)))
 
-    def _stalled(self, window: "collections.deque[NDArray[np.int64]]") -> bool:
-        reads = np.stack(window)
-        return bool((reads.max(axis=0) - reads.min(axis=0) <= self.rig.stall_motion_step).all())
+    def _stalled(self, earlier: NDArray[np.int64], present: NDArray[np.int64]) -> bool:
+        """No joint moved more than `stall_motion_step` between two reads one stall window apart."""
+        return bool((np.abs(present - earlier) <= self.rig.stall_motion_step).all())
 
     def _recover(self, fault: BackendFault) -> None:
         """Bring the rig back after a fault; raise RigUnavailableError if that is impossible."""
@@ -164,12 +163,13 @@ class ServoBackend(Backend):
         rig = self.rig
         lo, hi = goal - rig.goal_tolerance_step, goal + rig.goal_tolerance_step
         stall_polls = self.stall_window_polls
-        window: collections.deque[NDArray[np.int64]] = collections.deque(maxlen=max(stall_polls, 1))
         t0 = self._now_s()
         try:
             self._write_goal_steps(goal)
             self._goal_step = goal
             converged = False
+            polls = 0
+            checkpoint: NDArray[np.int64] | None = None
             while True:
                 present = self._read_joint_steps()
                 if ((present >= lo) & (present <= hi)).all():
@@ -177,10 +177,12 @@ class ServoBackend(Backend):
                     break
                 if self._now_s() - t0 >= rig.step_timeout_s or self._at_rest():
                     break
-                if stall_polls:
-                    window.append(present)
-                    if len(window) == stall_polls and self._stalled(window):
+                # The stall rule, checked once per window: compare with the read one window ago.
+                if stall_polls and polls % stall_polls == 0:
+                    if checkpoint is not None and self._stalled(checkpoint, present):
                         break
+                    checkpoint = present
+                polls += 1
                 self._wait_s(rig.poll_interval_s)
         except BackendFault as fault:
             log.warning("fault during a step: %s", fault)

@@ -37,8 +37,8 @@ class RigConfig:
     goal_tolerance_step: int = 10  # a step ends when every joint is this close to its goal...
     step_timeout_s: float = 2.0  # ...or after this long
     poll_interval_s: float = 0.01  # how often a step re-reads positions while waiting
-    # A step also ends once no joint has moved more than `stall_motion_step` over the last
-    # `stall_window_s` (a finger pressing on the valve: waiting the full timeout changes nothing).
+    # A step also ends once no joint has moved more than `stall_motion_step` between two reads
+    # `stall_window_s` apart (a finger pressing on the valve: waiting the full timeout changes nothing).
     # The window is long enough that a joint moving at the speed limit covers several steps in it.
     # stall_window_s = 0 restores the lab's plain rule (within tolerance, or the timeout).
     stall_window_s: float = 0.05
