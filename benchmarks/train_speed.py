@@ -7,7 +7,8 @@ For each algorithm, in one run of this script:
   2. a plain TorchRL loop on the same env: TorchRL ReplayBuffer (LazyTensorStorage) sampled once
      per update, TD3Loss/DDPGLoss/SACLoss, torch.optim.Adam, SoftUpdate -- the straightforward
      way to write it -- and the speed ratio of (1) against (2);
-  3. the projected wall time of the paper's full 60,000-step run from the measured rates.
+  3. the projected wall time of the paper's full 60,000-step run from the measured rates (the env
+     part is early training's: steps get costlier once the policy pushes the valve).
 Updates-only rates on synthetic batches (no env) are printed too, for both paths.
 
     .venv/bin/python benchmarks/train_speed.py [--algos td3,ddpg,sac] [--steps 300] [--threads 1]
@@ -179,6 +180,7 @@ def main() -> None:
             u_plain = updates_only(algo, "torchrl", 15, threads)
             step_s = 1.0 / fused["env_steps_per_s"]
             projected = projected_full_run_s(fused["env_s_per_step"], step_s)
+            non_env_s = (PAPER_STEPS - PAPER_EXPLORATION) * (step_s - fused["env_s_per_step"])
             out[f"{algo}/threads={threads}"] = {"fused": fused, "plain_torchrl": plain,
                                                 "updates_only": {"fused": u_fused, "torchrl": u_plain},
                                                 "projected_60k_run_s": projected}
@@ -193,8 +195,9 @@ def main() -> None:
                   f"in the loop, {fused['env_steps_per_s'] / plain['env_steps_per_s']:.2f}x env steps/s")
             print(f"{'updates only (no env)':27s} fused {u_fused:.1f}/s, TorchRL loss modules {u_plain:.1f}/s "
                   f"({u_fused / u_plain:.2f}x)")
-            print(f"{'projected 60k-step run':27s} {projected / 60:.1f} min "
-                  f"(env {fused['env_s_per_step'] * 1e3:.1f} ms/step of {step_s * 1e3:.1f} ms/step)")
+            print(f"{'projected 60k-step run':27s} {projected / 60:.1f} min at these rates: training side "
+                  f"{non_env_s / 60:.1f} min + env {fused['env_s_per_step'] * 1e3:.1f} ms/step. The env cost is "
+                  "early-training's; it grows once the policy pushes the valve (see a full run's summary.json)")
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
 
