@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 train: $(STAMP)
-	$(BIN)/gripper-twin train --algo td3 --task 90 --backend sim --steps 3000 --run-dir runs/quickstart
+	$(BIN)/gripper-twin train --algo td3 --task 90 --backend sim --steps 10000 --run-dir runs/quickstart --resume
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
