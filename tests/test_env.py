@@ -94,7 +94,17 @@ def test_gymnasium_ids_pass_the_checker():
 
     for task in twin.TASKS.values():
         env = gym.make(task.gym_id)
-        check_env(env.unwrapped, skip_render_check=True)
+        check_env(env.unwrapped)
         obs, info = env.reset(seed=3)
         assert obs.shape == (19,) and "goal_angle_deg" in info
         env.close()
+
+
+def test_gymnasium_rgb_array_render():
+    import gymnasium as gym
+
+    env = gym.make("GripperTwin/Valve90-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.std() > 5  # a picture, not a blank
+    env.close()

@@ -50,9 +50,12 @@ class ValveRotationGymEnv(gym.Env):
         return out.observation, out.reward, out.terminated, out.truncated, self._info(out)
 
     def render(self):
+        """An RGB frame of the twin when made with render_mode="rgb_array" (None otherwise)."""
+        if self.render_mode != "rgb_array":
+            return None
         sim = getattr(self.backend, "sim", None)
         if sim is None:
-            raise NotImplementedError("rendering needs the sim backend")
+            raise NotImplementedError("rendering needs the sim backend (the real rig has no camera here)")
         return sim.render()
 
     def close(self) -> None:
