@@ -200,3 +200,40 @@ def test_train_on_the_virtual_rig_through_the_real_backend(tmp_path: Path) -> No
     finally:
         rig.terminate()
         rig.wait(timeout=30)
+
+
+def _pids_running(fragment: str) -> list[int]:
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if fragment in cmdline and " train " in cmdline:
+                pids.append(int(proc.name))
+    return pids
+
+
+def test_sigterm_to_the_grid_stops_its_runs(tmp_path: Path) -> None:
+    """A stopped benchmark leaves no orphaned training process behind (each resumes later)."""
+    out = tmp_path / "grid"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "training.cli", "benchmark", "--algos", "td3", "--tasks", "90", "--seeds", "3",
+         "--steps", "100000", "--jobs", "1", "--out", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    run_dir = str(out / "td3-90-seed3")
+    try:
+        deadline = time.monotonic() + 60
+        while not _pids_running(run_dir) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert _pids_running(run_dir), "the grid never started its run"
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+        time.sleep(0.5)
+        assert _pids_running(run_dir) == []
+    finally:
+        proc.kill()
+        for pid in _pids_running(run_dir):
+            os.kill(pid, signal.SIGKILL)

@@ -12,11 +12,13 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -106,35 +108,58 @@ def run_grid(spec: GridSpec, out: Path, jobs: int | None = None, report_only: bo
               f"({jobs} at a time); logs in {out}/<run>/train.log", file=sys.stderr)
         running: list[tuple[str, subprocess.Popen, object]] = []
         queue = list(todo)
-        with tqdm(total=len(todo), unit="run", desc="benchmark") as bar:
-            while queue or running:
-                while queue and len(running) < jobs:
-                    a, t, s = queue.pop(0)
-                    run_dir = out / run_name(a, t, s)
-                    run_dir.mkdir(parents=True, exist_ok=True)
-                    logf = open(run_dir / "train.log", "a")
-                    proc = subprocess.Popen(_command(spec, a, t, s, run_dir, threads), stdout=logf,
-                                            stderr=subprocess.STDOUT, cwd=Path.cwd())
-                    running.append((run_name(a, t, s), proc, logf))
-                time.sleep(1.0)
-                still = []
-                for name, proc, logf in running:
-                    if proc.poll() is None:
-                        still.append((name, proc, logf))
-                        continue
-                    logf.close()
-                    if proc.returncode != 0:
-                        failed.append(name)
-                        log.error("run %s failed (exit %d); see %s", name, proc.returncode, out / name / "train.log")
-                    bar.update(1)
-                    bar.set_postfix(failed=len(failed))
-                running = still
+
+        def _stop(signum: int, frame: object) -> None:
+            raise SystemExit(128 + signum)
+
+        previous = signal.signal(signal.SIGTERM, _stop)
+        try:
+            with tqdm(total=len(todo), unit="run", desc="benchmark") as bar:
+                _drive(queue, running, failed, bar, spec, out, jobs, threads)
+        finally:
+            # Stopped (Ctrl-C, SIGTERM): stop the runs too; each resumes from its last checkpoint.
+            for name, proc, logf in running:
+                if proc.poll() is None:
+                    proc.terminate()
+                    try:
+                        proc.wait(timeout=30)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                logf.close()
+            signal.signal(signal.SIGTERM, previous)
     write_report(spec, out)
     if failed:
         print(f"benchmark: {len(failed)} run(s) failed: {', '.join(failed)}; rerun the same command to resume them",
               file=sys.stderr)
         return 1
     return 0
+
+
+def _drive(queue: list, running: list, failed: list[str], bar: Any, spec: "GridSpec", out: Path,
+           jobs: int, threads: int) -> None:
+    """Keep `jobs` runs going until the queue is empty; `running` is updated in place."""
+    while queue or running:
+        while queue and len(running) < jobs:
+            a, t, s = queue.pop(0)
+            run_dir = out / run_name(a, t, s)
+            run_dir.mkdir(parents=True, exist_ok=True)
+            logf = open(run_dir / "train.log", "a")
+            proc = subprocess.Popen(_command(spec, a, t, s, run_dir, threads), stdout=logf,
+                                    stderr=subprocess.STDOUT, cwd=Path.cwd())
+            running.append((run_name(a, t, s), proc, logf))
+        time.sleep(1.0)
+        still = []
+        for name, proc, logf in running:
+            if proc.poll() is None:
+                still.append((name, proc, logf))
+                continue
+            logf.close()
+            if proc.returncode != 0:
+                failed.append(name)
+                log.error("run %s failed (exit %d); see %s", name, proc.returncode, out / name / "train.log")
+            bar.update(1)
+            bar.set_postfix(failed=len(failed))
+        running[:] = still
 
 
 def collect(spec: GridSpec, out: Path) -> dict[tuple[str, str], list[tuple[int, float]]]:
