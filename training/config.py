@@ -18,6 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from twin.episode import DEFAULT_MAX_EPISODE_STEPS
+from twin.reward import DEFAULT_EPS_DEG
+
 ALGOS = ("td3", "ddpg", "sac")
 IMPLS = ("fused", "torchrl")
 CRITIC_LOSSES = ("l2", "smooth_l1")
@@ -104,8 +107,8 @@ class TrainConfig:
     seed: int = 10
     total_steps: int = 60_000
     exploration_steps: int = 1_000
-    max_episode_steps: int = 50
-    eps_deg: float = 5.0
+    max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS  # the paper's 50, defined once in twin
+    eps_deg: float = DEFAULT_EPS_DEG  # the lab's 5 deg, defined once in twin
     actor_lr: float = 1e-4
     critic_lr: float = 1e-3
     batch_size: int = 32
