@@ -12,7 +12,7 @@ import torch
 
 from training.agents import make_agent
 from training.config import TrainConfig
-from training.fused import FusedAgent, FusedSAC, FusedTD3
+from training.fused import FusedAgent, FusedSAC, FusedTD3, flush_denormals
 from training.replay import split_rows
 from training.torchrl_agents import TorchRLAgent, linears
 
@@ -258,3 +258,63 @@ def test_td3_actor_is_delayed() -> None:
     assert torch.equal(agent.actor.data, actor0) and torch.equal(agent.critic_target, target0)
     agent.update(_rows(3, n=1))  # update 2: actor and targets move
     assert not torch.equal(agent.actor.data, actor0) and not torch.equal(agent.critic_target, target0)
+
+
+# --- how the fused path executes: grouped targets, flushed denormals --------------------------------
+@pytest.mark.parametrize("algo", ["td3", "ddpg"])
+@pytest.mark.parametrize("phase", [0, 1])
+def test_grouped_targets_equal_one_update_at_a_time(algo: str, phase: int) -> None:
+    """G batches in one call (targets of updates sharing the target networks computed together)
+    leave the same parameters as G calls of one batch each, starting on either side of an actor
+    update. A large tau makes a target computed after the wrong soft update visible."""
+    torch.manual_seed(5)
+    grouped = make_agent(_cfg(algo, tau=0.3), OBS, ACT)
+    torch.manual_seed(5)
+    single = make_agent(_cfg(algo, tau=0.3), OBS, ACT)
+    noise = (torch.randn(G + 1, B, ACT) * 0.2).clamp(-0.5, 0.5)
+    for agent in (grouped, single):
+        agent.critic_target.add_(0.05)
+        for _ in range(phase):
+            agent._noise = lambda g, b: noise[G:]  # type: ignore[method-assign]
+            agent.update(_rows(8, n=1))
+    rows = _rows(9)
+    grouped._noise = lambda g, b: noise[:G]  # type: ignore[method-assign]
+    grouped.update(rows)
+    for i in range(G):
+        single._noise = lambda g, b, i=i: noise[i : i + 1]  # type: ignore[method-assign]
+        single.update(rows[i : i + 1])
+    assert grouped.n_updates == single.n_updates == G + phase
+    for name in ("actor", "critic"):
+        torch.testing.assert_close(getattr(grouped, name).data, getattr(single, name).data, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(grouped.critic_target, single.critic_target, rtol=1e-5, atol=1e-7)
+
+
+def test_flush_denormals_is_scoped() -> None:
+    tiny = torch.tensor([1e-39])  # a denormal float32
+    assert float(tiny * 1.0) != 0.0
+    with flush_denormals():
+        if torch.backends.cpu.get_cpu_capability() != "DEFAULT":  # x86 with SSE: DAZ/FTZ available
+            assert float(tiny * 1.0) == 0.0
+    assert float(tiny * 1.0) != 0.0, "the physics and everything else must keep IEEE denormals"
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_denormal_optimiser_state_leaves_parameters_unchanged(algo: str) -> None:
+    """Late in a run most Adam moments are denormal; flushing them changes no parameter."""
+    torch.manual_seed(6)
+    a = make_agent(_cfg(algo), OBS, ACT)
+    a.update(_rows(10))
+    torch.manual_seed(6)
+    b = make_agent(_cfg(algo), OBS, ACT)
+    b.load_state_dict(a.state_dict())
+    for agent in (a, b):
+        for opt in (agent.actor_opt, agent.critic_opt):
+            half = opt.exp_avg.numel() // 2
+            opt.exp_avg[:half] = 3e-39
+            opt.exp_avg_sq[:half] = 2e-39
+    rows = _rows(11)
+    a.update(rows)  # flushed
+    with torch.no_grad():
+        b._update(rows)  # IEEE denormals
+    assert torch.equal(a.actor.data, b.actor.data) and torch.equal(a.critic.data, b.critic.data)
+    assert not torch.equal(a.critic_opt.exp_avg, b.critic_opt.exp_avg), "the flush did not happen"

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +34,18 @@ CRITIC_LOSSES = ("l2", "smooth_l1")
 # gamma 0.99, tau 0.005, automatic entropy tuning with target entropy -|A| = -9, alpha lr 3e-4,
 # initial alpha 1 (TorchRL's SACLoss default), MSE critic loss, target critics only, tanh-squashed
 # Gaussian with TorchRL's default scale mapping (NormalParamExtractor: biased softplus, bias 1.0).
+MAX_DEFAULT_THREADS = 2  # 256-wide layers at batch 32 gain little beyond two (benchmarks/train_speed.py)
+
+
+def default_num_threads() -> int:
+    """Torch threads for one run: the cores this process may use, at most MAX_DEFAULT_THREADS."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(MAX_DEFAULT_THREADS, cores))
+
+
 ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
     "td3": {
         "exploration_noise": 0.1,
@@ -93,7 +106,7 @@ SOURCES: dict[str, str] = {
     "target_entropy": "SAC paper: -|A|",
     "sac_scale_mapping": "TorchRL NormalParamExtractor default",
     "impl": "'fused': lean update path proven equal to TorchRL's loss modules (tests/test_train_agents.py)",
-    "num_threads": "measured on 2 cores by benchmarks/train_speed.py",
+    "num_threads": "the cores available, at most 2 (benchmarks/train_speed.py --threads 1,2 on 2 cores)",
 }
 
 
@@ -132,7 +145,7 @@ class TrainConfig:
     sac_scale_mapping: str = "biased_softplus_1.0"
     sac_scale_lb: float = 1e-4
     impl: str = "fused"
-    num_threads: int = 1
+    num_threads: int = field(default_factory=default_num_threads)
     checkpoint_every_episodes: int = 5
     rolling_window_episodes: int = 20
     backend_options: dict[str, Any] = field(default_factory=dict)

@@ -13,12 +13,21 @@ overhead (autograd graph, TensorDict plumbing, Python optimiser loops) costs mor
 - gradients are written by hand (matmul + ReLU mask via `threshold_backward`) straight into the
   flat gradient buffer: no autograd graph, no zero_grad; target values run without any graph;
 - only the TD3 actor loss's critic 1 is evaluated for the actor update (TorchRL evaluates both and
-  keeps the first); SAC's tanh-Gaussian head is differentiated by hand too (autograd for other scale mappings).
+  keeps the first); SAC's tanh-Gaussian head is differentiated by hand too (autograd for other scale mappings);
+- TD3/DDPG target values that share the same target networks (the updates between two actor
+  updates) are computed in one pass over their stacked batches: row for row the same numbers;
+- updates run with denormal floats flushed to zero (`flush_denormals`). Over a long run more than
+  half of Adam's moment estimates decay into the denormal range (units whose gradient is 0: a dead
+  ReLU), where x86 arithmetic is many times slower. A flushed value is < 1.2e-38; the parameter step
+  it would have made is < 1e-30, which no float32 parameter of magnitude > 1e-23 can register, so
+  the parameters follow the same trajectory (tests/test_train_agents.py checks it).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,6 +43,20 @@ from training.timing import Timer
 
 _LOG_SQRT_2PI = math.log(math.sqrt(2.0 * math.pi))
 _LOG2 = math.log(2.0)
+
+
+@contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Denormal floats read and written as zero (x86 DAZ/FTZ) inside the block, on this thread.
+
+    Scoped to the update: the physics and everything else run with the default IEEE behaviour.
+    """
+    supported = torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if supported:
+            torch.set_flush_denormal(False)
 
 
 # --- flat parameters and their optimiser ------------------------------------------------------------
@@ -280,6 +303,10 @@ class FusedAgent:
 
     @torch.no_grad()
     def update(self, rows: torch.Tensor) -> None:
+        with flush_denormals():
+            self._update(rows)
+
+    def _update(self, rows: torch.Tensor) -> None:
         raise NotImplementedError
 
     # state ----------------------------------------------------------------------------------
@@ -334,7 +361,10 @@ class FusedTD3(FusedAgent):
 
     def _critic_grads(self, sa, r, s2, notdone, noise) -> torch.Tensor:
         """Gradient of TorchRL's value_loss into self.critic.grad; returns pred - target."""
-        y = self._target(r, s2, notdone, noise)
+        return self._critic_grads_to(sa, self._target(r, s2, notdone, noise))
+
+    def _critic_grads_to(self, sa: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The same, for target values `y` computed beforehand."""
         q, acts = mlp_forward(self.critic_spec, self.critic.p, sa)
         diff = q - y
         mlp_backward(self.critic_spec, self.critic.p, self.critic.g, acts,
@@ -379,8 +409,15 @@ class FusedTD3(FusedAgent):
     def last_losses(self, value: dict) -> None:  # the base class initialises it
         self._last_diff, self._last_q, self._dq = None, None, {}
 
-    @torch.no_grad()
-    def update(self, rows: torch.Tensor) -> None:
+    def _group_targets(self, r, s2, notdone, noise, i: int, k: int) -> torch.Tensor:
+        """Target values of updates i .. i+k-1, which share the target networks, in one pass."""
+        b = r.shape[1]
+        y = self._target(r[i : i + k].reshape(k * b, 1), s2[i : i + k].reshape(k * b, -1),
+                         notdone[i : i + k].reshape(k * b, 1),
+                         None if noise is None else noise[i : i + k].reshape(k * b, -1))
+        return y.view(k, b, 1)
+
+    def _update(self, rows: torch.Tensor) -> None:
         o, a = self.obs_dim, self.act_dim
         n_batches, b = rows.shape[0], rows.shape[1]
         sa = rows[..., : o + a]  # observation | action: the critic's input, as stored
@@ -390,9 +427,15 @@ class FusedTD3(FusedAgent):
         noise = self._noise(n_batches, b) if self.cfg.policy_noise else None
         t = self.timer
         delay = self.cfg.policy_delay
+        y, y_start = None, 0
         for i in range(n_batches):
             t0 = t.now()
-            self._last_diff = self._critic_grads(sa[i], r[i], s2[i], notdone[i], None if noise is None else noise[i])
+            if y is None or i - y_start >= y.shape[0]:
+                # The target networks move only with an actor update: every update up to and
+                # including the next one (count divisible by the delay) sees the same targets.
+                k = min(delay - self.n_updates % delay, n_batches - i)
+                y, y_start = self._group_targets(r, s2, notdone, noise, i, k), i
+            self._last_diff = self._critic_grads_to(sa[i], y[i - y_start])
             t1 = t.now()
             self.critic_opt.step()
             self.n_updates += 1
@@ -528,8 +571,7 @@ class FusedSAC(FusedAgent):
         """Standard normal draws: [0] for the next-state actions, [1] for the actor loss's actions."""
         return torch.randn(2, g, b, self.act_dim, generator=self.gen)
 
-    @torch.no_grad()
-    def update(self, rows: torch.Tensor) -> None:
+    def _update(self, rows: torch.Tensor) -> None:
         from training.replay import split_rows
 
         s, a, r, s2, term = split_rows(rows, self.obs_dim, self.act_dim)

@@ -163,7 +163,10 @@ class ServoBackend(Backend):
         rig = self.rig
         lo, hi = goal - rig.goal_tolerance_step, goal + rig.goal_tolerance_step
         stall_polls = self.stall_window_polls
-        t0 = self._now_s()
+        # The loop runs every poll (~150 per environment step): its calls are bound once here.
+        read, now, wait, at_rest = self._read_joint_steps, self._now_s, self._wait_s, self._at_rest
+        timeout_s, poll_s = rig.step_timeout_s, rig.poll_interval_s
+        t0 = now()
         try:
             self._write_goal_steps(goal)
             self._goal_step = goal
@@ -171,11 +174,11 @@ class ServoBackend(Backend):
             polls = 0
             checkpoint: NDArray[np.int64] | None = None
             while True:
-                present = self._read_joint_steps()
+                present = read()
                 if ((present >= lo) & (present <= hi)).all():
                     converged = True
                     break
-                if self._now_s() - t0 >= rig.step_timeout_s or self._at_rest():
+                if now() - t0 >= timeout_s or at_rest():
                     break
                 # The stall rule, checked once per window: compare with the read one window ago.
                 if stall_polls and polls % stall_polls == 0:
@@ -183,7 +186,7 @@ class ServoBackend(Backend):
                         break
                     checkpoint = present
                 polls += 1
-                self._wait_s(rig.poll_interval_s)
+                wait(poll_s)
         except BackendFault as fault:
             log.warning("fault during a step: %s", fault)
             self._recover(fault)
