@@ -156,9 +156,11 @@ def test_grid_table_in_the_papers_layout(tmp_path: Path) -> None:
     md = (tmp_path / "success_table.md").read_text()
     assert "| Algorithm | 90 | 30-330 |" in md
     assert "| TD3 | 0.80 ± 0.14 [0.70-0.90], n=2 (paper 1.00) | - (paper 0.93) |" in md
-    assert "| SAC | - (paper 0.88) | 0.20 ± 0.00 [0.20-0.20], n=1 (paper 0.55) |" in md
+    assert "| SAC | - (paper 0.88) | 0.20, n=1 (paper 0.55) |" in md  # one seed: no spread claimed
     csv_rows = read_csv(tmp_path / "success_table.csv")
     assert {(r["algo"], r["task"], r["n_seeds"]) for r in csv_rows} >= {("td3", "90", "2"), ("sac", "30-330", "1")}
+    one_seed = next(r for r in csv_rows if (r["algo"], r["task"]) == ("sac", "30-330"))
+    assert one_seed["std"] == "" and one_seed["mean"] == "0.2000"
     assert (tmp_path / "learning_curves_grid.png").stat().st_size > 20_000
     assert len(find_runs(tmp_path)) == 3
     # finished runs are skipped: nothing is started, the report is rebuilt

@@ -184,8 +184,8 @@ def write_report(spec: GridSpec, out: Path) -> None:
     md = [
         "# Success rate of the final policies (final test: 20 episodes of 50 steps)",
         "",
-        "Twin (sim): mean ± standard deviation over seeds [min-max], n seeds; paper: the real rig "
-        "(../shared/FACTS.md). Empty: no finished run.",
+        "Twin (sim): mean ± standard deviation over seeds [min-max], n seeds (one seed: its value, "
+        "no spread); paper: the real rig (../shared/FACTS.md). Empty: no finished run.",
         "",
         "| Algorithm | " + " | ".join(tasks) + " |",
         "|---|" + "---|" * len(tasks),
@@ -197,11 +197,15 @@ def write_report(spec: GridSpec, out: Path) -> None:
             seeds = [s for s, _ in results.get((a, t), [])]
             ref = paper_success(a, t)
             ref_txt = "n/a" if ref is None else f"{ref:.2f}"
-            if vals:
-                m, sd = float(np.mean(vals)), float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+            if len(vals) > 1:
+                m, sd = float(np.mean(vals)), float(np.std(vals, ddof=1))
                 cells.append(f"{m:.2f} ± {sd:.2f} [{min(vals):.2f}-{max(vals):.2f}], n={len(vals)} (paper {ref_txt})")
                 rows.append(f"{a},{t},{len(vals)},{' '.join(map(str, seeds))},{m:.4f},{sd:.4f},{min(vals):.4f},"
                             f"{max(vals):.4f},{'' if ref is None else ref}")
+            elif vals:  # one seed has no spread to report: a standard deviation of 0 would claim one
+                cells.append(f"{vals[0]:.2f}, n=1 (paper {ref_txt})")
+                rows.append(f"{a},{t},1,{seeds[0]},{vals[0]:.4f},,{vals[0]:.4f},{vals[0]:.4f},"
+                            f"{'' if ref is None else ref}")
             else:
                 cells.append(f"- (paper {ref_txt})")
                 rows.append(f"{a},{t},0,,,,,,{'' if ref is None else ref}")
