@@ -37,13 +37,17 @@ CRITIC_LOSSES = ("l2", "smooth_l1")
 MAX_DEFAULT_THREADS = 2  # 256-wide layers at batch 32 gain little beyond two (benchmarks/train_speed.py)
 
 
+def available_cores() -> int:
+    """The cores this process may use (its CPU affinity where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def default_num_threads() -> int:
     """Torch threads for one run: the cores this process may use, at most MAX_DEFAULT_THREADS."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(MAX_DEFAULT_THREADS, cores))
+    return min(MAX_DEFAULT_THREADS, available_cores())
 
 
 ALGO_DEFAULTS: dict[str, dict[str, Any]] = {

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import signal
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from training.config import available_cores
 from training.io import atomic_write_text
 from training.paper import ALGO_LABELS, ALGO_ORDER, TASK_ORDER, paper_success
 
@@ -99,8 +99,9 @@ def run_grid(spec: GridSpec, out: Path, jobs: int | None = None, report_only: bo
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = max(1, jobs or os.cpu_count() or 1)
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    cores = available_cores()
+    jobs = max(1, jobs or cores)
+    threads = max(1, cores // jobs)
     todo = [(a, t, s) for a, t, s in spec.runs() if not is_finished(out / run_name(a, t, s), spec.steps)]
     failed: list[str] = []
     if not report_only and todo:
@@ -197,14 +198,14 @@ def write_report(spec: GridSpec, out: Path) -> None:
             seeds = [s for s, _ in results.get((a, t), [])]
             ref = paper_success(a, t)
             ref_txt = "n/a" if ref is None else f"{ref:.2f}"
-            if len(vals) > 1:
-                m, sd = float(np.mean(vals)), float(np.std(vals, ddof=1))
-                cells.append(f"{m:.2f} ± {sd:.2f} [{min(vals):.2f}-{max(vals):.2f}], n={len(vals)} (paper {ref_txt})")
-                rows.append(f"{a},{t},{len(vals)},{' '.join(map(str, seeds))},{m:.4f},{sd:.4f},{min(vals):.4f},"
-                            f"{max(vals):.4f},{'' if ref is None else ref}")
-            elif vals:  # one seed has no spread to report: a standard deviation of 0 would claim one
-                cells.append(f"{vals[0]:.2f}, n=1 (paper {ref_txt})")
-                rows.append(f"{a},{t},1,{seeds[0]},{vals[0]:.4f},,{vals[0]:.4f},{vals[0]:.4f},"
+            if vals:
+                m = float(np.mean(vals))
+                # One seed has no spread to report: a standard deviation of 0 would claim one.
+                sd = float(np.std(vals, ddof=1)) if len(vals) > 1 else None
+                spread = "" if sd is None else f" ± {sd:.2f} [{min(vals):.2f}-{max(vals):.2f}]"
+                cells.append(f"{m:.2f}{spread}, n={len(vals)} (paper {ref_txt})")
+                rows.append(f"{a},{t},{len(vals)},{' '.join(map(str, seeds))},{m:.4f},"
+                            f"{'' if sd is None else f'{sd:.4f}'},{min(vals):.4f},{max(vals):.4f},"
                             f"{'' if ref is None else ref}")
             else:
                 cells.append(f"- (paper {ref_txt})")
