@@ -58,6 +58,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: the cores available, at most 2)")
     p.add_argument("--impl", choices=IMPLS, default=None, help="update path: fused (default) or torchrl")
+    p.add_argument("--no-overlap", dest="overlap", action="store_const", const=False, default=None,
+                   help="run each env step and its updates one after the other (the results are the same; "
+                        "slower in sim)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (logs only)")
     p.set_defaults(handler=cmd_train)
 
@@ -90,7 +93,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     values: dict[str, Any] = load_overrides(args.config)
     for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("steps", "total_steps"),
-                     ("seed", "seed"), ("threads", "num_threads"), ("impl", "impl")):
+                     ("seed", "seed"), ("threads", "num_threads"), ("impl", "impl"),
+                     ("overlap", "overlap_env")):
         v = getattr(args, arg, None)
         if v is not None:
             values[key] = v
@@ -115,7 +119,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         saved = TrainConfig.read(run_dir / "config.json")
         values = saved.to_dict()
         for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("seed", "seed"),
-                         ("impl", "impl"), ("steps", "total_steps"), ("threads", "num_threads")):
+                         ("impl", "impl"), ("steps", "total_steps"), ("threads", "num_threads"),
+                         ("overlap", "overlap_env")):
             v = getattr(args, arg, None)
             if v is not None:
                 values[key] = v

@@ -111,6 +111,8 @@ SOURCES: dict[str, str] = {
     "sac_scale_mapping": "TorchRL NormalParamExtractor default",
     "impl": "'fused': lean update path proven equal to TorchRL's loss modules (tests/test_train_agents.py)",
     "num_threads": "the cores available, at most 2 (benchmarks/train_speed.py --threads 1,2 on 2 cores)",
+    "overlap_env": "run each env step beside the previous data's updates where that computes the same "
+                   "(a step that cannot fault, no sampled row is the new one); results are bit-identical",
 }
 
 
@@ -150,6 +152,7 @@ class TrainConfig:
     sac_scale_lb: float = 1e-4
     impl: str = "fused"
     num_threads: int = field(default_factory=default_num_threads)
+    overlap_env: bool = True
     checkpoint_every_episodes: int = 5
     rolling_window_episodes: int = 20
     backend_options: dict[str, Any] = field(default_factory=dict)
@@ -186,6 +189,8 @@ class TrainConfig:
         for name in ("exploration_steps", "eval_episodes", "final_test_steps"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not isinstance(self.overlap_env, bool):
+            raise ValueError(f"overlap_env must be true or false, got {self.overlap_env!r}")
         if not all(h >= 1 for h in self.hidden_sizes) or not self.hidden_sizes:
             raise ValueError(f"hidden_sizes must be positive layer widths, got {self.hidden_sizes}")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:

@@ -34,7 +34,7 @@ import torch
 
 from training import checkpoint as ckpt
 from training.agents import Agent, make_agent
-from training.config import TrainConfig
+from training.config import TrainConfig, available_cores
 from training.io import CsvLog, atomic_write_text, read_csv
 from training.replay import ReplayBuffer
 from training.timing import Timer
@@ -169,6 +169,8 @@ class Trainer:
         self.env: Any = None
         self.final: dict[str, Any] | None = None
         self._episode_steps_in_flight: int | None = None  # total steps when the training episode began
+        self._overlap = False  # env steps beside the updates (set in _build, see _make_env)
+        self.update_threads = self.cfg.num_threads
 
     # --- set-up -------------------------------------------------------------------------------
     def _prepare_dir(self) -> dict[str, Any] | None:
@@ -183,8 +185,9 @@ class Trainer:
             saved = TrainConfig.read(self.paths.config).resolved()
             mine = self.cfg.to_dict()
             theirs = saved.to_dict()
-            # total_steps may grow on resume (to extend a run); threads and the port are machine settings
-            ignore = {"total_steps", "num_threads", "backend_options"}
+            # total_steps may grow on resume (to extend a run); threads, the port and the overlap of env
+            # and updates are machine settings (the overlap computes the same)
+            ignore = {"total_steps", "num_threads", "backend_options", "overlap_env"}
             diff = {k: (theirs[k], mine[k]) for k in mine if k not in ignore and mine[k] != theirs[k]}
             if diff:
                 detail = ", ".join(f"{k}: run has {a!r}, asked {b!r}" for k, (a, b) in diff.items())
@@ -203,9 +206,10 @@ class Trainer:
 
     def _build(self, payload: dict[str, Any] | None) -> None:
         cfg = self.cfg
-        torch.set_num_threads(cfg.num_threads)
         torch.manual_seed(cfg.seed)  # initial weights (and TorchRL's own draws for impl=torchrl)
-        self.env = self.env_factory(cfg, self.paths.faults)
+        self.env, self._overlap = self._make_env()
+        self.update_threads = self._update_threads()
+        torch.set_num_threads(self.update_threads)
         obs_dim = int(self.env.observation_spec["observation"].shape[-1])
         act_dim = int(self.env.action_spec.shape[-1])
         self.obs_dim, self.act_dim = obs_dim, act_dim
@@ -219,6 +223,28 @@ class Trainer:
         else:
             self.train_log.truncate_to(0)
             self.eval_log.truncate_to(0)
+
+    def _make_env(self) -> tuple[Any, bool]:
+        """The env, and whether its steps run beside the updates (training.env_worker): asked for
+        (overlap_env), the run's own env (the default factory) and a backend whose steps cannot
+        fault, since a faulted step is followed by no updates and that is only known once it ended."""
+        cfg = self.cfg
+        if cfg.overlap_env and self.env_factory is default_env_factory:
+            from twin.backend import load_backend_class
+
+            if not load_backend_class(cfg.backend).steps_may_fault:
+                from training.env_worker import EnvProcess
+
+                return EnvProcess(cfg), True
+            log.info("env steps and updates run one after the other: the %s backend's steps can fault",
+                     cfg.backend)
+        return self.env_factory(cfg, self.paths.faults), False
+
+    def _update_threads(self) -> int:
+        """Torch threads for the updates: num_threads, less the core the env worker steps on."""
+        if not self._overlap:
+            return self.cfg.num_threads
+        return max(1, min(self.cfg.num_threads, available_cores() - 1))
 
     def _restore(self, payload: dict[str, Any]) -> None:
         self.agent.load_state_dict(payload["agent"])
@@ -271,16 +297,28 @@ class Trainer:
             else:
                 action = agent.act(obs, explore=explore)
             t1 = timer.now()
-            td["action"] = action
-            td = self.env.step(td)
-            nxt = td["next"]
-            t2 = timer.now()
             timer.add("acting", t1 - t0)
-            timer.add("env", t2 - t1)
+            td["action"] = action
+            # This step's updates, drawn now where they can run beside the env step (see _make_env)
+            idx, updated = None, False
+            if learn and self._overlap and self.counters.total_steps + 1 > cfg.exploration_steps:
+                idx = buf.draw(cfg.updates_per_step * cfg.batch_size, ahead=1)
+            if idx is not None and not bool((idx == buf.next_row).any()):
+                rows = buf.gather(idx, cfg.updates_per_step)
+                timer.add("sampling", timer.now() - t1)
+                td = self._step_beside_updates(td, rows)
+                idx, updated = None, True
+            else:
+                td = self.env.step(td)
+                timer.add("env", timer.now() - t1)
+            nxt = td["next"]
             res.length += 1
             if learn:
                 self.counters.total_steps += 1
             if bool(nxt["fault"]):
+                if updated:
+                    raise RuntimeError("a step faulted on a backend that declares steps_may_fault = False; "
+                                       "its updates have run: set steps_may_fault = True on that backend")
                 res.fault = True
                 if learn:
                     removed = buf.rollback_episode()
@@ -296,9 +334,10 @@ class Trainer:
             if learn:
                 next_obs = nxt["observation"]
                 buf.add(obs, action, reward, next_obs, bool(nxt["terminated"]))
-                if self.counters.total_steps > cfg.exploration_steps:
+                if self.counters.total_steps > cfg.exploration_steps and (idx is not None or not self._overlap):
                     t3 = timer.now()
-                    rows = buf.sample(cfg.updates_per_step, cfg.batch_size)
+                    rows = (buf.gather(idx, cfg.updates_per_step) if idx is not None
+                            else buf.sample(cfg.updates_per_step, cfg.batch_size))
                     t4 = timer.now()
                     agent.update(rows)
                     timer.add("sampling", t4 - t3)
@@ -313,6 +352,25 @@ class Trainer:
             buf.end_episode()
             self._episode_steps_in_flight = None
         return res
+
+    def _step_beside_updates(self, td: Any, rows: torch.Tensor) -> Any:
+        """Step the env in its worker process while this one runs the G updates on `rows`.
+
+        Exact: `rows` hold none of the transition being made (checked by the caller), so the
+        updates read the same data, in the same order, with the same generators, as when they
+        follow the step; the next action waits for both.
+        """
+        timer = self.timer
+        self.env.step_send(td)
+        t0 = timer.now()
+        self.agent.update(rows)
+        t1 = timer.now()
+        td = self.env.step_recv()  # raises what the step raised
+        timer.add("updates", t1 - t0)
+        timer.add("env", self.env.last_step_s)
+        timer.add("env_beside_updates", self.env.last_step_s)
+        timer.add("env_wait", timer.now() - t1)
+        return td
 
     def evaluate_now(self) -> None:
         """The paper's periodic evaluation: frozen deterministic policy, `eval_episodes` episodes."""
@@ -433,6 +491,8 @@ class Trainer:
                 "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
                 "time_breakdown_s": {k: round(v, 3) for k, v in sorted(breakdown.items())},
                 "num_threads": cfg.num_threads,
+                "update_threads": self.update_threads,
+                "env_beside_updates": self._overlap,
             },
             "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
             "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,

@@ -100,10 +100,25 @@ class ReplayBuffer:
     # sampling ---------------------------------------------------------------------------------
     def sample(self, n_batches: int, batch_size: int) -> torch.Tensor:
         """(n_batches, batch_size, width) rows drawn uniformly with replacement."""
-        if self.size == 0:
+        return self.gather(self.draw(n_batches * batch_size), n_batches)
+
+    def draw(self, n: int, ahead: int = 0) -> torch.Tensor:
+        """`n` row indices drawn uniformly with replacement over the filled rows, or (ahead=1) over
+        the rows as they will be once the next `add` has happened. The draw is the same whenever it
+        is made: only the buffer's generator and the row count enter it."""
+        size = min(self.size + ahead, self.capacity)
+        if size == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
-        idx = torch.randint(0, self.size, (n_batches * batch_size,), generator=self.gen)
-        return self._rows[idx].view(n_batches, batch_size, -1)
+        return torch.randint(0, size, (n,), generator=self.gen)
+
+    @property
+    def next_row(self) -> int:
+        """The row the next `add` writes (a new row, or the oldest one once the buffer is full)."""
+        return self.cursor
+
+    def gather(self, idx: torch.Tensor, n_batches: int) -> torch.Tensor:
+        """Rows `idx` as (n_batches, len(idx) // n_batches, width)."""
+        return self._rows[idx].view(n_batches, idx.numel() // n_batches, -1)
 
     def rows(self) -> torch.Tensor:
         return self._rows[: self.size]

@@ -59,6 +59,10 @@ class Backend(abc.ABC):
     """Move 9 joints to targets, read joints and valve, home, reset the valve. Angles in degrees."""
 
     rig: RigConfig
+    # Whether `move_joints` can report a fault (StepReport.fault). The real rig can; the sim's servo
+    # I/O is in memory and cannot. The training loop runs a step concurrently with the updates only
+    # where a step cannot fault (training.loop), since a faulted step must not be followed by updates.
+    steps_may_fault: bool = True
 
     @abc.abstractmethod
     def move_joints(self, targets_deg: ArrayLike) -> StepReport:

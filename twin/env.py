@@ -58,6 +58,11 @@ class ValveRotationEnv(EnvBase):
     def task(self) -> str:
         return self.config.task
 
+    @property
+    def steps_may_fault(self) -> bool:
+        """Whether a step can end its episode with a hardware fault (the backend's `steps_may_fault`)."""
+        return bool(self.backend.steps_may_fault)
+
     def _outcome_td(self, out: StepOutcome, with_reward: bool) -> TensorDictBase:
         data: dict[str, Any] = {
             "observation": torch.from_numpy(out.observation),

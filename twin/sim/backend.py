@@ -33,6 +33,7 @@ class SimBackend(ServoBackend):
     """
 
     OPTIONS: tuple[str, ...] = ()
+    steps_may_fault = False  # raw I/O is in memory: no lost packets, no error bits
 
     def __init__(self, rig: RigConfig | None = None, model_path: Path | str | None = None, **options: Any) -> None:
         unknown = set(options) - set(self.OPTIONS)

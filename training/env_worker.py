@@ -1,0 +1,159 @@
+"""The environment in a worker process, so that its steps run beside the gradient updates.
+
+The training loop's step is act -> env step -> store -> G updates, and the next action needs both
+the new observation and the updated policy. The G updates of a step read only rows drawn from the
+replay buffer; when none of them is the row this step will write (checked per step by the loop),
+they do not depend on the step at all and can run while it is simulated. In one process the two
+would fight over the GIL (the servo poll loop and the update's dispatch are both Python), so the
+env lives in a process of its own and the updates keep the main one.
+
+`EnvProcess` is a stand-in for the env with what the loop uses: `observation_spec`, `action_spec`,
+`set_seed`, `reset`, `step` and, for the overlap, `step_send` / `step_recv`. Everything it returns
+is what the same env returns in-process (the physics is deterministic and the child is built from
+the same config), which tests/test_train_loop.py checks run against run. Only backends whose steps
+cannot fault run here (`Backend.steps_may_fault`); the real rig stays in the main process, where
+its operator prompts and its serial port are.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import signal
+import time
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+log = logging.getLogger(__name__)
+
+START_TIMEOUT_S = 120.0  # importing torch, torchrl and mujoco and building the model in the child
+
+
+class EnvWorkerError(RuntimeError):
+    """The env worker process died or stopped answering."""
+
+
+def _as_arrays(td: TensorDictBase) -> dict[str, Any]:
+    return {k: v.numpy() for k, v in td.items()}
+
+
+def _serve(conn: Any, cfg_values: dict[str, Any]) -> None:
+    """The child: build the env from the run's config and answer commands until told to stop."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it closes us
+    torch.set_num_threads(1)
+    from training.config import TrainConfig
+    from training.loop import default_env_factory
+
+    try:
+        env = default_env_factory(TrainConfig.from_dict(cfg_values).resolved(), None)
+        conn.send(("ok", {"observation_spec": env.observation_spec, "action_spec": env.action_spec,
+                          "steps_may_fault": bool(getattr(env, "steps_may_fault", True))}))
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
+        conn.send(("error", exc))
+        return
+    state: TensorDictBase | None = None
+    while True:
+        try:
+            command, arg = conn.recv()
+        except (EOFError, OSError):  # the parent is gone (killed or closed)
+            break
+        try:
+            if command == "reset":
+                env.set_seed(arg)
+                state = env.reset()
+                reply: Any = _as_arrays(state)
+            elif command == "step":
+                if state is None:
+                    raise RuntimeError("step before reset")
+                t0 = time.perf_counter()
+                state["action"] = torch.from_numpy(arg)
+                state = env.step(state)["next"]
+                reply = (_as_arrays(state), time.perf_counter() - t0)
+            elif command == "close":
+                break
+            else:
+                raise ValueError(f"unknown env worker command {command!r}")
+            conn.send(("ok", reply))
+        except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
+            try:
+                conn.send(("error", exc))
+            except Exception:  # noqa: BLE001 - an exception that does not pickle
+                conn.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
+    try:
+        env.close()
+    finally:
+        conn.close()
+
+
+class EnvProcess:
+    """The env of `cfg` (built by `training.loop.default_env_factory`) in a spawned process."""
+
+    def __init__(self, cfg: Any) -> None:
+        ctx = mp.get_context("spawn")  # fork would copy the parent's torch thread pool and locks
+        self._conn, child_conn = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child_conn, cfg.to_dict()), name="gripper-twin-env",
+                                 daemon=True)
+        self._proc.start()
+        child_conn.close()
+        self._in_flight: TensorDictBase | None = None
+        self.last_step_s = 0.0
+        info = self._reply(START_TIMEOUT_S)
+        self.observation_spec = info["observation_spec"]
+        self.action_spec = info["action_spec"]
+        self.steps_may_fault: bool = info["steps_may_fault"]
+        self._seed: int | None = None
+
+    def _reply(self, timeout_s: float | None = None) -> Any:
+        try:
+            if timeout_s is not None and not self._conn.poll(timeout_s):
+                raise EnvWorkerError(f"the env worker process gave no answer in {timeout_s:.0f} s")
+            status, value = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            self._proc.join(timeout=5)
+            raise EnvWorkerError(
+                f"the env worker process (pid {self._proc.pid}) died (exit code {self._proc.exitcode}); "
+                "the run can go on with --resume, or without the worker: --no-overlap"
+            ) from exc
+        if status == "error":
+            raise value
+        return value
+
+    def set_seed(self, seed: int | None) -> None:
+        self._seed = seed
+
+    def reset(self) -> TensorDictBase:
+        self._conn.send(("reset", self._seed))
+        return TensorDict({k: torch.from_numpy(v) for k, v in self._reply().items()}, batch_size=())
+
+    def step_send(self, td: TensorDictBase) -> None:
+        """Start the step with td["action"]; `step_recv` returns td with its "next" entry."""
+        if self._in_flight is not None:
+            raise RuntimeError("a step is in flight already: step_recv() it first")
+        self._conn.send(("step", td.get("action").detach().numpy()))
+        self._in_flight = td
+
+    def step_recv(self) -> TensorDictBase:
+        td, self._in_flight = self._in_flight, None
+        if td is None:
+            raise RuntimeError("no step in flight: step_send() first")
+        arrays, self.last_step_s = self._reply()
+        td.set("next", TensorDict({k: torch.from_numpy(v) for k, v in arrays.items()}, batch_size=()))
+        return td
+
+    def step(self, td: TensorDictBase) -> TensorDictBase:
+        self.step_send(td)
+        return self.step_recv()
+
+    def close(self, **_: Any) -> None:
+        if self._proc.is_alive():
+            try:
+                self._conn.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+            self._proc.join(timeout=10)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(timeout=5)
+        self._conn.close()
