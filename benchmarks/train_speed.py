@@ -3,7 +3,8 @@
 For each algorithm, in one run of this script:
   1. the project's loop (training.loop.Trainer, fused update path) on the MuJoCo twin: a short
      exploration phase, then N training steps; prints gradient updates/s, env steps/s and where
-     the time goes (env, acting, sampling, losses, optimiser, evaluation, checkpoints, other);
+     the time goes (env waited for, acting, sampling, losses, optimiser, evaluation, checkpoints,
+     other); once with the env stepping beside the updates (the default) and once without;
   2. a plain TorchRL loop on the same env: TorchRL ReplayBuffer (LazyTensorStorage) sampled once
      per update, TD3Loss/DDPGLoss/SACLoss, torch.optim.Adam, SoftUpdate -- the straightforward
      way to write it -- and the speed ratio of (1) against (2);
@@ -34,9 +35,9 @@ from training.timing import Timer
 PAPER_STEPS, PAPER_EXPLORATION = 60_000, 1_000
 
 
-def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str) -> dict:
+def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str, overlap: bool = True) -> dict:
     cfg = TrainConfig(algo=algo, task=task, total_steps=exploration + steps, exploration_steps=exploration,
-                      final_test_steps=0, num_threads=threads, checkpoint_every_episodes=5)
+                      final_test_steps=0, num_threads=threads, checkpoint_every_episodes=5, overlap_env=overlap)
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(cfg, Path(tmp) / "run", progress=False)
         # time the training phase only: reset the clocks when exploration ends
@@ -66,8 +67,12 @@ def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str)
         t = tr.timer.as_dict()
         u = tr.agent.timer.as_dict()
         updates = tr.agent.n_updates
+        update_threads = tr.update_threads
+    # env time that the loop waited for: all of it, less what ran beside the updates, plus the wait
+    # for those steps to finish after the updates
+    env_waited = t.get("env", 0.0) - t.get("env_beside_updates", 0.0) + t.get("env_wait", 0.0)
     breakdown = {
-        "env": t.get("env", 0.0),
+        "env": env_waited,
         "acting": t.get("acting", 0.0),
         "sampling": t.get("sampling", 0.0),
         "losses": u.get("losses", 0.0),
@@ -79,7 +84,8 @@ def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str)
     update_s = breakdown["sampling"] + breakdown["losses"] + breakdown["optimiser"]
     return {"wall_s": wall, "steps": n_steps, "updates": updates, "breakdown": breakdown,
             "updates_per_s": updates / update_s, "loop_updates_per_s": updates / wall,
-            "env_steps_per_s": n_steps / wall, "env_s_per_step": breakdown["env"] / n_steps}
+            "env_steps_per_s": n_steps / wall, "env_s_per_step": breakdown["env"] / n_steps,
+            "env_beside_updates_s": t.get("env_beside_updates", 0.0), "update_threads": update_threads}
 
 
 def plain_torchrl_loop(algo: str, steps: int, exploration: int, threads: int, task: str) -> dict:
@@ -174,23 +180,28 @@ def main() -> None:
     out = {}
     for threads in [int(x) for x in args.threads.split(",")]:
         for algo in args.algos.split(","):
-            fused = fused_loop(algo, args.steps, args.exploration, threads, args.task)
+            fused = fused_loop(algo, args.steps, args.exploration, threads, args.task, overlap=True)
+            serial = fused_loop(algo, args.steps, args.exploration, threads, args.task, overlap=False)
             plain = plain_torchrl_loop(algo, args.baseline_steps, args.exploration, threads, args.task)
             u_fused = updates_only(algo, "fused", 40, threads)
             u_plain = updates_only(algo, "torchrl", 15, threads)
             step_s = 1.0 / fused["env_steps_per_s"]
             projected = projected_full_run_s(fused["env_s_per_step"], step_s)
             non_env_s = (PAPER_STEPS - PAPER_EXPLORATION) * (step_s - fused["env_s_per_step"])
-            out[f"{algo}/threads={threads}"] = {"fused": fused, "plain_torchrl": plain,
+            out[f"{algo}/threads={threads}"] = {"fused": fused, "fused_no_overlap": serial, "plain_torchrl": plain,
                                                 "updates_only": {"fused": u_fused, "torchrl": u_plain},
                                                 "projected_60k_run_s": projected}
             print(f"\n=== {algo.upper()} (batch 32, G = 7, 256x256, {threads} torch thread(s), task {args.task}, sim)")
-            for name, r in (("fused loop (this project)", fused), ("plain TorchRL loop", plain)):
+            for name, r in (("this project's loop", fused), ("  same, env not beside", serial),
+                            ("plain TorchRL loop", plain)):
                 b = r["breakdown"]
                 share = ", ".join(f"{k} {v:.2f}s ({100 * v / r['wall_s']:.0f}%)" for k, v in b.items())
                 print(f"{name:27s} {r['loop_updates_per_s']:7.1f} updates/s in the loop "
                       f"({r['updates_per_s']:6.1f}/s of update time), {r['env_steps_per_s']:5.1f} env steps/s; "
                       f"{r['steps']} steps in {r['wall_s']:.1f}s: {share}")
+            print(f"{'env beside the updates':27s} {fused['env_beside_updates_s']:.2f}s of env ran beside the updates "
+                  f"({fused['update_threads']} update thread(s) then); loop {fused['env_steps_per_s'] / serial['env_steps_per_s']:.2f}x "
+                  f"the steps/s of the same loop without it ({serial['update_threads']} thread(s))")
             print(f"{'ratio fused / plain':27s} {fused['loop_updates_per_s'] / plain['loop_updates_per_s']:7.2f}x updates/s "
                   f"in the loop, {fused['env_steps_per_s'] / plain['env_steps_per_s']:.2f}x env steps/s")
             print(f"{'updates only (no env)':27s} fused {u_fused:.1f}/s, TorchRL loss modules {u_plain:.1f}/s "

@@ -125,6 +125,37 @@ def test_replay_buffer_rollback_restores_what_a_faulted_episode_overwrote() -> N
     assert torch.equal(other.rows(), buf.rows()) and torch.equal(other.sample(2, 4), buf.sample(2, 4))
 
 
+def test_replay_draw_ahead_gives_the_batches_sample_gives_after_the_add() -> None:
+    """The loop draws a step's batches before the step (to run them beside it): the same rows as
+    sampling after the add, whenever none of them is the row that add writes."""
+    row = lambda v: (torch.full((2,), v), torch.full((1,), v), v, torch.full((2,), v), False)  # noqa: E731
+    for capacity, filled in ((100, 30), (8, 8), (8, 11)):  # growing, just full, wrapped
+        a = ReplayBuffer(capacity, 2, 1, torch.Generator().manual_seed(4))
+        b = ReplayBuffer(capacity, 2, 1, torch.Generator().manual_seed(4))
+        for v in range(filled):
+            a.add(*row(float(v)))
+            b.add(*row(float(v)))
+        hits = 0
+        for step in range(40):
+            idx = a.draw(3 * 4, ahead=1)
+            next_row = a.next_row
+            hit = bool((idx == next_row).any())
+            early = None if hit else a.gather(idx, 3)
+            value = float(100 + step)
+            a.add(*row(value))
+            b.add(*row(value))
+            expected = b.sample(3, 4)
+            late = a.gather(idx, 3)
+            assert torch.equal(late, expected)
+            assert int(idx.max()) < len(a)
+            if hit:
+                hits += 1
+                assert (late[..., 0] == value).any()  # the new row was drawn
+            else:
+                assert torch.equal(early, expected)
+        assert 0 < hits < 40 or capacity == 100  # the small buffers draw their new row now and then
+
+
 def test_csv_log_drops_a_torn_row_and_truncates(tmp_path: Path) -> None:
     path = tmp_path / "t.csv"
     with CsvLog(path, ("a", "b")) as log:

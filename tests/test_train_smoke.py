@@ -3,6 +3,7 @@ the command line; a killed-then-resumed sim run equals an uninterrupted one; gri
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -13,10 +14,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from training import checkpoint as ckpt
 from training.cli import main
-from training.config import TrainConfig
+from training.config import TrainConfig, available_cores
 from training.grid import GridSpec, find_runs, run_grid, write_report
 from training.io import read_csv
 from training.loop import EVAL_COLUMNS, TEST_COLUMNS, TRAIN_COLUMNS, Trainer
@@ -93,7 +95,9 @@ def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path) -> Non
 
     def build(payload):
         real_build(payload)
-        env_step = victim.env.step
+        # every step starts in step_send when the env runs in its worker process (the default)
+        name = "step_send" if hasattr(victim.env, "step_send") else "step"
+        env_step = getattr(victim.env, name)
 
         def step(td):
             calls[0] += 1
@@ -101,7 +105,7 @@ def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path) -> Non
                 raise Killed
             return env_step(td)
 
-        victim.env.step = step
+        setattr(victim.env, name, step)
 
     victim._build = build
     with pytest.raises(Killed):
@@ -113,6 +117,84 @@ def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path) -> Non
     a, _ = ckpt.load(tmp_path / "ref", {})
     b, _ = ckpt.load(tmp_path / "run", {})
     assert torch.equal(a["agent"]["actor"], b["agent"]["actor"]) and torch.equal(a["agent"]["critic"], b["agent"]["critic"])
+
+
+def _assert_same_tensors(a, b, where: str = "") -> None:
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            _assert_same_tensors(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same_tensors(x, y, f"{where}/{i}")
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), where
+    else:
+        assert a == b, where
+
+
+@pytest.mark.skipif(available_cores() < 2, reason="the env worker needs a second core")
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_env_beside_the_updates_computes_what_the_serial_loop_does(tmp_path: Path, algo: str) -> None:
+    """The default loop steps the env in a worker process while the previous data's updates run;
+    the curves, the networks, the optimisers and the replay buffer equal those of the loop that
+    does one after the other, bit for bit."""
+    # one update thread in both: beside the env worker the updates get the cores less one (1 here),
+    # and torch's second thread does not flush denormals, so 1 and 2 threads differ in Adam moments
+    # below 1.2e-38 (never in a parameter)
+    cfg = sim_cfg(algo, total_steps=300, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50,
+                  num_threads=1)
+    runs = {}
+    for name, overlap in (("serial", False), ("beside", True)):
+        tr = Trainer(dataclasses.replace(cfg, overlap_env=overlap), tmp_path / name, progress=False)
+        assert tr.run() == 0
+        runs[name] = tmp_path / name
+    for name in ("train.csv", "eval.csv", "final_test.csv"):
+        assert rows_without_wall(runs["beside"] / name) == rows_without_wall(runs["serial"] / name), name
+    a, _ = ckpt.load(runs["serial"], {})
+    b, _ = ckpt.load(runs["beside"], {})
+    _assert_same_tensors(a["agent"], b["agent"], "agent")
+    _assert_same_tensors(a["buffer"], b["buffer"], "buffer")
+    assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
+    serial = json.loads((runs["serial"] / "summary.json").read_text())["this_session"]
+    beside = json.loads((runs["beside"] / "summary.json").read_text())["this_session"]
+    assert serial["env_beside_updates"] is False and "env_beside_updates" not in serial["time_breakdown_s"]
+    assert beside["env_beside_updates"] is True
+    # a step whose 224 drawn rows include its own runs before its updates: in a buffer of 60-300 rows
+    # that is most steps (about 50 of the 240 run beside them); in a full run, where the chance
+    # that 224 draws from n rows miss the newest is (1 - 1/n) ** 224, about 98 % do
+    assert 20 <= beside["steps_beside_updates"] < 240 and serial["steps_beside_updates"] == 0
+    assert beside["time_breakdown_s"]["env_beside_updates"] > 0
+    assert serial["gradient_updates"] == beside["gradient_updates"] == 7 * 240
+
+
+def test_env_worker_reports_errors_and_its_death_clearly(tmp_path: Path) -> None:
+    from training.env_worker import EnvProcess, EnvWorkerError
+
+    env = EnvProcess(TrainConfig(task="90").resolved())
+    try:
+        assert env.steps_may_fault is False and tuple(env.action_spec.shape) == (9,)
+        with pytest.raises(RuntimeError, match="step before reset"):
+            env.step(TensorDict({"action": torch.zeros(9)}, batch_size=()))
+        env.set_seed(5)
+        td = env.reset()
+        assert td["observation"].shape == (19,)
+        env._proc.kill()
+        env._proc.wait(timeout=10)
+        td["action"] = torch.zeros(9)
+        with pytest.raises(EnvWorkerError, match="died .*--resume"):
+            env.step(td)
+    finally:
+        env.close()
+
+
+def test_the_real_backend_keeps_its_steps_in_the_main_process() -> None:
+    """Its steps can fault, and a faulted step is followed by no updates: no overlap there."""
+    from twin.backend import load_backend_class
+
+    assert load_backend_class("real").steps_may_fault is True
+    assert load_backend_class("sim").steps_may_fault is False
 
 
 @pytest.mark.slow
@@ -197,6 +279,7 @@ def test_train_on_the_virtual_rig_through_the_real_backend(tmp_path: Path) -> No
                      "--run-dir", str(run), "--no-progress"]) == 0
         summary = json.loads((run / "summary.json").read_text())
         assert summary["backend"] == "real" and summary["total_steps"] == 60
+        assert summary["this_session"]["env_beside_updates"] is False  # its steps can fault
         cfg = json.loads((run / "config.json").read_text())["config"]
         assert cfg["backend_options"] == {"port": port}
     finally:

@@ -18,9 +18,15 @@ its operator prompts and its serial port are.
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
+import os
+import pickle
 import signal
+import socket
+import subprocess
+import sys
 import time
+from multiprocessing.connection import Connection
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -28,6 +34,7 @@ from tensordict import TensorDict, TensorDictBase
 
 log = logging.getLogger(__name__)
 
+_PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 START_TIMEOUT_S = 120.0  # importing torch, torchrl and mujoco and building the model in the child
 
 
@@ -35,21 +42,47 @@ class EnvWorkerError(RuntimeError):
     """The env worker process died or stopped answering."""
 
 
+class _Channel:
+    """Pickled messages over a socket. Plain pickle: multiprocessing's Connection.send would use
+    torch's ForkingPickler reductions, which share tensor storage through a resource sharer that
+    only a multiprocessing-spawned peer can reach."""
+
+    def __init__(self, fd: int) -> None:
+        self._conn = Connection(fd)
+
+    def send(self, obj: Any) -> None:
+        self._conn.send_bytes(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def recv(self) -> Any:
+        return pickle.loads(self._conn.recv_bytes())
+
+    def poll(self, timeout_s: float) -> bool:
+        return self._conn.poll(timeout_s)
+
+    def close(self) -> None:
+        self._conn.close()
+
+
 def _as_arrays(td: TensorDictBase) -> dict[str, Any]:
     return {k: v.numpy() for k, v in td.items()}
 
 
-def _serve(conn: Any, cfg_values: dict[str, Any]) -> None:
-    """The child: build the env from the run's config and answer commands until told to stop."""
+def serve(fd: int) -> None:
+    """The child (`python -c "...serve(FD)"`): build the env from the config that arrives first on
+    the connection `fd`, then answer commands until told to stop or the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it closes us
     torch.set_num_threads(1)
     from training.config import TrainConfig
     from training.loop import default_env_factory
 
+    conn = _Channel(fd)
     try:
+        cfg_values = conn.recv()
         env = default_env_factory(TrainConfig.from_dict(cfg_values).resolved(), None)
         conn.send(("ok", {"observation_spec": env.observation_spec, "action_spec": env.action_spec,
                           "steps_may_fault": bool(getattr(env, "steps_may_fault", True))}))
+    except (EOFError, OSError):
+        return
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(("error", exc))
         return
@@ -85,25 +118,55 @@ def _serve(conn: Any, cfg_values: dict[str, Any]) -> None:
         env.close()
     finally:
         conn.close()
+        # Nothing is left to flush but the log streams; skipping the interpreter's teardown of
+        # torch saves the parent ~1 s of waiting at the end of every run.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
 
 class EnvProcess:
     """The env of `cfg` (built by `training.loop.default_env_factory`) in a spawned process."""
 
     def __init__(self, cfg: Any) -> None:
-        ctx = mp.get_context("spawn")  # fork would copy the parent's torch thread pool and locks
-        self._conn, child_conn = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child_conn, cfg.to_dict()), name="gripper-twin-env",
-                                 daemon=True)
-        self._proc.start()
-        child_conn.close()
+        # A fresh interpreter, not multiprocessing's spawn: spawn re-runs the parent's main script,
+        # which breaks any script that builds a Trainer without an `if __name__ == "__main__"` guard.
+        # The parent's end of the socket pair is not inherited, so the child sees EOF when the
+        # parent dies, whatever kills it, and exits.
+        parent_sock, child_sock = socket.socketpair()
+        code = f"from training.env_worker import serve; serve({child_sock.fileno()})"
+        env = dict(os.environ)  # the child imports this package from where the parent did
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_PACKAGE_ROOT), env.get("PYTHONPATH", "")) if p)
+        try:
+            self._proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(child_sock.fileno(),),
+                                          stdin=subprocess.DEVNULL, env=env)
+        finally:
+            child_sock.close()
+        self._conn = _Channel(parent_sock.detach())
         self._in_flight: TensorDictBase | None = None
         self.last_step_s = 0.0
+        self._send(cfg.to_dict())
         info = self._reply(START_TIMEOUT_S)
         self.observation_spec = info["observation_spec"]
         self.action_spec = info["action_spec"]
         self.steps_may_fault: bool = info["steps_may_fault"]
         self._seed: int | None = None
+
+    def _died(self, exc: BaseException) -> EnvWorkerError:
+        try:
+            code = self._proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            code = None
+        return EnvWorkerError(
+            f"the env worker process (pid {self._proc.pid}) died (exit code {code}): {type(exc).__name__}; "
+            "the run can go on with --resume, or without the worker: --no-overlap"
+        )
+
+    def _send(self, message: Any) -> None:
+        try:
+            self._conn.send(message)
+        except OSError as exc:
+            raise self._died(exc) from exc
 
     def _reply(self, timeout_s: float | None = None) -> Any:
         try:
@@ -111,11 +174,7 @@ class EnvProcess:
                 raise EnvWorkerError(f"the env worker process gave no answer in {timeout_s:.0f} s")
             status, value = self._conn.recv()
         except (EOFError, OSError) as exc:
-            self._proc.join(timeout=5)
-            raise EnvWorkerError(
-                f"the env worker process (pid {self._proc.pid}) died (exit code {self._proc.exitcode}); "
-                "the run can go on with --resume, or without the worker: --no-overlap"
-            ) from exc
+            raise self._died(exc) from exc
         if status == "error":
             raise value
         return value
@@ -124,14 +183,14 @@ class EnvProcess:
         self._seed = seed
 
     def reset(self) -> TensorDictBase:
-        self._conn.send(("reset", self._seed))
+        self._send(("reset", self._seed))
         return TensorDict({k: torch.from_numpy(v) for k, v in self._reply().items()}, batch_size=())
 
     def step_send(self, td: TensorDictBase) -> None:
         """Start the step with td["action"]; `step_recv` returns td with its "next" entry."""
         if self._in_flight is not None:
             raise RuntimeError("a step is in flight already: step_recv() it first")
-        self._conn.send(("step", td.get("action").detach().numpy()))
+        self._send(("step", td.get("action").detach().numpy()))
         self._in_flight = td
 
     def step_recv(self) -> TensorDictBase:
@@ -147,13 +206,14 @@ class EnvProcess:
         return self.step_recv()
 
     def close(self, **_: Any) -> None:
-        if self._proc.is_alive():
+        if self._proc.poll() is None:
             try:
                 self._conn.send(("close", None))
-            except (BrokenPipeError, OSError):
+            except OSError:
                 pass
-            self._proc.join(timeout=10)
-            if self._proc.is_alive():
-                self._proc.terminate()
-                self._proc.join(timeout=5)
+            try:
+                self._proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait(timeout=5)
         self._conn.close()

@@ -2,7 +2,11 @@
 
 Per environment step (after the 1000 random exploration steps): act with exploration, step the
 env, store the transition, sample G = 7 batches in one call and run G gradient updates (the TD3
-reference's order: act, step, store, train). Every 10 training episodes one 50-step evaluation
+reference's order: act, step, store, train). In sim the env steps in a worker process
+(training.env_worker) and, whenever none of the G x 32 rows drawn for the step's updates is the
+row the step will write, the updates run while it is simulated: the same computation, bit for
+bit (tests/test_train_smoke.py), in less time. The real rig steps in this process, one thing after
+the other, since its steps can fault and a faulted step is followed by no updates. Every 10 training episodes one 50-step evaluation
 episode with the frozen deterministic policy; a checkpoint every few episodes and at the end; a
 final test of 1000 steps (20 episodes) with the last policy.
 
@@ -171,6 +175,8 @@ class Trainer:
         self._episode_steps_in_flight: int | None = None  # total steps when the training episode began
         self._overlap = False  # env steps beside the updates (set in _build, see _make_env)
         self.update_threads = self.cfg.num_threads
+        self._commit = "unknown"
+        self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
 
     # --- set-up -------------------------------------------------------------------------------
     def _prepare_dir(self) -> dict[str, Any] | None:
@@ -226,10 +232,11 @@ class Trainer:
 
     def _make_env(self) -> tuple[Any, bool]:
         """The env, and whether its steps run beside the updates (training.env_worker): asked for
-        (overlap_env), the run's own env (the default factory) and a backend whose steps cannot
-        fault, since a faulted step is followed by no updates and that is only known once it ended."""
+        (overlap_env), a second core to run on, the run's own env (the default factory) and a
+        backend whose steps cannot fault, since a faulted step is followed by no updates and that is
+        only known once it has ended."""
         cfg = self.cfg
-        if cfg.overlap_env and self.env_factory is default_env_factory:
+        if cfg.overlap_env and self.env_factory is default_env_factory and available_cores() >= 2:
             from twin.backend import load_backend_class
 
             if not load_backend_class(cfg.backend).steps_may_fault:
@@ -370,6 +377,7 @@ class Trainer:
         timer.add("env", self.env.last_step_s)
         timer.add("env_beside_updates", self.env.last_step_s)
         timer.add("env_wait", timer.now() - t1)
+        self.steps_beside_updates += 1
         return td
 
     def evaluate_now(self) -> None:
@@ -391,6 +399,7 @@ class Trainer:
     # --- the run ------------------------------------------------------------------------------
     def run(self) -> int:
         payload = self._prepare_dir()
+        self._commit = git_commit(Path(__file__).resolve().parent.parent)  # the code that runs, not the code at the end
         try:
             self._build(payload)
         except _rig_unavailable() as exc:
@@ -493,11 +502,12 @@ class Trainer:
                 "num_threads": cfg.num_threads,
                 "update_threads": self.update_threads,
                 "env_beside_updates": self._overlap,
+                "steps_beside_updates": self.steps_beside_updates,
             },
             "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
             "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
             "versions": package_versions(),
-            "git_commit": git_commit(Path(__file__).resolve().parent.parent),
+            "git_commit": self._commit,
             "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
         }
         atomic_write_text(self.paths.summary, json.dumps(summary, indent=2) + "\n")
