@@ -4,7 +4,9 @@ For each algorithm, in one run of this script:
   1. the project's loop (training.loop.Trainer, fused update path) on the MuJoCo twin: a short
      exploration phase, then N training steps; prints gradient updates/s, env steps/s and where
      the time goes (env waited for, acting, sampling, losses, optimiser, evaluation, checkpoints,
-     other); once with the env stepping beside the updates (the default) and once without;
+     other); once with the env stepping beside the updates (the default) and once without, both
+     with a replay buffer given 30,000 synthetic rows first (--buffer-rows), so that the share of
+     steps that can run beside their updates is a mid-run's (99 % at 30,000 rows), not a 300-row buffer's;
   2. a plain TorchRL loop on the same env: TorchRL ReplayBuffer (LazyTensorStorage) sampled once
      per update, TD3Loss/DDPGLoss/SACLoss, torch.optim.Adam, SoftUpdate -- the straightforward
      way to write it -- and the speed ratio of (1) against (2);
@@ -35,7 +37,8 @@ from training.timing import Timer
 PAPER_STEPS, PAPER_EXPLORATION = 60_000, 1_000
 
 
-def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str, overlap: bool = True) -> dict:
+def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str, overlap: bool = True,
+               buffer_rows: int = 0) -> dict:
     cfg = TrainConfig(algo=algo, task=task, total_steps=exploration + steps, exploration_steps=exploration,
                       final_test_steps=0, num_threads=threads, checkpoint_every_episodes=5, overlap_env=overlap)
     with tempfile.TemporaryDirectory() as tmp:
@@ -48,11 +51,19 @@ def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str,
             nonlocal real_update
             Trainer._build(tr, payload)
             real_update = tr.agent.update
+            # Synthetic rows, so that the share of steps whose batches miss their own new row (and
+            # so run beside the env) is a full run's, not that of a buffer of a few hundred rows.
+            g = torch.Generator().manual_seed(0)
+            for _ in range(buffer_rows):
+                tr.buffer.add(torch.rand(tr.obs_dim, generator=g) * 2 - 1, torch.rand(tr.act_dim, generator=g) * 2 - 1,
+                              -1.0, torch.rand(tr.obs_dim, generator=g) * 2 - 1, False)
 
             def update(rows):
                 if "t0" not in marks:
                     marks["t0"] = time.perf_counter()
-                    marks["steps0"] = tr.counters.total_steps - 1
+                    # the first update belongs to step exploration + 1 (counted after its updates
+                    # when it runs beside them, before them otherwise)
+                    marks["steps0"] = exploration
                     tr.timer.reset()
                     tr.agent.timer.reset()
                     # the sampling of this first batch happened before the reset: count it again
@@ -68,6 +79,7 @@ def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str,
         u = tr.agent.timer.as_dict()
         updates = tr.agent.n_updates
         update_threads = tr.update_threads
+        beside = tr.steps_beside_updates
     # env time that the loop waited for: all of it, less what ran beside the updates, plus the wait
     # for those steps to finish after the updates
     env_waited = t.get("env", 0.0) - t.get("env_beside_updates", 0.0) + t.get("env_wait", 0.0)
@@ -85,7 +97,8 @@ def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str,
     return {"wall_s": wall, "steps": n_steps, "updates": updates, "breakdown": breakdown,
             "updates_per_s": updates / update_s, "loop_updates_per_s": updates / wall,
             "env_steps_per_s": n_steps / wall, "env_s_per_step": breakdown["env"] / n_steps,
-            "env_beside_updates_s": t.get("env_beside_updates", 0.0), "update_threads": update_threads}
+            "env_beside_updates_s": t.get("env_beside_updates", 0.0), "update_threads": update_threads,
+            "steps_beside_updates": beside}
 
 
 def plain_torchrl_loop(algo: str, steps: int, exploration: int, threads: int, task: str) -> dict:
@@ -175,13 +188,15 @@ def main() -> None:
     ap.add_argument("--baseline-steps", type=int, default=100, help="training steps of the plain TorchRL loop")
     ap.add_argument("--exploration", type=int, default=60, help="random steps before the measured phase")
     ap.add_argument("--threads", default="1", help="comma-separated torch thread counts to measure")
+    ap.add_argument("--buffer-rows", type=int, default=30_000,
+                    help="synthetic rows put in the fused loops' replay buffer first (a mid-run buffer)")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures to this file")
     args = ap.parse_args()
     out = {}
     for threads in [int(x) for x in args.threads.split(",")]:
         for algo in args.algos.split(","):
-            fused = fused_loop(algo, args.steps, args.exploration, threads, args.task, overlap=True)
-            serial = fused_loop(algo, args.steps, args.exploration, threads, args.task, overlap=False)
+            fused = fused_loop(algo, args.steps, args.exploration, threads, args.task, True, args.buffer_rows)
+            serial = fused_loop(algo, args.steps, args.exploration, threads, args.task, False, args.buffer_rows)
             plain = plain_torchrl_loop(algo, args.baseline_steps, args.exploration, threads, args.task)
             u_fused = updates_only(algo, "fused", 40, threads)
             u_plain = updates_only(algo, "torchrl", 15, threads)
@@ -199,9 +214,11 @@ def main() -> None:
                 print(f"{name:27s} {r['loop_updates_per_s']:7.1f} updates/s in the loop "
                       f"({r['updates_per_s']:6.1f}/s of update time), {r['env_steps_per_s']:5.1f} env steps/s; "
                       f"{r['steps']} steps in {r['wall_s']:.1f}s: {share}")
-            print(f"{'env beside the updates':27s} {fused['env_beside_updates_s']:.2f}s of env ran beside the updates "
-                  f"({fused['update_threads']} update thread(s) then); loop {fused['env_steps_per_s'] / serial['env_steps_per_s']:.2f}x "
-                  f"the steps/s of the same loop without it ({serial['update_threads']} thread(s))")
+            print(f"{'env beside the updates':27s} {fused['steps_beside_updates']} of {fused['steps']} steps "
+                  f"({fused['env_beside_updates_s']:.2f}s of env) ran beside their updates, "
+                  f"{fused['update_threads']} update thread(s) then; loop {fused['env_steps_per_s'] / serial['env_steps_per_s']:.2f}x "
+                  f"the steps/s of the same loop without it ({serial['update_threads']} thread(s)). Early training's env "
+                  "steps are short, so this gains less here than in a full run")
             print(f"{'ratio fused / plain':27s} {fused['loop_updates_per_s'] / plain['loop_updates_per_s']:7.2f}x updates/s "
                   f"in the loop, {fused['env_steps_per_s'] / plain['env_steps_per_s']:.2f}x env steps/s")
             print(f"{'updates only (no env)':27s} fused {u_fused:.1f}/s, TorchRL loss modules {u_plain:.1f}/s "

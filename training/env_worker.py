@@ -10,7 +10,7 @@ env lives in a process of its own and the updates keep the main one.
 `EnvProcess` is a stand-in for the env with what the loop uses: `observation_spec`, `action_spec`,
 `set_seed`, `reset`, `step` and, for the overlap, `step_send` / `step_recv`. Everything it returns
 is what the same env returns in-process (the physics is deterministic and the child is built from
-the same config), which tests/test_train_loop.py checks run against run. Only backends whose steps
+the same config), which tests/test_train_smoke.py checks run against run. Only backends whose steps
 cannot fault run here (`Backend.steps_may_fault`); the real rig stays in the main process, where
 its operator prompts and its serial port are.
 """
@@ -145,8 +145,14 @@ class EnvProcess:
         self._conn = _Channel(parent_sock.detach())
         self._in_flight: TensorDictBase | None = None
         self.last_step_s = 0.0
-        self._send(cfg.to_dict())
-        info = self._reply(START_TIMEOUT_S)
+        try:
+            self._send(cfg.to_dict())
+            info = self._reply(START_TIMEOUT_S)
+        except BaseException:
+            self._proc.kill()
+            self._proc.wait()
+            self._conn.close()
+            raise
         self.observation_spec = info["observation_spec"]
         self.action_spec = info["action_spec"]
         self.steps_may_fault: bool = info["steps_may_fault"]
