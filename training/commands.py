@@ -56,7 +56,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", type=Path, default=None, help="output folder (default runs/<algo>-<task>-seed<seed>)")
     p.add_argument("--config", type=Path, default=None, help="a .json or .toml file of settings (see config.json of a run)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: the cores available, at most 2)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
+                        "one core less, which the env worker steps on)")
     p.add_argument("--impl", choices=IMPLS, default=None, help="update path: fused (default) or torchrl")
     p.add_argument("--no-overlap", dest="overlap", action="store_const", const=False, default=None,
                    help="run each env step and its updates one after the other (the results are the same; "

@@ -110,7 +110,8 @@ SOURCES: dict[str, str] = {
     "target_entropy": "SAC paper: -|A|",
     "sac_scale_mapping": "TorchRL NormalParamExtractor default",
     "impl": "'fused': lean update path proven equal to TorchRL's loss modules (tests/test_train_agents.py)",
-    "num_threads": "the cores available, at most 2 (benchmarks/train_speed.py --threads 1,2 on 2 cores)",
+    "num_threads": "the cores available, at most 2 (benchmarks/train_speed.py --threads 1,2 on 2 cores); "
+                   "with the env beside the updates, one core less (summary.json: update_threads)",
     "overlap_env": "run each env step beside the previous data's updates where that computes the same "
                    "(a step that cannot fault, no sampled row is the new one); results are bit-identical",
 }
