@@ -189,6 +189,34 @@ def test_env_worker_reports_errors_and_its_death_clearly(tmp_path: Path) -> None
         env.close()
 
 
+def test_env_worker_exits_when_its_trainer_is_killed() -> None:
+    """SIGKILL leaves no orphan: the worker sees its socket close and exits."""
+    code = ("import sys, time\n"
+            "from training.config import TrainConfig\n"
+            "from training.env_worker import EnvProcess\n"
+            "env = EnvProcess(TrainConfig().resolved())\n"
+            "print(env._proc.pid, flush=True)\n"
+            "time.sleep(600)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    try:
+        worker = int(parent.stdout.readline())
+        assert Path(f"/proc/{worker}").exists()
+    finally:
+        parent.kill()
+        parent.wait(timeout=30)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{worker}/stat").read_text().split(")")[-1].split()[0]
+        except OSError:
+            break  # gone
+        if state == "Z":  # exited; its new parent (init) has not reaped it yet
+            break
+        time.sleep(0.1)
+    else:
+        pytest.fail(f"env worker {worker} still runs after its parent was killed")
+
+
 def test_the_real_backend_keeps_its_steps_in_the_main_process() -> None:
     """Its steps can fault, and a faulted step is followed by no updates: no overlap there."""
     from twin.backend import load_backend_class
