@@ -67,6 +67,10 @@ def _as_arrays(td: TensorDictBase) -> dict[str, Any]:
     return {k: v.numpy() for k, v in td.items()}
 
 
+def _from_arrays(arrays: dict[str, Any]) -> TensorDictBase:
+    return TensorDict({k: torch.from_numpy(v) for k, v in arrays.items()}, batch_size=())
+
+
 def serve(fd: int) -> None:
     """The child (`python -c "...serve(FD)"`): build the env from the config that arrives first on
     the connection `fd`, then answer commands until told to stop or the parent is gone."""
@@ -190,7 +194,7 @@ class EnvProcess:
 
     def reset(self) -> TensorDictBase:
         self._send(("reset", self._seed))
-        return TensorDict({k: torch.from_numpy(v) for k, v in self._reply().items()}, batch_size=())
+        return _from_arrays(self._reply())
 
     def step_send(self, td: TensorDictBase) -> None:
         """Start the step with td["action"]; `step_recv` returns td with its "next" entry."""
@@ -204,7 +208,7 @@ class EnvProcess:
         if td is None:
             raise RuntimeError("no step in flight: step_send() first")
         arrays, self.last_step_s = self._reply()
-        td.set("next", TensorDict({k: torch.from_numpy(v) for k, v in arrays.items()}, batch_size=()))
+        td.set("next", _from_arrays(arrays))
         return td
 
     def step(self, td: TensorDictBase) -> TensorDictBase:

@@ -299,22 +299,25 @@ class Trainer:
             buf.begin_episode()
         for _ in range(cfg.max_episode_steps):
             t0 = timer.now()
-            if learn and self.counters.total_steps < cfg.exploration_steps:
+            # G updates follow this step once the random exploration steps are done
+            updates_due = learn and self.counters.total_steps >= cfg.exploration_steps
+            if learn and not updates_due:
                 action = agent.random_action()
             else:
                 action = agent.act(obs, explore=explore)
             t1 = timer.now()
             timer.add("acting", t1 - t0)
             td["action"] = action
-            # This step's updates, drawn now where they can run beside the env step (see _make_env)
+            # Where the env steps beside the updates (see _make_env) their rows are drawn now, and
+            # they run during the step unless a drawn row is the one this step writes.
             idx, updated = None, False
-            if learn and self._overlap and self.counters.total_steps + 1 > cfg.exploration_steps:
+            if updates_due and self._overlap:
                 idx = buf.draw(cfg.updates_per_step * cfg.batch_size, ahead=1)
             if idx is not None and not bool((idx == buf.next_row).any()):
                 rows = buf.gather(idx, cfg.updates_per_step)
                 timer.add("sampling", timer.now() - t1)
                 td = self._step_beside_updates(td, rows)
-                idx, updated = None, True
+                updated = True
             else:
                 td = self.env.step(td)
                 timer.add("env", timer.now() - t1)
@@ -341,7 +344,7 @@ class Trainer:
             if learn:
                 next_obs = nxt["observation"]
                 buf.add(obs, action, reward, next_obs, bool(nxt["terminated"]))
-                if self.counters.total_steps > cfg.exploration_steps and (idx is not None or not self._overlap):
+                if updates_due and not updated:
                     t3 = timer.now()
                     rows = (buf.gather(idx, cfg.updates_per_step) if idx is not None
                             else buf.sample(cfg.updates_per_step, cfg.batch_size))
