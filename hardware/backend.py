@@ -20,15 +20,25 @@ finger pressing on the valve, where waiting changes nothing). Then the valve enc
 a step's bus traffic is Sync Write + Sync Read(s) + one READ, and the observation that follows
 comes from those reads without touching the bus again.
 
-Faults (lost or corrupt status packet, a hardware-error Alert bit, a servo that stops answering)
-start the automatic recovery, up to `max_recovery_attempts` (5) times: reboot the affected
-servos ~0.5 s apart (Protocol 2.0 REBOOT; a reboot without status is not taken as a failure,
-FACTS.md), reopen the port after a communication fault, wait until the rebooted servos answer
-again, restore their settings, home, verify (every servo answers, no error bit). Then manual
-mode (hardware.operator): an operator on a terminal picks continue / reboot / home / quit with a
-timeout; without a terminal `RigUnavailableError` is raised. Every fault and recovery action goes
-to faults.csv (hardware.fault_log). A fault during a step ends it with `StepReport.fault` set;
-faults during home() and reset_valve() are recovered and retried inside the backend.
+A lost or corrupt status packet is retried inside its transaction (hardware.bus), at connect as
+in a step; a step whose packets were retried but whose servos all answered is an ordinary step.
+Each episode gets one "episode-summary" row in faults.csv with its counts of retried packets.
+
+Faults (a servo silent past the retries, a hardware-error Alert bit, a failing serial port)
+start the automatic recovery, up to `max_recovery_attempts` (5) times: after a port failure wait
+for the device to come back and reopen it (`port_reopen_timeout_s` per attempt); reboot the
+affected servos ~0.5 s apart (Protocol 2.0 REBOOT; a reboot without status is not taken as a
+failure: the first reboot can report a communication error although the servo rebooted), reopen
+the port after a communication fault, wait until the rebooted servos answer again, restore their
+settings, home, verify (every servo answers, no error bit). Then manual mode (hardware.operator):
+an operator on a terminal picks continue / reboot / home / quit with a timeout; without a
+terminal `RigUnavailableError` is raised. Every fault and recovery action goes to faults.csv
+(hardware.fault_log). A fault during a step ends it with `StepReport.fault` set; faults during
+home() and reset_valve() are recovered and retried inside the backend.
+
+close() homes the fingers and turns every joint's torque off (`relax_on_close`), closes the port
+and is idempotent; after it every call raises `BackendClosedError` rather than reopen the port
+and move the gripper.
 """
 
 from __future__ import annotations
@@ -42,12 +52,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hardware.bus import BusFault, CommFault, DynamixelBus, HardwareErrorFault, RigConnectionError
+from hardware.bus import PORT_ERRORS, BusFault, CommFault, DynamixelBus, HardwareErrorFault, RigConnectionError
 from hardware.config import DEFAULT_BAUDRATE, DEFAULT_PORT, BusConfig
 from hardware.control_table import XL320, XL330_M077, ControlTable, model_name
 from hardware.fault_log import FaultLog
 from hardware.operator import NoOperator, Operator, TerminalOperator
-from twin.backend import BackendFault, RigUnavailableError, ServoBackend, StepReport
+from twin.backend import BackendClosedError, BackendFault, RigUnavailableError, ServoBackend, StepReport
 from twin.rig import JOINT_NAMES, JOINTS_PER_FINGER, RigConfig
 from twin.units import (
     xl320_step_to_deg,
@@ -60,6 +70,9 @@ log = logging.getLogger(__name__)
 POSITION_MODE = 3  # XL330 Operating Mode(11): position control within one turn
 COMM_KINDS = ("lost", "corrupt", "port", "silent")
 BUS_SETTLE_S = 0.01
+PORT_POLL_S = 0.1  # while waiting for a vanished serial device to come back
+
+
 def fault_kind(fault: BaseException) -> str:
     return getattr(fault, "kind", None) or "backend"
 
@@ -106,6 +119,9 @@ class DynamixelBackend(ServoBackend):
         self.fault_count = 0
         self.recovery_count = 0
         self.connected = False
+        self.closed = False
+        self.episodes = 0  # begun so far (begin_episode)
+        self._episode_mark: tuple[dict, int, int] | None = None  # bus counts, faults, recoveries at its start
         if connect:
             try:
                 self.connect()
@@ -124,8 +140,16 @@ class DynamixelBackend(ServoBackend):
         return tuple(self.rig.joint_ids) + (self.rig.valve_id,)
 
     # --- connect --------------------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self.closed:
+            raise BackendClosedError(
+                f"the real backend on {self.config.port} has been closed; it moves nothing any more. "
+                "Make a new environment (twin.make_env(..., backend='real')) to use the rig again."
+            )
+
     def connect(self) -> None:
         """Open the bus, check every servo, configure them. RigConnectionError on any problem."""
+        self._check_open()
         self.bus.open()
         try:
             self._check_servos()
@@ -256,6 +280,7 @@ class DynamixelBackend(ServoBackend):
 
     # --- the interface ----------------------------------------------------------------------------
     def move_joints(self, targets_deg: ArrayLike) -> StepReport:
+        self._check_open()
         report = super().move_joints(targets_deg)
         if report.fault is not None:
             return report
@@ -270,11 +295,13 @@ class DynamixelBackend(ServoBackend):
         return report
 
     def read_joints_deg(self) -> NDArray[np.float64]:
+        self._check_open()
         if self._fresh_joint_step is not None:
             return xl320_step_to_deg(self._fresh_joint_step)
         return xl320_step_to_deg(self._guarded(self._read_joint_steps))
 
     def read_valve_deg(self) -> float:
+        self._check_open()
         if self._fresh_valve_step is not None:
             return float(xl330_step_to_deg(self._fresh_valve_step))
         return float(xl330_step_to_deg(self._guarded(self._read_valve_step)))
@@ -293,10 +320,50 @@ class DynamixelBackend(ServoBackend):
             raise
 
     def home(self) -> StepReport:
+        self._check_open()
         return self._retry("home", lambda: ServoBackend.home(self))
 
     def reset_valve(self, angle_deg: float) -> float:
+        self._check_open()
         return self._retry("valve reset", lambda: ServoBackend.reset_valve(self, angle_deg))
+
+    # --- per-episode bus health -----------------------------------------------------------------
+    def begin_episode(self) -> None:
+        """Close the previous episode's counts with a summary row, and start counting anew."""
+        self._check_open()
+        self._summarise_episode()
+        self.episodes += 1
+        self._episode_mark = (self.bus.stats.snapshot(), self.fault_count, self.recovery_count)
+
+    def _summarise_episode(self) -> None:
+        """faults.csv: one "episode-summary" row with the episode's retried packets (a retried
+        packet is not an alarm, so it gets a count here rather than a row of its own)."""
+        if self._episode_mark is None:
+            return
+        before, faults0, recoveries0 = self._episode_mark
+        self._episode_mark = None
+        now = self.bus.stats.snapshot()
+
+        def delta(name: str) -> dict:
+            return {k: v - before[name].get(k, 0) for k, v in now[name].items() if v - before[name].get(k, 0)}
+
+        retries, by_servo = delta("retries"), delta("retries_by_servo")
+        faults, recoveries = self.fault_count - faults0, self.recovery_count - recoveries0
+        detail = (f"packets retried: {sum(retries.values())} ({_counts(retries)}); by servo: {_counts(by_servo)}; "
+                  f"transactions: {sum(delta('transactions').values())}; faults: {faults}; recoveries: {recoveries}")
+        self._log(None, "packets", "episode-summary", self.episodes, "faulted" if faults else "ok", detail)
+
+    def health(self) -> dict[str, Any]:
+        stats = self.bus.stats
+        return {
+            "packets_retried": dict(stats.retries),
+            "packets_retried_by_servo": {str(k): v for k, v in sorted(stats.retries_by_servo.items())},
+            "packet_errors": dict(stats.faults),
+            "transactions": sum(stats.transactions.values()),
+            "faults": self.fault_count,
+            "recoveries": self.recovery_count,
+            "episodes": self.episodes,
+        }
 
     def _retry(self, what: str, fn: Any) -> Any:
         attempts = max(1, self.config.max_recovery_attempts) + 1
@@ -326,10 +393,44 @@ class DynamixelBackend(ServoBackend):
         self.fault_log = FaultLog(Path(path))
 
     def close(self) -> None:
-        self.bus.close()
-        self.connected = False
-        if self.fault_log is not None:
-            self.fault_log.close()
+        """Leave the rig safe and let go of it. Idempotent; every later call raises BackendClosedError.
+
+        With `relax_on_close` (the default) a connected rig is first homed (fingers lifted clear of
+        the valve), then every joint's torque goes off: the servos stop holding and heating, and
+        the gearbox keeps the pose. A rig that faults while doing so is left as it is (logged).
+        """
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            if self.connected and self.bus.is_open and self.config.relax_on_close and not self._in_recovery:
+                self._relax()
+        finally:
+            self._summarise_episode()
+            self.bus.close()
+            self.connected = False
+            if self.fault_log is not None:
+                self.fault_log.close()
+
+    def _relax(self) -> None:
+        try:
+            report = self._move_to_steps_raw(np.asarray(self.rig.home_step, dtype=np.int64))
+            for sid in self.rig.joint_ids:
+                self.bus.write(sid, "torque_enable", 0)
+            log.info("rig left at home with torque off (homed: %s)", report.converged)
+        except (BackendFault, *PORT_ERRORS) as exc:
+            log.warning("could not home and relax the rig on close (%s); it is left as it is", exc)
+
+    def _move_to_steps_raw(self, goal: NDArray[np.int64]) -> StepReport:
+        """A move with no recovery: a fault raises (used on close, where nothing is recovered)."""
+        self._in_recovery = True  # _recover re-raises inside a recovery: a fault ends the move
+        try:
+            report = self._move_to_steps(goal)
+        finally:
+            self._in_recovery = False
+        if report.fault is not None:
+            raise BusFault(report.fault, "close")
+        return report
 
     # --- recovery -------------------------------------------------------------------------------
     def _log(self, servo_id: int | None, kind: str, action: str, attempt: int | str = 0, outcome: str = "", detail: str = "") -> None:
@@ -380,9 +481,10 @@ class DynamixelBackend(ServoBackend):
     def _recovery_attempt(self, fault: BackendFault, attempt: int | str) -> None:
         kind, fault_sid = fault_kind(fault), getattr(fault, "servo_id", None)
         comm = isinstance(fault, CommFault) or kind in COMM_KINDS
-        if not self.bus.is_open:
-            self.bus.open()
-            self._log(None, kind, "reopen-port", attempt, "ok")
+        reopened = kind == "port" or not self.bus.is_open
+        if reopened:
+            self._wait_for_port(kind, attempt)
+            fault_sid = None  # the port failed, not the servo: the scan says which servos need a reboot
         time.sleep(BUS_SETTLE_S)  # let late status packets of the failed transaction arrive...
         self.bus.clear_input()  # ...and drop them, so no ping mistakes one for its answer
         silent, errors = self._scan()
@@ -399,9 +501,8 @@ class DynamixelBackend(ServoBackend):
                 time.sleep(self.config.reboot_interval_s)
             acked = self.bus.reboot(sid)
             self._log(sid, kind, "reboot", attempt, "ack" if acked else "no-status")
-        if comm and self.config.reopen_port_on_comm_fault:
-            self.bus.reopen()
-            self._log(None, kind, "reopen-port", attempt, "ok")
+        if comm and not reopened and self.config.reopen_port_on_comm_fault:
+            self._wait_for_port(kind, attempt)
         if affected:
             self._wait_boot(sorted(affected), kind, attempt)
             for sid in sorted(affected):
@@ -416,13 +517,31 @@ class DynamixelBackend(ServoBackend):
             raise BusFault(f"after recovery: silent {silent}, hardware errors {errors}", "verify", (silent or list(errors))[0])
         self._log(None, kind, "verify", attempt, "ok")
 
+    def _wait_for_port(self, kind: str, attempt: int | str) -> None:
+        """(Re)open the port, waiting up to `port_reopen_timeout_s` for the device to come back
+        (a USB cable plugged in again, a restarted adapter). CommFault("port") if it does not."""
+        self.bus.close()
+        deadline = time.monotonic() + self.config.port_reopen_timeout_s
+        t0 = time.monotonic()
+        while True:
+            try:
+                self.bus.open()
+                break
+            except RigConnectionError as exc:
+                if time.monotonic() >= deadline:
+                    self._log(None, "port", "reopen-port", attempt, "failed", str(exc))
+                    raise CommFault(f"the port did not come back within {self.config.port_reopen_timeout_s} s: {exc}",
+                                    "port") from exc
+                time.sleep(PORT_POLL_S)
+        self._log(None, kind, "reopen-port", attempt, "ok", f"{time.monotonic() - t0:.2f} s")
+
     def _wait_boot(self, ids: list[int], kind: str, attempt: int | str) -> None:
         cfg = self.config
         deadline = time.monotonic() + cfg.boot_timeout_s
         waiting = list(ids)
         t0 = time.monotonic()
         while waiting:
-            waiting = [sid for sid in waiting if self.bus.try_ping(sid) is None]
+            waiting = [sid for sid in waiting if self.bus.try_ping(sid, retries=0) is None]
             if not waiting:
                 break
             if time.monotonic() >= deadline:
@@ -463,6 +582,10 @@ class DynamixelBackend(ServoBackend):
             except BackendFault as failure:
                 self._log(getattr(failure, "servo_id", None), fault_kind(failure), "attempt-failed", "manual", "failed", str(failure))
                 summary = f"manual {choice} failed: {failure}"
+
+
+def _counts(counter: dict) -> str:
+    return ", ".join(f"{k}={v}" for k, v in sorted(counter.items(), key=lambda kv: str(kv[0]))) or "none"
 
 
 __all__ = ["DynamixelBackend", "NoOperator", "RigConnectionError", "TerminalOperator"]

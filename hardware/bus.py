@@ -6,20 +6,39 @@ servo's status error byte is seen; GroupSyncRead.rxPacket itself drops it). Faul
 `twin.backend.BackendFault` subclasses naming the servo and the kind of fault:
 
 - `CommFault`: "lost" (no status packet before the SDK's timeout), "corrupt" (bad CRC or a
-  truncated packet), "port" (the serial device failed);
+  truncated packet), "port" (the serial device failed: every SDK call runs under `_io`, which turns
+  pyserial's SerialException, OSError and termios.error into this fault, so a pulled USB cable is a
+  fault the backend recovers from, not a traceback);
 - `HardwareErrorFault`: the status packet's Alert bit; the kind comes from the servo's Hardware
   Error Status register ("overload", "overheat", "voltage"...);
 - `RejectedFault`: the servo answered with an error number (access, range, ...).
 
 Registers are always named by key from hardware.control_table; sizes and signs come from there.
+
+A lost or corrupt status packet is not yet a fault. The rig polls ten servos every 10 ms, so
+even a healthy bus loses one now and then (the paper names "status packets that are not
+recognised" as a daily problem). Each transaction that expects a status packet is sent again,
+after the bus has settled and its input is flushed, up to `BusConfig.packet_retries` times within
+`packet_retry_budget_s`; a Sync Read keeps every answer that arrived and re-reads only the servos
+whose answer was lost. Only a servo that stays silent past that bound raises a CommFault. Every
+retry is counted in `BusStats.retries` (by kind) and `retries_by_servo`.
+
+The port is opened with an exclusive lock (pyserial's `exclusive`, an flock on the device), so a
+second program on the same bus (`rig-check` while a run trains) is refused with the name and PID
+of the one that holds it instead of interleaving its packets with the run's.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
+import termios
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import serial
 from dynamixel_sdk import (
@@ -31,6 +50,7 @@ from dynamixel_sdk import (
     PacketHandler,
     PortHandler,
 )
+from dynamixel_sdk.protocol2_packet_handler import PKT_ERROR, PKT_ID, PKT_PARAMETER0
 
 from hardware.config import BusConfig
 from hardware.control_table import ControlTable
@@ -38,6 +58,13 @@ from hardware.protocol import ALERT_BIT, ErrorNumber
 from twin.backend import BackendFault, RigUnavailableError
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+# What a serial device raises when it goes away mid-transaction (USB cable pulled, the virtual
+# rig killed): pyserial's own exception, the OS error under it, and termios on a flush.
+PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, termios.error)
+RETRYABLE_KINDS = ("lost", "corrupt")  # a packet problem: the transaction is sent again
+RETRY_SETTLE_S = 0.002  # after a failed transaction: let late bytes arrive before flushing them
 
 
 class BusFault(BackendFault):
@@ -77,8 +104,45 @@ def _comm_kind(result: int) -> str:
 
 @dataclass
 class BusStats:
-    transactions: Counter = field(default_factory=Counter)
-    faults: Counter = field(default_factory=Counter)
+    transactions: Counter = field(default_factory=Counter)  # by instruction
+    faults: Counter = field(default_factory=Counter)  # every failed packet or error status, by kind
+    retries: Counter = field(default_factory=Counter)  # transactions sent again, by the kind that failed
+    retries_by_servo: Counter = field(default_factory=Counter)  # the same, by servo ID (0: the bus)
+
+    def snapshot(self) -> dict[str, dict]:
+        return {name: dict(getattr(self, name)) for name in ("transactions", "faults", "retries", "retries_by_servo")}
+
+
+def port_holders(port: str) -> list[str]:
+    """Who holds an flock on the serial device `port`: "PID N (command line)" per holder.
+
+    Read from /proc/locks (Linux), matched by the device's inode; empty where that is not
+    available or nobody holds one.
+    """
+    try:
+        st = os.stat(port)
+        lines = open("/proc/locks", encoding="utf-8").read().splitlines()
+    except OSError:
+        return []
+    want = (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino)
+    holders: list[str] = []
+    for line in lines:
+        parts = line.split()
+        if len(parts) < 6 or parts[1] == "->" or parts[1] != "FLOCK":
+            continue
+        try:
+            major, minor, inode = parts[5].split(":")
+            if (int(major, 16), int(minor, 16), int(inode)) != want:
+                continue
+            pid = int(parts[4])
+        except ValueError:
+            continue
+        try:
+            cmd = open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            cmd = "?"
+        holders.append(f"PID {pid} ({cmd or '?'})")
+    return holders
 
 
 class DynamixelBus:
@@ -101,9 +165,10 @@ class DynamixelBus:
     def open(self) -> None:
         cfg = self.config
         port = PortHandler(cfg.port)
+        port.baudrate = cfg.baudrate  # openPort() opens at this rate: one open, one tcsetattr
         try:
-            opened = port.openPort() and port.setBaudRate(cfg.baudrate)
-        except (serial.SerialException, OSError) as exc:
+            opened = port.openPort()
+        except PORT_ERRORS as exc:
             raise RigConnectionError(
                 f"cannot open the servo bus on {cfg.port}: {exc}. Check that the U2D2 is plugged in "
                 f"(ls /dev/ttyUSB*), that you may use it (group 'dialout'), and pass --port if it "
@@ -111,20 +176,32 @@ class DynamixelBus:
             ) from exc
         if not opened:
             raise RigConnectionError(f"cannot set {cfg.baudrate} baud on {cfg.port}")
+        if cfg.exclusive:
+            try:
+                port.ser.exclusive = True  # pyserial: flock(LOCK_EX | LOCK_NB) on the device
+            except PORT_ERRORS as exc:
+                _close_quietly(port)
+                if getattr(exc, "errno", None) not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise RigConnectionError(f"cannot lock the servo bus on {cfg.port}: {exc}") from exc
+                holders = port_holders(cfg.port)
+                who = ", ".join(holders) if holders else "another program"
+                raise RigConnectionError(
+                    f"the servo bus on {cfg.port} is in use by {who}: two programs on one bus corrupt each "
+                    "other's packets. Stop that one first (a training run, rig-check, Dynamixel Wizard), "
+                    "or wait until it ends."
+                ) from exc
         self.port = port
         self._sync_writers.clear()
         self._sync_readers.clear()
         log.info("servo bus open on %s at %d baud", cfg.port, cfg.baudrate)
 
     def close(self) -> None:
+        """Close the port (idempotent; a port whose device has gone is closed quietly)."""
         if self.port is not None:
-            try:
-                if self.port.is_open:
-                    self.port.closePort()
-            finally:
-                self.port = None
-                self._sync_writers.clear()
-                self._sync_readers.clear()
+            port, self.port = self.port, None
+            self._sync_writers.clear()
+            self._sync_readers.clear()
+            _close_quietly(port)
 
     def reopen(self) -> None:
         """Close and reopen the port (the lab's fix after a burst of lost packets)."""
@@ -137,6 +214,41 @@ class DynamixelBus:
             raise CommFault(f"the servo bus on {self.config.port} is not open", "port")
         self.port.is_using = False  # a transaction interrupted by an exception must not wedge it
         return self.port
+
+    def _io(self, what: str, servo_id: int | None, call: Callable[[], T]) -> T:
+        """Run one SDK call; a failing serial device becomes CommFault("port")."""
+        try:
+            return call()
+        except PORT_ERRORS as exc:
+            self.stats.faults["port"] += 1
+            raise CommFault(
+                f"{what}: the serial port {self.config.port} failed ({type(exc).__name__}: {exc}); "
+                "is the U2D2's USB cable out?", "port", servo_id
+            ) from exc
+
+    def _retrying(self, what: str, servo_id: int | None, once: Callable[[], T], retries: int | None = None) -> T:
+        """`once()` again after a lost or corrupt status packet, within the configured bound."""
+        cfg = self.config
+        allowed = cfg.packet_retries if retries is None else retries
+        deadline = time.monotonic() + cfg.packet_retry_budget_s
+        tries = 0
+        while True:
+            try:
+                return once()
+            except CommFault as fault:
+                if fault.kind not in RETRYABLE_KINDS or tries >= allowed or time.monotonic() >= deadline:
+                    raise
+                tries += 1
+                self.stats.retries[fault.kind] += 1
+                self.stats.retries_by_servo[servo_id or 0] += 1
+                log.debug("%s: %s; sending it again (retry %d of %d)", what, fault, tries, allowed)
+                self._settle()
+
+    def _settle(self) -> None:
+        """Let the late bytes of a failed transaction arrive, then drop them, so that the next
+        transaction cannot take a stale status packet for its answer."""
+        time.sleep(RETRY_SETTLE_S)
+        self.clear_input()
 
     # --- helpers ------------------------------------------------------------------------------
     def table(self, servo_id: int) -> ControlTable:
@@ -169,38 +281,64 @@ class DynamixelBus:
 
     def _try_error_status(self, servo_id: int) -> int | None:
         reg = self.table(servo_id)["hardware_error_status"]
-        value, result, _ = self.packet.read1ByteTxRx(self._port(), servo_id, reg.address)
+        port = self._port()
+        value, result, _ = self._io("read hardware_error_status", servo_id,
+                                    lambda: self.packet.read1ByteTxRx(port, servo_id, reg.address))
         return int(value) if result == COMM_SUCCESS else None
 
     # --- transactions -------------------------------------------------------------------------
-    def ping(self, servo_id: int) -> int:
-        """The servo's model number; CommFault if it does not answer."""
-        self.stats.transactions["ping"] += 1
-        model, result, error = self.packet.ping(self._port(), servo_id)
-        self._comm(result, servo_id, "ping")
-        return int(model)
+    def ping(self, servo_id: int, retries: int | None = None) -> int:
+        """The servo's model number; CommFault if it does not answer (after `retries` re-sends)."""
 
-    def try_ping(self, servo_id: int) -> int | None:
+        def once() -> int:
+            self.stats.transactions["ping"] += 1
+            port = self._port()
+            model, result, _ = self._io("ping", servo_id, lambda: self.packet.ping(port, servo_id))
+            self._comm(result, servo_id, "ping")
+            return int(model)
+
+        return self._retrying("ping", servo_id, once, retries)
+
+    def try_ping(self, servo_id: int, retries: int | None = None) -> int | None:
+        """The model number, or None if the servo does not answer. A dead port still raises."""
         try:
-            return self.ping(servo_id)
-        except CommFault:
+            return self.ping(servo_id, retries)
+        except CommFault as fault:
+            if fault.kind == "port":
+                raise
             return None
 
-    def read(self, servo_id: int, key: str, *, alert_ok: bool = False) -> int:
-        """One register by READ. `alert_ok`: a set Alert bit is not a fault (diagnostic reads)."""
+    def read(self, servo_id: int, key: str, *, alert_ok: bool = False, retries: int | None = None) -> int:
+        """One register by READ. `alert_ok`: a set Alert bit is not a fault (diagnostic reads);
+        `retries`: re-sends after a lost or corrupt answer (default `packet_retries`)."""
         reg = self.table(servo_id)[key]
-        self.stats.transactions["read"] += 1
-        data, result, error = self.packet.readTxRx(self._port(), servo_id, reg.address, reg.size)
-        self._comm(result, servo_id, f"read {key}")
-        self._status(error & ~ALERT_BIT if alert_ok else error, servo_id, f"read {key}")
+        what = f"read {key}"
+
+        def once() -> tuple[list[int], int]:
+            self.stats.transactions["read"] += 1
+            port = self._port()
+            data, result, error = self._io(what, servo_id, lambda: self.packet.readTxRx(port, servo_id, reg.address, reg.size))
+            self._comm(result, servo_id, what)
+            return data, error
+
+        data, error = self._retrying(what, servo_id, once, retries)
+        self._status(error & ~ALERT_BIT if alert_ok else error, servo_id, what)
         return reg.decode(data)
 
     def write(self, servo_id: int, key: str, value: int) -> None:
+        """WRITE one register; sent again if its status packet is lost (a register write is idempotent)."""
         reg = self.table(servo_id)[key]
-        self.stats.transactions["write"] += 1
-        result, error = self.packet.writeTxRx(self._port(), servo_id, reg.address, reg.size, list(reg.encode(value)))
-        self._comm(result, servo_id, f"write {key}={value}")
-        self._status(error, servo_id, f"write {key}={value}")
+        what = f"write {key}={value}"
+        payload = list(reg.encode(value))
+
+        def once() -> int:
+            self.stats.transactions["write"] += 1
+            port = self._port()
+            result, error = self._io(what, servo_id, lambda: self.packet.writeTxRx(port, servo_id, reg.address, reg.size, payload))
+            self._comm(result, servo_id, what)
+            return error
+
+        self._status(self._retrying(what, servo_id, once), servo_id, what)
 
     def write_verified(self, servo_id: int, key: str, value: int) -> None:
         self.write(servo_id, key, value)
@@ -224,10 +362,16 @@ class DynamixelBus:
             group.addParam(sid, list(reg.encode(value)))
         self.stats.transactions["sync_write"] += 1
         self._port()
-        self._comm(group.txPacket(), None, f"sync write {key}")
+        what = f"sync write {key}"
+        self._comm(self._io(what, None, group.txPacket), None, what)
 
     def sync_read(self, key: str, ids: tuple[int, ...]) -> dict[int, int]:
-        """One Sync Read of `key` from several servos of one model; every status packet checked."""
+        """One Sync Read of `key` from several servos of one model; every status packet checked.
+
+        The answers are collected by ID as they come (the SDK's readRx, asked for one ID, throws
+        away the packets of the others, so one lost answer would lose every later one too). A
+        servo whose answer was lost or corrupt is read again on its own (`read`, with its retries).
+        """
         reg = self.table(ids[0])[key]
         group_key = (reg.address, reg.size, tuple(ids))
         group = self._sync_readers.get(group_key)
@@ -238,12 +382,35 @@ class DynamixelBus:
                 group.addParam(sid)
             self._sync_readers[group_key] = group
         self.stats.transactions["sync_read"] += 1
-        self._comm(group.txPacket(), None, f"sync read {key}")
+        what = f"sync read {key}"
+        self._comm(self._io(what, None, group.txPacket), None, what)
+        answers: dict[int, tuple[int, list[int]]] = {}
+        failed: list[int] = []
+        receive = self.packet.rxPacket
+        while len(answers) < len(ids):
+            packet, result = self._io(what, None, lambda: receive(port, False))
+            if result != COMM_SUCCESS:
+                failed.append(result)
+                if result == COMM_RX_TIMEOUT or port.packet_timeout == 0:
+                    break  # the Sync Read's time is up: whoever has not answered is re-read below
+                continue  # a corrupt packet: the next servo's may be fine
+            sid = packet[PKT_ID]
+            if sid in ids and sid not in answers:
+                answers[sid] = (packet[PKT_ERROR], packet[PKT_PARAMETER0 + 1: PKT_PARAMETER0 + 1 + reg.size])
         values: dict[int, int] = {}
         for sid in ids:
-            data, result, error = self.packet.readRx(port, sid, reg.size)
-            self._comm(result, sid, f"sync read {key}")
-            self._status(error, sid, f"sync read {key}")
+            if sid not in answers:
+                kind = _comm_kind(failed[0]) if failed else "lost"
+                self.stats.faults[kind] += 1
+                self.stats.retries[kind] += 1
+                self.stats.retries_by_servo[sid] += 1
+                log.debug("%s: no good answer from servo %d (%s); reading it on its own", what, sid, kind)
+                self._settle()
+                # this READ is the first retry: the servo gets packet_retries in all, as for any read
+                values[sid] = self.read(sid, key, retries=max(0, self.config.packet_retries - 1))
+                continue
+            error, data = answers[sid]
+            self._status(error, sid, what)
             values[sid] = reg.decode(data)
         return values
 
@@ -258,7 +425,8 @@ class DynamixelBus:
         reboot, so a False here is not a failure; the caller checks with a ping afterwards.
         """
         self.stats.transactions["reboot"] += 1
-        result, error = self.packet.reboot(self._port(), servo_id)
+        port = self._port()
+        result, error = self._io("reboot", servo_id, lambda: self.packet.reboot(port, servo_id))
         if result != COMM_SUCCESS:
             log.info("reboot of servo %d: %s (it may have rebooted anyway)", servo_id, self.packet.getTxRxResult(result))
             return False
@@ -266,4 +434,13 @@ class DynamixelBus:
 
     def clear_input(self) -> None:
         if self.port is not None and self.port.is_open:
-            self.port.clearPort()
+            self._io("flush input", None, self.port.clearPort)
+
+
+def _close_quietly(port: PortHandler) -> None:
+    try:
+        if port.is_open:
+            port.closePort()
+    except PORT_ERRORS as exc:  # the device has gone already: nothing left to close
+        log.debug("closing %s: %s", port.port_name, exc)
+        port.is_open = False

@@ -1,8 +1,14 @@
 """Bus and recovery settings of the real rig (the rig's geometry and limits live in twin.rig).
 
-Defaults are the lab's rig (../shared/FACTS.md, "The rig"): U2D2 on /dev/ttyUSB0 at 1,000,000
-baud, Protocol 2.0; the lab's reboot sequence reboots each servo ~0.5 s apart, reopens the port,
-waits ~5 s and homes, up to 5 times, then hands over to an operator.
+Defaults are the lab's rig (Cutler et al., "Benchmarking Reinforcement Learning Methods for
+Dexterous Robotic Manipulation with a Three-Fingered Gripper", and the lab's rig configuration):
+U2D2 on /dev/ttyUSB0 at 1,000,000 baud, Protocol 2.0; the lab's reboot sequence reboots each servo
+~0.5 s apart, reopens the port, waits ~5 s and homes, up to 5 times, then hands over to an operator.
+
+Below recovery sits the packet retry: a lost or corrupt status packet is sent for again up to
+`packet_retries` times within `packet_retry_budget_s` before it counts as a fault (hardware.bus).
+The SDK waits ~34 ms for a status packet (PortHandler: 2 x its 16 ms latency timer + 2 ms), so
+3 retries of a silent servo cost ~0.14 s, inside the 0.25 s budget.
 """
 
 from __future__ import annotations
@@ -27,7 +33,17 @@ class BusConfig:
     port: str = DEFAULT_PORT
     baudrate: int = DEFAULT_BAUDRATE
     protocol_version: float = 2.0
-    # Recovery (FACTS.md: reboot each servo ~0.5 s apart, reopen the port, wait ~5 s, home; 5 tries).
+    # A lost or corrupt status packet: send the transaction again this often, within this time.
+    packet_retries: int = 3
+    packet_retry_budget_s: float = 0.25
+    # Lock the port (flock) so that a second program cannot talk on the same bus.
+    exclusive: bool = True
+    # After the port failed (cable pulled), wait this long for the device to come back per attempt.
+    port_reopen_timeout_s: float = 5.0
+    # close(): home the fingers, then turn every joint's torque off (the rig left cool and safe;
+    # the XL-320's 238:1 gearbox holds the pose). False: leave the servos as they are.
+    relax_on_close: bool = True
+    # Recovery (the lab's: reboot each servo ~0.5 s apart, reopen the port, wait ~5 s, home; 5 tries).
     max_recovery_attempts: int = 5
     reboot_interval_s: float = 0.5
     boot_timeout_s: float = 5.0  # after rebooting, wait at most this long for every servo to answer
@@ -54,9 +70,19 @@ class BusConfig:
                 f"baudrate {self.baudrate} is not one the XL-320 supports; use one of "
                 f"{', '.join(map(str, SUPPORTED_BAUDRATES))} (the rig runs at 1000000)"
             )
-        if int(self.max_recovery_attempts) < 0:
-            raise ValueError(f"max_recovery_attempts must be >= 0, got {self.max_recovery_attempts}")
-        for name in ("reboot_interval_s", "boot_timeout_s", "boot_grace_s", "manual_timeout_s"):
+        for name in ("max_recovery_attempts", "packet_retries"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be a whole number >= 0, got {value!r}")
+        for name in ("exclusive", "relax_on_close", "reopen_port_on_comm_fault", "write_angle_limits",
+                     "verify_writes", "verify_sync_read"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        for name in ("reboot_interval_s", "boot_timeout_s", "boot_grace_s", "manual_timeout_s",
+                     "packet_retry_budget_s", "port_reopen_timeout_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{name} must be a number of seconds, got {value!r}")
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 seconds, got {getattr(self, name)}")
         if len(self.finger_leds) != 3 or any(v not in XL320.led_values for v in self.finger_leds):

@@ -6,10 +6,12 @@ its recovery in faults.csv, and its CSVs must show no lost or duplicated episode
 """
 
 import csv
+import json
 import re
 import shutil
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -77,19 +79,29 @@ def check_run(run_dir, injected, steps, every_fault_its_own=True):
     for name in ("eval.csv", "final_test.csv"):
         if (run_dir / name).exists():
             flagged += sum(int(r["fault"]) for r in read_csv(run_dir / name))
-    # Faults: every injected one detected, every detection recovered.
+    # Faults: every injected servo fault detected, every detection recovered; a lost or corrupt
+    # packet is retried inside its transaction, so it is no fault of its own.
     log_rows = read_fault_log(run_dir / "faults.csv")
     detections = [r for r in log_rows if r["action"] == "detected" and r["attempt"] == "0"]
     recovered = [r for r in log_rows if r["action"] == "recovered"]
-    assert len(recovered) == len(detections) >= 1
+    assert len(recovered) == len(detections)
     windows = [(float(d["monotonic_s"]), float(r["monotonic_s"])) for d, r in zip(detections, recovered)]
     for kind, servo, _, t in injected:
         expected_kind = {"drop": "lost", "crc": "corrupt", "vanish": "lost"}.get(kind, kind)
         own = any(r["servo_id"] == str(servo) and r["kind"] == expected_kind for r in detections)
+        if kind in ("drop", "crc"):
+            assert not own or not every_fault_its_own, ("a single bad packet was taken for a fault", kind, servo, t)
+            continue
         # With random faults one may strike while a recovery is already under way (a ping in
         # its scan, a poll of its homing): that recovery absorbs it.
         absorbed = any(a - 0.05 <= t <= b + 0.05 for a, b in windows)
         assert own or (absorbed and not every_fault_its_own), (kind, servo, t)
+    health = json.loads((run_dir / "summary.json").read_text())["rig_health"]
+    if any(kind in ("drop", "crc") for kind, *_ in injected):
+        assert sum(health["packets_retried"].values()) >= 1
+    assert health["faults"] == len(detections) and health["recoveries"] == len(recovered)
+    summaries = [r for r in log_rows if r["action"] == "episode-summary"]
+    assert len(summaries) >= len(rows)  # one per episode: training, evaluation and test episodes
     seq = [r["action"] for r in log_rows]
     for i, r in enumerate(log_rows):  # each detection's recovery completes before the next fault
         if r["action"] == "detected" and r["attempt"] == "0":
@@ -97,7 +109,7 @@ def check_run(run_dir, injected, steps, every_fault_its_own=True):
             nxt = next((j for j, x in enumerate(rest) if x == "detected" and log_rows[i + 1 + j]["attempt"] == "0"), len(rest))
             assert "recovered" in rest[:nxt]
     # Episodes the faults ended are flagged (faults during resets are recovered inside the backend).
-    assert 1 <= flagged <= len(detections)
+    assert (1 if detections else 0) <= flagged <= len(detections)
     return rows, log_rows
 
 
@@ -130,3 +142,80 @@ def test_longer_training_with_random_faults(tmp_path):
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert len(injected) >= 5
     check_run(run_dir, injected, steps=300, every_fault_its_own=False)
+
+
+def packet_loss_run(tmp_path, steps, episode_steps):
+    """A run on a bus that loses 1 % of its status packets and corrupts 0.5 % (the issue's target)."""
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(CONFIG.replace("max_episode_steps = 10", f"max_episode_steps = {episode_steps}"))
+    run_dir = tmp_path / "run"
+    rig, port = start_rig("seed=21,drop=0.01,crc=0.005")
+    try:
+        result = train(port, run_dir, cfg, steps=steps)
+    finally:
+        injected = stop_rig(rig)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    rows, log_rows = check_run(run_dir, injected, steps=steps)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    health = summary["rig_health"]
+    lost = sum(1 for kind, *_ in injected if kind == "drop")
+    corrupt = sum(1 for kind, *_ in injected if kind == "crc")
+    assert lost >= 5 and corrupt >= 2  # the bus really was that bad...
+    assert health["packets_retried"].get("lost", 0) >= lost // 2  # ...and its packets were sent for again
+    assert not any(r["action"] == "reboot" for r in log_rows)  # no reboot for a lost packet
+    assert summary["fault_episodes"] == 0 and all(r["fault"] == "0" for r in rows)
+    return summary
+
+
+def test_training_on_a_bus_that_loses_packets_keeps_its_transitions(tmp_path):
+    packet_loss_run(tmp_path, steps=80, episode_steps=10)
+
+
+@pytest.mark.slow
+def test_500_steps_on_a_bus_that_loses_packets(tmp_path):
+    summary = packet_loss_run(tmp_path, steps=500, episode_steps=50)
+    assert summary["total_steps"] == 500
+
+
+def test_a_pulled_cable_stops_the_run_cleanly_and_resume_goes_on_from_a_new_port(tmp_path):
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(CONFIG + "max_recovery_attempts = 2\nport_reopen_timeout_s = 0.3\n")
+    run_dir = tmp_path / "run"
+    rig, port = start_rig("seed=1")
+    proc = subprocess.Popen(
+        [GRIPPER_TWIN, "train", "--backend", "real", "--port", port, "--steps", "60", "--run-dir", str(run_dir),
+         "--config", str(cfg), "--no-progress"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(read_csv(run_dir / "train.csv") if (run_dir / "train.csv").exists() else []) < 2:
+            time.sleep(0.05)
+        rig.kill()  # the cable is out: the pty and its device vanish mid-episode
+        rig.wait(timeout=20)
+        out, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 3, err[-3000:]
+    assert "the rig is unavailable" in err and "--resume" in err and "Traceback" not in err, err[-3000:]
+    log_rows = read_fault_log(run_dir / "faults.csv")
+    assert any(r["kind"] == "port" and r["action"] == "detected" for r in log_rows)
+    assert any(r["action"] == "reopen-port" and r["outcome"] == "failed" for r in log_rows)
+    assert log_rows[-1]["action"] in ("given-up", "episode-summary")
+    assert any(r["action"] == "given-up" for r in log_rows)
+    assert (run_dir / "checkpoint.pt").exists()
+    stopped = read_csv(run_dir / "train.csv")
+    assert len(stopped) >= 2
+
+    rig2, port2 = start_rig("seed=2")  # plugged in again: the device may come back under a new name
+    try:
+        result = subprocess.run(
+            [GRIPPER_TWIN, "train", "--resume", "--port", port2, "--run-dir", str(run_dir), "--no-progress"],
+            stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
+    finally:
+        stop_rig(rig2)
+    assert result.returncode == 0, result.stderr[-3000:]
+    rows = read_csv(run_dir / "train.csv")
+    assert rows[:len(stopped)] == stopped  # nothing done before the stop was lost or redone
+    assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
+    assert sum(int(r["length"]) for r in rows) == int(rows[-1]["total_steps"]) == 60

@@ -35,4 +35,9 @@ def test_env_episodes_on_the_virtual_rig_end_and_flag_on_a_fault(tmp_path):
     assert not any(flags[3:])  # episode 2 runs clean after the recovery
     log_rows = read_fault_log(tmp_path / "faults.csv")
     assert log_rows[0]["kind"] == "overload" and log_rows[0]["servo_id"] == "5"
-    assert log_rows[-1]["action"] == "recovered"
+    summaries = [r for r in log_rows if r["action"] == "episode-summary"]
+    faults = [r for r in log_rows if r["action"] != "episode-summary"]
+    assert faults[-1]["action"] == "recovered"
+    # one summary row per episode (the second is written by close()), with the episode's counts
+    assert [(r["attempt"], r["outcome"]) for r in summaries] == [("1", "faulted"), ("2", "ok")]
+    assert "faults: 1; recoveries: 1" in summaries[0]["detail"] and "faults: 0" in summaries[1]["detail"]

@@ -65,27 +65,55 @@ def test_a_hardware_error_is_flagged_rebooted_restored_and_homed(make, tmp_path,
     assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(5, kind)]
 
 
-def test_a_lost_status_packet_reboots_that_servo_and_reopens_the_port(make, tmp_path):
-    rig, be = make("drop=3@3")
+def fault_rows(log_rows):
+    """faults.csv without the per-episode summary rows."""
+    return [r for r in log_rows if r["action"] != "episode-summary"]
+
+
+@pytest.mark.parametrize("kind, counted", [("drop", "lost"), ("crc", "corrupt")])
+def test_a_lost_or_corrupt_status_packet_is_sent_for_again_not_a_fault(make, tmp_path, kind, counted):
+    rig, be = make(f"{kind}=3@3")
+    be.home()
+    report = be.move_joints(TARGET)  # goal write 3: servo 3's next status packet is lost or corrupt
+    assert report.fault is None and report.converged
+    assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(3, kind)]  # it did happen...
+    assert be.bus.stats.retries == {counted: 1} and be.bus.stats.retries_by_servo == {3: 1}  # ...and was retried
+    assert rig.servo(3).reboots_received == 0 and be.fault_count == 0  # no reboot, no recovery
+    assert fault_rows(rows(tmp_path)) == []
+
+
+def test_a_servo_silent_past_its_retries_is_a_fault_rebooted_and_the_port_reopened(make, tmp_path):
+    retries = be_retries = 3
+    rig, be = make(",".join(["drop=3@3"] * (retries + 1)), packet_retries=be_retries)  # one loss more than retried
     be.home()
     report = be.move_joints(TARGET)
     assert report.fault is not None and "servo 3" in report.fault
-    log_rows = rows(tmp_path)
+    log_rows = fault_rows(rows(tmp_path))
     assert log_rows[0]["kind"] == "lost" and log_rows[0]["servo_id"] == "3"
     assert "reopen-port" in actions(log_rows) and "reboot" in actions(log_rows, 3)
     assert actions(log_rows)[-1] == "recovered"
-    assert rig.servo(3).reboots_received == 1
+    assert rig.servo(3).reboots_received == 1 and be.bus.stats.retries["lost"] == retries
     assert be.move_joints(TARGET).fault is None
 
 
-def test_a_corrupt_status_packet_is_a_fault(make, tmp_path):
-    rig, be = make("crc=7@3")
+def test_the_same_losses_with_one_retry_more_are_no_fault(make, tmp_path):
+    rig, be = make(",".join(["drop=3@3"] * 4), packet_retries=4)
     be.home()
-    report = be.move_joints(TARGET)
-    assert report.fault is not None
-    log_rows = rows(tmp_path)
-    assert (log_rows[0]["kind"], log_rows[0]["servo_id"]) == ("corrupt", "7")
-    assert actions(log_rows)[-1] == "recovered"
+    assert be.move_joints(TARGET).fault is None and be.bus.stats.retries["lost"] == 4
+    assert rig.servo(3).reboots_received == 0
+
+
+def test_connect_rides_through_lost_and_corrupt_packets(tmp_path):
+    # every 5th status packet lost or corrupt: connect (pings, model checks, settings written and
+    # verified, the Sync Read check) and a step still work, by retrying
+    with VirtualRig(faults="seed=2,drop=0.1,crc=0.1") as rig:
+        be = DynamixelBackend(port=rig.port, fault_log=tmp_path / "faults.csv", operator=NoOperator(), **FAST)
+        try:
+            assert be.connected and be.joint_read == "sync"
+            assert be.bus.stats.retries["lost"] > 0 and be.bus.stats.retries["corrupt"] > 0
+            assert be.fault_count == 0
+        finally:
+            be.close()
 
 
 def test_a_vanished_servo_takes_several_attempts(make, tmp_path):
@@ -139,7 +167,7 @@ class WaitThenReboot:
 
 
 def test_manual_reboot_brings_the_rig_back(make, tmp_path):
-    rig, be = make("vanish=2@3:0.4", boot_timeout_s=0.05, max_recovery_attempts=1, operator=WaitThenReboot(0.5))
+    rig, be = make("vanish=2@3:1.0", boot_timeout_s=0.05, max_recovery_attempts=1, operator=WaitThenReboot(1.0))
     be.home()
     report = be.move_joints(TARGET)
     assert report.fault is not None and be.operator.asked == 1
@@ -148,16 +176,17 @@ def test_manual_reboot_brings_the_rig_back(make, tmp_path):
 
 
 def test_faults_during_reset_and_homing_are_recovered_inside_the_backend(make, tmp_path):
-    rig, be = make("drop=10@1")
-    be.home()  # goal write 1 arms a drop of the valve's next status packet
-    reading = be.reset_valve(120.0)  # ... which hits the valve reset: recovered and retried
+    silent = ",".join(["drop=10@1"] * 4)  # the valve's next 4 status packets: past its 3 retries
+    rig, be = make(silent)
+    be.home()  # goal write 1 arms the drops of the valve's next status packets
+    reading = be.reset_valve(120.0)  # ... which hit the valve reset: recovered and retried
     assert angular_distance_deg(reading, 120.0) <= be.rig.valve_reset_tolerance_deg
     log_rows = rows(tmp_path)
     assert (log_rows[0]["servo_id"], log_rows[0]["kind"], log_rows[0]["action"]) == ("10", "lost", "detected")
     assert actions(log_rows).count("recovered") == 1
 
-    rig2, be2 = make("drop=8@1")
-    report = be2.home()  # servo 8's status is lost in the first poll: recovered, homed again
+    rig2, be2 = make(",".join(["drop=8@1"] * 4))
+    report = be2.home()  # servo 8 stays silent in the first poll: recovered, homed again
     assert report.fault is None and report.converged
     assert rig2.injector.events[0].servo_id == 8
     assert be2.recovery_count == 1

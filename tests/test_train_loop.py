@@ -233,17 +233,19 @@ def test_bookkeeping_of_a_short_run(tmp_path: Path) -> None:
         Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory()).run()
 
 
-def test_fault_episode_is_marked_and_kept_out_of_the_buffer(tmp_path: Path) -> None:
+def test_a_faulted_step_is_dropped_and_the_steps_before_it_are_kept(tmp_path: Path) -> None:
     cfg = small_cfg(total_steps=100, exploration_steps=100, final_test_steps=0)
     tr = Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory(fault_steps=(25, 67)))
     assert tr.run() == 0
     rows = read_csv(tmp_path / "run" / "train.csv")
     faulted = [r for r in rows if r["fault"] == "1"]
     assert len(faulted) == 2 and all(r["success"] == "0" for r in faulted)
-    assert int(faulted[0]["length"]) == 5  # episode 1 has 20 steps: the 25th move is episode 2's 5th
-    kept = sum(int(r["length"]) for r in rows if r["fault"] == "0")
-    assert sum(int(r["length"]) for r in rows) == cfg.total_steps
-    assert len(tr.buffer) == kept == cfg.total_steps - sum(int(r["length"]) for r in faulted)
+    # episode 1 has 20 steps: the 25th move is episode 2's 5th, so it ends with 4 good steps
+    assert int(faulted[0]["length"]) == 4
+    # the faulted moves count for nothing: 100 counted steps took 102 moves, and every counted
+    # step is a transition in the buffer (the good steps of a faulted episode included)
+    assert sum(int(r["length"]) for r in rows) == cfg.total_steps == int(rows[-1]["total_steps"])
+    assert len(tr.buffer) == cfg.total_steps
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["fault_episodes"] == 2
 
 

@@ -4,7 +4,8 @@ File format: a magic line, the SHA-256 of the payload, then the payload (torch.s
 dicts, tensors and numbers; loaded with weights_only=True, so a foreign file cannot run code).
 Writing: the new file goes to a temporary name and is fsynced, the current checkpoint becomes
 checkpoint.prev.pt, the temporary file becomes checkpoint.pt. A crash at any point leaves at
-least one complete, verifiable checkpoint.
+least one complete, verifiable checkpoint; the temporary files a kill leaves behind are removed
+by the next save.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 
 import torch
 
-from training.io import _fsync_dir, atomic_write_bytes
+from training.io import _fsync_dir, atomic_write_bytes, tmp_prefix
 
 log = logging.getLogger(__name__)
 
@@ -27,8 +28,9 @@ CHECKPOINT_NAME = "checkpoint.pt"
 PREVIOUS_NAME = "checkpoint.prev.pt"
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint that is missing, truncated, corrupt or belongs to another run."""
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, truncated, corrupt or belongs to another run (bad input: the
+    command line prints it as one line, exit code 2)."""
 
 
 def encode(payload: dict[str, Any]) -> bytes:
@@ -62,6 +64,8 @@ def save(run_dir: Path, payload: dict[str, Any]) -> Path:
     current, previous = run_dir / CHECKPOINT_NAME, run_dir / PREVIOUS_NAME
     data = encode(payload)
     staged = run_dir / f".{CHECKPOINT_NAME}.staged"
+    for stale in run_dir.glob(f"{tmp_prefix(staged)}*.tmp"):  # left by a process killed mid-write
+        stale.unlink(missing_ok=True)
     atomic_write_bytes(staged, data)
     if current.exists():
         os.replace(current, previous)

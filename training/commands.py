@@ -37,6 +37,22 @@ def _backend_options(args: argparse.Namespace) -> dict[str, Any]:
     return options
 
 
+def _count(minimum: int) -> Any:
+    """An argparse type: a whole number >= minimum (argparse names the flag in its error, exit 2)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"whole number >= {minimum}"
+    return parse
+
+
 def _add_backend_args(p: argparse.ArgumentParser, default: str | None = "sim") -> None:
     p.add_argument("--backend", default=default, help="sim or real (default: sim, or the run's own with --resume)")
     p.add_argument("--port", default=None, help="serial port of the rig, e.g. /dev/ttyUSB0 (backend real)")
@@ -51,12 +67,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--algo", choices=ALGOS, default=None, help="td3 (default), ddpg or sac")
     p.add_argument("--task", choices=tasks, default=None, help="90 (default), 90-180-270 or 30-330")
     _add_backend_args(p, default=None)
-    p.add_argument("--steps", type=int, default=None, help="training steps (default 60000, the paper's)")
-    p.add_argument("--seed", type=int, default=None, help="seed (default 10, the paper's)")
+    p.add_argument("--steps", type=_count(1), default=None, help="training steps (default 60000, the paper's)")
+    p.add_argument("--seed", type=_count(0), default=None, help="seed (default 10, the paper's)")
     p.add_argument("--run-dir", type=Path, default=None, help="output folder (default runs/<algo>-<task>-seed<seed>)")
     p.add_argument("--config", type=Path, default=None, help="a .json or .toml file of settings (see config.json of a run)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
-    p.add_argument("--threads", type=int, default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
+    p.add_argument("--threads", type=_count(1), default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
                         "one core less, which the env worker steps on)")
     p.add_argument("--impl", choices=IMPLS, default=None, help="update path: fused (default) or torchrl")
     p.add_argument("--no-overlap", dest="overlap", action="store_const", const=False, default=None,
@@ -67,17 +83,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("evaluate", help="rerun the final test of a run's last policy on any backend")
     p.add_argument("run_dir", type=Path, help="a training run folder")
-    p.add_argument("--steps", type=int, default=1000, help="test steps (default 1000 = 20 episodes of 50)")
+    p.add_argument("--steps", type=_count(1), default=1000, help="test steps (default 1000 = 20 episodes of 50)")
     _add_backend_args(p, default=None)
-    p.add_argument("--seed", type=int, default=None, help="seed of the test episodes (default: the run's)")
+    p.add_argument("--seed", type=_count(0), default=None, help="seed of the test episodes (default: the run's)")
     p.set_defaults(handler=cmd_evaluate)
 
     p = subparsers.add_parser("benchmark", help="run the paper's grid (algorithms x tasks x seeds) and tabulate")
     p.add_argument("--algos", default="td3,ddpg,sac")
     p.add_argument("--tasks", default=",".join(tasks))
     p.add_argument("--seeds", default="10,11,12")
-    p.add_argument("--steps", type=int, default=None, help="training steps per run (default 60000)")
-    p.add_argument("--jobs", type=int, default=None, help="runs at a time (default: the number of CPU cores)")
+    p.add_argument("--steps", type=_count(1), default=None, help="training steps per run (default 60000)")
+    p.add_argument("--jobs", type=_count(1), default=None, help="runs at a time (default: the number of CPU cores)")
     p.add_argument("--backend", default="sim")
     p.add_argument("--config", type=Path, default=None, help="settings file passed to every run")
     p.add_argument("--out", type=Path, required=True, help="grid folder (one subfolder per run)")
@@ -119,6 +135,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         # a resumed run keeps its own settings; only what the command line names explicitly is checked
         saved = TrainConfig.read(run_dir / "config.json")
         values = saved.to_dict()
+        for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("seed", "seed")):
+            asked = getattr(args, arg, None)
+            if asked is not None and asked != values[key]:
+                raise ValueError(
+                    f"--resume continues the run in {run_dir} as it was made, and its {key} is {values[key]!r}, "
+                    f"not {asked!r}: leave out --{arg} to resume it, or start the new run in another --run-dir"
+                )
         for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("seed", "seed"),
                          ("impl", "impl"), ("steps", "total_steps"), ("threads", "num_threads"),
                          ("overlap", "overlap_env")):

@@ -1,6 +1,7 @@
 """Training configuration: the paper's table, each algorithm's standard defaults, one resolved record.
 
-The paper (../shared/seed/, Table "Hyperparameters for all algorithms"; ../shared/FACTS.md) fixes:
+The paper (Cutler et al., "Benchmarking Reinforcement Learning Methods for Dexterous Robotic
+Manipulation with a Three-Fingered Gripper", table "Hyperparameters for all algorithms") fixes:
 actor lr 1e-4, critic lr 1e-3, batch 32, buffer 1e6, G = 7 gradient updates per environment step,
 seed 10, 50 steps per episode, 1000 random exploration steps, 60,000 training steps, one 50-step
 evaluation episode every 10 training episodes, a 1000-step final test.
@@ -13,8 +14,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import tomllib
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -95,7 +99,7 @@ SOURCES: dict[str, str] = {
     "total_steps": "paper (training steps)",
     "eval_every_episodes": "paper: 1 evaluation episode of 50 steps every 10 training episodes",
     "final_test_steps": "paper: final test of 1000 steps with the last policy",
-    "eps_deg": "lab setting (FACTS.md: the lab used 5)",
+    "eps_deg": "lab setting (the lab used 5 deg)",
     "hidden_sizes": "Fujimoto et al. TD3 reference / Haarnoja et al. SAC (256x256)",
     "gamma": "standard default (TD3 reference, SAC paper)",
     "tau": "standard default (TD3 reference, SAC paper)",
@@ -160,10 +164,11 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with every open value filled from the algorithm's defaults, then validated."""
+        self.check_types()
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algorithm {self.algo!r}; valid: {', '.join(ALGOS)}")
         values = dataclasses.asdict(self)
-        values["hidden_sizes"] = tuple(int(h) for h in values["hidden_sizes"])
+        values["hidden_sizes"] = tuple(values["hidden_sizes"])
         for key, default in ALGO_DEFAULTS[self.algo].items():
             if values[key] is None:
                 values[key] = default
@@ -173,8 +178,16 @@ class TrainConfig:
         cfg.validate()
         return cfg
 
+    def check_types(self, origin: str = "config") -> None:
+        """Every field's type, before anything uses it: `total_steps = "300"`, `gamma = "high"` or
+        `hidden_sizes = 256` is a ValueError naming the setting, not a crash 1000 steps later."""
+        for f in dataclasses.fields(self):
+            _check_type(f.name, getattr(self, f.name), _FIELD_TYPES[f.name], origin)
+
     def validate(self) -> None:
         from twin.tasks import TASKS
+
+        self.check_types()
 
         if self.task not in TASKS:
             raise ValueError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASKS)}")
@@ -196,6 +209,18 @@ class TrainConfig:
             raise ValueError(f"hidden_sizes must be positive layer widths, got {self.hidden_sizes}")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
             raise ValueError(f"need 0 <= gamma <= 1 and 0 < tau <= 1, got gamma={self.gamma}, tau={self.tau}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0 (numpy seeds are non-negative), got {self.seed}")
+        for name in ("actor_lr", "critic_lr", "eps_deg", "sac_scale_lb", "alpha_init", "alpha_lr"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value}")
+        for name in ("exploration_noise", "policy_noise", "noise_clip"):
+            value = getattr(self, name)
+            if value is not None and not value >= 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if self.policy_delay is not None and self.policy_delay < 1:
+            raise ValueError(f"policy_delay must be >= 1, got {self.policy_delay}")
         if self.buffer_size < self.batch_size:
             raise ValueError(f"buffer_size ({self.buffer_size}) must hold at least one batch ({self.batch_size})")
 
@@ -220,10 +245,10 @@ class TrainConfig:
             raise ValueError(
                 f"{origin}: unknown setting(s) {', '.join(unknown)}; valid settings: {', '.join(sorted(names))}"
             )
-        values = dict(values)
-        if "hidden_sizes" in values:
-            values["hidden_sizes"] = tuple(int(h) for h in values["hidden_sizes"])
-        return cls(**values)
+        values = {k: _normalise(v, _FIELD_TYPES[k]) for k, v in values.items()}
+        cfg = cls(**values)
+        cfg.check_types(origin)
+        return cfg
 
     @classmethod
     def read(cls, path: Path) -> "TrainConfig":
@@ -231,25 +256,81 @@ class TrainConfig:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"config file {path} does not exist")
-        text = path.read_text()
-        if path.suffix == ".toml":
-            values = tomllib.loads(text)
-        elif path.suffix == ".json":
-            values = json.loads(text)
-        else:
-            raise ValueError(f"config file {path}: use a .json or .toml file")
-        if "config" in values and isinstance(values["config"], dict):
-            values = values["config"]  # a run's config.json
-        return cls.from_dict(values, origin=str(path))
+        return cls.from_dict(read_settings(path), origin=str(path))
+
+
+def read_settings(path: Path) -> dict[str, Any]:
+    """The table of settings in a .json or .toml file (a run's config.json: its "config" table).
+    A file that does not parse, or holds anything but a table, is a ValueError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    if path.suffix not in (".toml", ".json"):
+        raise ValueError(f"config file {path}: use a .json or .toml file")
+    try:
+        text = path.read_text(encoding="utf-8")
+        values = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"config file {path} is not valid {path.suffix[1:].upper()} ({exc}): fix or replace it") from exc
+    if isinstance(values, dict) and isinstance(values.get("config"), dict):
+        values = values["config"]  # a run's config.json
+    if not isinstance(values, dict):
+        raise ValueError(f"config file {path} must hold a table of settings (name = value), "
+                         f"not a {type(values).__name__}")
+    return values
 
 
 def load_overrides(path: Path | None) -> dict[str, Any]:
-    """The settings a --config file sets (validated names), as a plain dict."""
+    """The settings a --config file sets (validated names and types), as a plain dict."""
     if path is None:
         return {}
-    cfg = TrainConfig.read(path)
-    text = Path(path).read_text()
-    raw = tomllib.loads(text) if Path(path).suffix == ".toml" else json.loads(text)
-    if "config" in raw and isinstance(raw["config"], dict):
-        raw = raw["config"]
+    raw = read_settings(path)
+    cfg = TrainConfig.from_dict(raw, origin=str(path))
     return {k: getattr(cfg, k) for k in raw}
+
+
+_FIELD_TYPES: dict[str, Any] = typing.get_type_hints(TrainConfig)
+
+
+def _normalise(value: Any, hint: Any) -> Any:
+    """File values in the field's Python form: JSON's 6e4 for an int, a list for hidden_sizes."""
+    base = _base_type(hint)
+    if base is int and isinstance(value, float) and value.is_integer():
+        return int(value)
+    if typing.get_origin(base) is tuple and isinstance(value, list):
+        return tuple(value)
+    return value
+
+
+def _base_type(hint: Any) -> Any:
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        return args[0]
+    return hint
+
+
+def _check_type(name: str, value: Any, hint: Any, origin: str) -> None:
+    optional = (isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union) and \
+        type(None) in typing.get_args(hint)
+    if value is None and optional:
+        return
+    base = _base_type(hint)
+    is_int = isinstance(value, int) and not isinstance(value, bool)
+    if base is bool:
+        ok, want = isinstance(value, bool), "true or false"
+    elif base is int:
+        ok, want = is_int, "a whole number"
+    elif base is float:
+        ok = (is_int or isinstance(value, float)) and math.isfinite(value)
+        want = "a finite number"
+    elif base is str:
+        ok, want = isinstance(value, str), "a string"
+    elif typing.get_origin(base) is tuple:
+        ok = isinstance(value, tuple) and len(value) > 0 and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+        want = "a list of whole numbers, e.g. [256, 256]"
+    elif typing.get_origin(base) is dict or base is dict:
+        ok, want = isinstance(value, dict), "a table"
+    else:  # pragma: no cover - a field of a new type needs a rule here
+        raise TypeError(f"no type rule for setting {name} ({hint})")
+    if not ok:
+        raise ValueError(f"{origin}: {name} must be {want}{' or null' if optional else ''}, got {value!r}")

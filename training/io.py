@@ -11,6 +11,12 @@ from pathlib import Path
 from typing import Any
 
 
+# The columns of a run's logs (training.loop writes them; plots, grid and compare read them).
+TRAIN_COLUMNS = ("episode", "total_steps", "return", "success", "length", "wall_s", "fault")
+EVAL_COLUMNS = ("episode", "total_steps", "mean_reward", "return", "success", "length", "fault")
+TEST_COLUMNS = ("test_episode", "return", "success", "length", "fault", "final_error_deg")
+
+
 def _fsync_dir(directory: Path) -> None:
     try:
         fd = os.open(directory, os.O_RDONLY)
@@ -24,11 +30,16 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def tmp_prefix(path: Path) -> str:
+    """The name prefix of `atomic_write_bytes`'s temporary files for `path` (they end in .tmp)."""
+    return f".{Path(path).name}."
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write to a temporary file in the same folder, fsync, then os.replace: all or nothing."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=tmp_prefix(path), suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -43,6 +54,25 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def prepare_output_dir(path: Path, flag: str = "--run-dir") -> Path:
+    """Create `path` if needed and check that files can be written there; ValueError naming the
+    flag, the path, what is wrong and the fix (a file in the way, a file above it, no write access)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {path} is a file, not a folder: choose another {flag} (or move the file away)")
+    for parent in path.parents:
+        if parent.exists() and not parent.is_dir():
+            raise ValueError(f"{flag} {path} lies under {parent}, which is a file: choose another {flag}")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(f"{flag} {path} is not writable ({exc.strerror or exc}): choose a folder you can write to") from exc
+    return path
 
 
 class CsvLog:

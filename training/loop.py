@@ -39,15 +39,20 @@ import torch
 from training import checkpoint as ckpt
 from training.agents import Agent, make_agent
 from training.config import TrainConfig, available_cores
-from training.io import CsvLog, atomic_write_text, read_csv
+from training.io import (
+    EVAL_COLUMNS,
+    TEST_COLUMNS,
+    TRAIN_COLUMNS,
+    CsvLog,
+    atomic_write_text,
+    prepare_output_dir,
+    read_csv,
+)
 from training.replay import ReplayBuffer
 from training.timing import Timer
 
 log = logging.getLogger(__name__)
 
-TRAIN_COLUMNS = ("episode", "total_steps", "return", "success", "length", "wall_s", "fault")
-EVAL_COLUMNS = ("episode", "total_steps", "mean_reward", "return", "success", "length", "fault")
-TEST_COLUMNS = ("test_episode", "return", "success", "length", "fault", "final_error_deg")
 
 KIND_TRAIN, KIND_EVAL, KIND_TEST = 0, 1, 2
 EXIT_RIG_UNAVAILABLE = 3
@@ -180,13 +185,12 @@ class Trainer:
 
     # --- set-up -------------------------------------------------------------------------------
     def _prepare_dir(self) -> dict[str, Any] | None:
-        root = self.paths.root
+        root = prepare_output_dir(self.paths.root)  # a clear error for a file in the way or no write access
         has_run = self.paths.config.exists() or self.paths.train_csv.exists() or (root / ckpt.CHECKPOINT_NAME).exists()
         if has_run and not self.resume:
             raise RunExistsError(
                 f"{root} already holds a run; add --resume to continue it, or choose another --run-dir"
             )
-        root.mkdir(parents=True, exist_ok=True)
         if self.resume and self.paths.config.exists():
             saved = TrainConfig.read(self.paths.config).resolved()
             mine = self.cfg.to_dict()
@@ -202,8 +206,13 @@ class Trainer:
         if self.resume:
             try:
                 payload, path = ckpt.load(root, identity_of(self.cfg))
-                log.info("resuming from %s (episode %d, %d steps)", path, payload["counters"]["episodes"],
-                         payload["counters"]["total_steps"])
+                done = int(payload["counters"]["total_steps"])
+                log.info("resuming from %s (episode %d, %d steps)", path, payload["counters"]["episodes"], done)
+                if done > self.cfg.total_steps:
+                    raise ValueError(
+                        f"--steps {self.cfg.total_steps} is below the {done} steps the run in {root} has done "
+                        f"already: give --steps {done} or more to extend it, or leave --steps out to finish it"
+                    )
                 return payload
             except FileNotFoundError:
                 log.warning("no checkpoint in %s: starting the run from the beginning (logged rows are dropped)",
@@ -322,19 +331,21 @@ class Trainer:
                 td = self.env.step(td)
                 timer.add("env", timer.now() - t1)
             nxt = td["next"]
-            res.length += 1
-            if learn:
-                self.counters.total_steps += 1
             if bool(nxt["fault"]):
+                # A fault interrupted this step: it is no transition (no reward, no count towards
+                # --steps, no updates after it). The steps before it were whole, verified steps, so
+                # their transitions stay in the buffer; the episode ends, flagged, as truncated.
                 if updated:
                     raise RuntimeError("a step faulted on a backend that declares steps_may_fault = False; "
                                        "its updates have run: set steps_may_fault = True on that backend")
                 res.fault = True
                 if learn:
-                    removed = buf.rollback_episode()
-                    log.warning("hardware fault: episode %d ended, its %d transitions kept out of the buffer",
-                                self.counters.episodes + 1, removed)
+                    log.warning("hardware fault: episode %d ended after %d good steps (kept); the faulted "
+                                "step is dropped", self.counters.episodes + 1, res.length)
                 break
+            res.length += 1
+            if learn:
+                self.counters.total_steps += 1
             reward = float(nxt["reward"])
             res.ret += reward
             res.success = bool(nxt["success"])
@@ -509,11 +520,17 @@ class Trainer:
             },
             "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
             "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
+            "rig_health": self._rig_health(),
             "versions": package_versions(),
             "git_commit": self._commit,
             "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
         }
         atomic_write_text(self.paths.summary, json.dumps(summary, indent=2) + "\n")
+
+    def _rig_health(self) -> dict[str, Any]:
+        """The backend's counts of retried packets, faults and recoveries this session ({} in sim)."""
+        backend = getattr(self.env, "backend", None)
+        return backend.health() if backend is not None else {}
 
     def close(self) -> None:
         for name in ("train_log", "eval_log"):

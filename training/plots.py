@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from training.io import read_csv
+from training.io import EVAL_COLUMNS, TRAIN_COLUMNS, read_csv
 
 log = logging.getLogger(__name__)
 
@@ -51,8 +51,16 @@ def load_curves(run_dir: Path, label: str | None = None) -> Curves:
     import json
 
     run_dir = Path(run_dir)
-    train = [r for r in read_csv(run_dir / "train.csv") if r.get("fault", "0") != "1"]
-    ev = [r for r in read_csv(run_dir / "eval.csv") if r.get("fault", "0") != "1"]
+    rows = {}
+    for name, columns in (("train.csv", TRAIN_COLUMNS), ("eval.csv", EVAL_COLUMNS)):
+        path = run_dir / name
+        if path.exists():
+            header = path.read_text(encoding="utf-8", errors="replace").partition("\n")[0].strip()
+            if header.split(",") != list(columns):
+                raise ValueError(f"{path} is not a gripper-twin {name} (columns {header!r}, expected "
+                                 f"{','.join(columns)!r}): pass run folders that `gripper-twin train` wrote")
+        rows[name] = [r for r in read_csv(path) if r.get("fault", "0") != "1"]
+    train, ev = rows["train.csv"], rows["eval.csv"]
     meta = {}
     cfg_path = run_dir / "config.json"
     if cfg_path.exists():

@@ -38,6 +38,10 @@ class BackendFault(RuntimeError):
     """
 
 
+class BackendClosedError(RuntimeError):
+    """The backend (or the environment over it) was closed: it moves nothing any more."""
+
+
 class RigUnavailableError(RuntimeError):
     """The rig cannot go on (recovery failed and the operator quit, or no operator answered).
 
@@ -86,6 +90,13 @@ class Backend(abc.ABC):
 
     def seed(self, seed: int | None) -> None:  # noqa: B027 - optional hook
         """Seed any randomness inside the backend (domain randomisation, injected noise)."""
+
+    def begin_episode(self) -> None:  # noqa: B027 - optional hook
+        """An episode starts (called before its homing): the rig closes its per-episode bus counts."""
+
+    def health(self) -> dict[str, Any]:
+        """Counts of what went wrong and was handled (packets retried, faults, recoveries); {} in sim."""
+        return {}
 
     def set_fault_log(self, path: Any) -> None:  # noqa: B027 - optional hook
         """Where to append fault and recovery records (the real backend writes faults.csv)."""
@@ -283,6 +294,7 @@ def make_backend(name: str, rig: RigConfig | None = None, **options: Any) -> Bac
 
 __all__ = [
     "Backend",
+    "BackendClosedError",
     "BackendFault",
     "N_JOINTS",
     "RigUnavailableError",

@@ -89,5 +89,6 @@ class ValveRotationEnv(EnvBase):
         self.episode.seed(seed)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
-        self.backend.close()
+        """Release the backend (the rig is left safe: see its close()); reset/step raise afterwards."""
+        self.episode.close()
         super().close(raise_if_closed=raise_if_closed)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from twin.backend import Backend, BackendFault, RigUnavailableError
+from twin.backend import Backend, BackendClosedError, BackendFault, RigUnavailableError
 from twin.observation import build_observation
 from twin.reward import DEFAULT_EPS_DEG, goal_reached, reward
 from twin.rig import N_JOINTS, RigConfig
@@ -42,9 +42,9 @@ class EpisodeConfig:
 
 def action_to_targets_deg(action: ArrayLike, rig: RigConfig) -> NDArray[np.float64]:
     """Map an action in [-1, 1]^9 linearly onto the joint limits. Out of range is clamped; NaN is an error."""
-    a = np.asarray(action, dtype=np.float64).reshape(-1)
-    if a.shape != (N_JOINTS,):
-        raise ValueError(f"an action has {N_JOINTS} values (one target per joint), got shape {a.shape}")
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (N_JOINTS,):  # no silent flattening: a (3, 3) or (1, 9) action is a caller's bug
+        raise ValueError(f"an action has shape ({N_JOINTS},), one target per joint; got shape {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"action contains NaN or inf: {a.tolist()}; check the policy's output")
     a = np.clip(a, -1.0, 1.0)
@@ -86,6 +86,7 @@ class ValveEpisode:
         self.valve_deg = 0.0
         self.joints_deg = np.zeros(N_JOINTS)
         self._needs_reset = True
+        self.closed = False
 
     @property
     def rig(self) -> RigConfig:
@@ -98,9 +99,24 @@ class ValveEpisode:
     def observation(self) -> NDArray[np.float32]:
         return build_observation(self.joints_deg, self.valve_deg, self.goal_deg)
 
+    def close(self) -> None:
+        """Close the backend (idempotent); reset() and step() refuse to run afterwards."""
+        if not self.closed:
+            self.closed = True
+            self.backend.close()
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise BackendClosedError(
+                "this environment has been closed (its backend released the rig or the simulator); "
+                "make a new one with twin.make_env(...)"
+            )
+
     def reset(self) -> StepOutcome:
+        self._check_open()
         target_deg = float(self.rng.uniform(0.0, 360.0))
         rotation_deg = self.task.sample_rotation_deg(self.rng)
+        self.backend.begin_episode()
         for attempt in range(1, RESET_ATTEMPTS + 1):
             try:
                 self.backend.home()
@@ -124,6 +140,7 @@ class ValveEpisode:
         )
 
     def step(self, action: ArrayLike) -> StepOutcome:
+        self._check_open()
         if self._needs_reset:
             raise RuntimeError("the episode has ended (or never started): call reset() before step()")
         targets_deg = action_to_targets_deg(action, self.rig)

@@ -59,4 +59,4 @@ class ValveRotationGymEnv(gym.Env):
         return sim.render()
 
     def close(self) -> None:
-        self.backend.close()
+        self.episode.close()

@@ -86,8 +86,17 @@ class RigConfig:
         return xl320_step_to_deg(self.home_step)
 
     def clamp_steps(self, steps: ArrayLike) -> NDArray[np.int64]:
-        """Clamp raw goal steps into the joint limits (the guarantee both backends rely on)."""
-        return np.clip(np.asarray(steps, dtype=np.int64), self.joint_min_step, self.joint_max_step)
+        """Clamp raw goal steps into the joint limits (the guarantee both backends rely on).
+
+        Float input is clamped before it becomes an integer, so a huge goal lands on the right end
+        (a cast first would wrap 1e30 round to the other end); NaN or inf is a ValueError.
+        """
+        a = np.asarray(steps)
+        if a.dtype.kind == "f":
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"goal steps must be finite numbers, got {a.tolist()}")
+            a = np.rint(np.clip(a, self.joint_min_step, self.joint_max_step))
+        return np.clip(a.astype(np.int64), self.joint_min_step, self.joint_max_step)
 
     def targets_deg_to_steps(self, targets_deg: ArrayLike) -> NDArray[np.int64]:
         """Target angles (deg) to raw goal steps, clamped to the limits. NaN is an error."""

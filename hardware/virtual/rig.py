@@ -114,6 +114,14 @@ class VirtualRig:
         self.rig = rig or RigConfig()
         self.world = world if world is not None else make_world("mujoco", self.rig)
         self.injector = FaultInjector(faults, self.rig.joint_ids)
+        known = (*self.rig.joint_ids, self.rig.valve_id)
+        for s in self.injector.spec.scheduled:
+            if s.servo_id not in known:
+                raise ValueError(
+                    f"fault spec item {s.kind}={s.servo_id}@{s.at_write} names servo {s.servo_id}, which this rig "
+                    f"does not have: its joints are IDs {', '.join(map(str, self.rig.joint_ids))} and its valve "
+                    f"encoder is ID {self.rig.valve_id}"
+                )
         self.realtime = bool(realtime)
         self.sim_dt_per_poll_s = float(sim_dt_per_poll_s)
         self.boot_time_s = float(boot_time_s)

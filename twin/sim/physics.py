@@ -199,16 +199,18 @@ class ServoSim:
     # --- registers -------------------------------------------------------------------------------
     def set_goal_steps(self, steps: ArrayLike) -> None:
         """Goal positions of the 9 joints, XL-320 raw steps (clamped into the rig's limits)."""
-        s = np.asarray(steps, dtype=np.int64)
+        s = np.asarray(steps)
         if s.shape != (N_JOINTS,):
             raise ValueError(f"expected {N_JOINTS} joint goals, got shape {s.shape}")
-        self._goal[:N_JOINTS] = xl320_step_to_rad(self.rig.clamp_steps(s))
+        self._goal[:N_JOINTS] = xl320_step_to_rad(self.rig.clamp_steps(s))  # NaN: ValueError; 1e30: the top end
         self._plan()
 
     def set_goal_step(self, index: int, step: int) -> None:
         """One servo's goal: XL-320 steps (0..1023, clamped to the rig's limits) or, for the valve
         servo, an XL330 step (0..4095) within the turn it was in at torque enable."""
         i = self._index(index)
+        if not np.isfinite(step):
+            raise ValueError(f"goal position of servo {index} must be a finite number, got {step}")
         if i == VALVE_INDEX:
             if not 0 <= int(step) < XL330_STEPS_PER_REV:
                 raise ValueError(f"XL330 goal position must be 0..{XL330_STEPS_PER_REV - 1}, got {step}")

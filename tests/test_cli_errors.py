@@ -1,0 +1,137 @@
+"""Every error a user can cause is one line that names the file, key or flag and the fix, exit
+code 2: never a traceback from deep in a library, and always before an env starts."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from training import checkpoint as ckpt
+from training.cli import main
+from training.config import TrainConfig
+from training.loop import identity_of
+
+
+def run_cli(argv, capsys):
+    code = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return code, err
+
+
+def a_run(tmp_path: Path, total_steps_done: int | None = None, **cfg_kw) -> Path:
+    """A run folder as `train` leaves it: config.json and, optionally, a checkpoint at some count."""
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = TrainConfig(**cfg_kw).resolved()
+    cfg.write(run / "config.json")
+    if total_steps_done is not None:
+        ckpt.save(run, {"identity": identity_of(cfg), "counters": {"episodes": 3, "total_steps": total_steps_done}})
+    return run
+
+
+@pytest.mark.parametrize("line, key", [
+    ('exploration_noise = "x"', "exploration_noise"),
+    ('gamma = "high"', "gamma"),
+    ("hidden_sizes = 256", "hidden_sizes"),
+    ('total_steps = "300"', "total_steps"),
+    ('seed = "10"', "seed"),
+    ("seed = -1", "seed"),
+    ("actor_lr = 0", "actor_lr"),
+    ("overlap_env = 1", "overlap_env"),
+])
+def test_config_values_of_the_wrong_type_or_range_are_named_before_anything_runs(tmp_path, capsys, line, key):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(line + "\n")
+    code, err = run_cli(["train", "--config", cfg, "--run-dir", tmp_path / "run", "--no-progress"], capsys)
+    assert code == 2 and key in err and "error:" in err, err
+    assert not (tmp_path / "run" / "train.csv").exists()  # stopped before the env started
+
+
+def test_config_files_that_are_no_table_or_do_not_parse_are_named(tmp_path, capsys):
+    listed = tmp_path / "list.json"
+    listed.write_text("[1, 2]")
+    code, err = run_cli(["train", "--config", listed, "--run-dir", tmp_path / "a"], capsys)
+    assert code == 2 and "list.json must hold a table" in err
+    broken = tmp_path / "broken.toml"
+    broken.write_text("gamma = = 1\n")
+    code, err = run_cli(["train", "--config", broken, "--run-dir", tmp_path / "b"], capsys)
+    assert code == 2 and "broken.toml is not valid TOML" in err
+
+
+def test_a_corrupt_config_json_in_a_run_is_named(tmp_path, capsys):
+    run = a_run(tmp_path)
+    (run / "config.json").write_text('{"config": {"algo": "td3",')
+    code, err = run_cli(["train", "--resume", "--run-dir", run], capsys)
+    assert code == 2 and "config.json is not valid JSON" in err
+
+
+def test_a_run_dir_that_cannot_be_a_run_dir_is_named(tmp_path, capsys):
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    code, err = run_cli(["train", "--run-dir", a_file], capsys)
+    assert code == 2 and "--run-dir" in err and "is a file" in err
+    code, err = run_cli(["train", "--run-dir", a_file / "run"], capsys)
+    assert code == 2 and "lies under" in err and "which is a file" in err
+    code, err = run_cli(["train", "--run-dir", "/sys/gripper-twin-run"], capsys)  # sysfs refuses even root
+    assert code == 2 and "is not writable" in err
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["train", "--seed", "-1"], "--seed"),
+    (["train", "--steps", "0"], "--steps"),
+    (["train", "--threads", "two"], "--threads"),
+    (["evaluate", "somewhere", "--seed", "-3"], "--seed"),
+])
+def test_bad_numbers_on_the_command_line_name_their_flag(capsys, argv, flag):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and f"argument {flag}" in err and "Traceback" not in err
+
+
+def test_resume_refuses_another_algorithm_and_fewer_steps_than_done(tmp_path, capsys):
+    run = a_run(tmp_path, total_steps_done=500, total_steps=1000)
+    code, err = run_cli(["train", "--resume", "--run-dir", run, "--algo", "sac"], capsys)
+    assert code == 2 and "its algo is 'td3', not 'sac'" in err and "leave out --algo" in err
+    code, err = run_cli(["train", "--resume", "--run-dir", run, "--steps", "300"], capsys)
+    assert code == 2 and "--steps 300 is below the 500 steps" in err
+
+
+def test_corrupt_checkpoints_with_a_corrupt_fallback_are_a_message(tmp_path, capsys):
+    run = a_run(tmp_path, total_steps_done=100)
+    ckpt.save(run, {"identity": identity_of(TrainConfig().resolved()), "counters": {"episodes": 4, "total_steps": 120}})
+    for name in (ckpt.CHECKPOINT_NAME, ckpt.PREVIOUS_NAME):
+        data = (run / name).read_bytes()
+        (run / name).write_bytes(data[:-10] + b"0123456789")
+    code, err = run_cli(["train", "--resume", "--run-dir", run], capsys)
+    assert code == 2 and "no usable checkpoint" in err and "checksum" in err
+    code, err = run_cli(["evaluate", run], capsys)
+    assert code == 2 and "no usable checkpoint" in err
+
+
+def test_stale_temporary_checkpoint_files_are_removed_by_the_next_save(tmp_path):
+    staged = tmp_path / f".{ckpt.CHECKPOINT_NAME}.staged"
+    stale = [tmp_path / f".{staged.name}.abc123.tmp", tmp_path / f".{staged.name}.zz9.tmp"]
+    for path in stale:
+        path.write_bytes(b"half a checkpoint")
+    other = tmp_path / ".train.csv.keep.tmp"  # not a checkpoint's: left alone
+    other.write_text("x")
+    ckpt.save(tmp_path, {"counters": {"episodes": 1}})
+    assert not any(p.exists() for p in stale) and other.exists()
+    assert ckpt.load(tmp_path, {})[0]["counters"]["episodes"] == 1
+
+
+def test_compare_on_a_foreign_train_csv_is_named(tmp_path, capsys):
+    run = tmp_path / "foreign"
+    run.mkdir()
+    (run / "train.csv").write_text("step,loss\n1,0.5\n")
+    code, err = run_cli(["compare", run, "--out", tmp_path / "c.png"], capsys)
+    assert code == 2 and "is not a gripper-twin train.csv" in err
+
+
+def test_json_integers_written_as_floats_are_whole_numbers(tmp_path):
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"total_steps": 6e4, "hidden_sizes": [64, 64]}))
+    got = TrainConfig.read(cfg).resolved()
+    assert got.total_steps == 60000 and got.hidden_sizes == (64, 64)
