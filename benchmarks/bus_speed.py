@@ -9,6 +9,11 @@ process (as a real bus is a separate device). Reported against:
 - the wire time plus each answering servo's Return Delay Time (read from its register; the
   factory default 250 means 500 us per status packet).
 
+A third measurement runs the lockstep clock on a bus that loses 1 % of its status packets and
+corrupts 0.5 % (`--lossy`): the backend sends for a lost packet again inside the round trip, so the
+mean round trip and its tail show what riding through costs (each lost packet waits out the SDK's
+~34 ms status timeout first).
+
 Target (issue 4): the backend's own overhead stays within 2x of wire time + return delay. Two rig
 clocks are measured: the default lockstep clock (status packets go out at once, so the wall time
 is all software: backend, SDK, pty and the rig's firmware + physics) and --realtime (the rig
@@ -42,8 +47,9 @@ from hardware.protocol import (  # noqa: E402
 )
 
 
-def start_rig(realtime: bool) -> tuple[subprocess.Popen, str]:
+def start_rig(realtime: bool, faults: str | None = None) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-m", "hardware.commands", "virtual-rig"] + (["--realtime"] if realtime else [])
+    cmd += ["--faults", faults] if faults else []
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     port = proc.stdout.readline().strip()
     if not port.startswith("/dev/"):
@@ -60,8 +66,8 @@ def round_trip_bytes(n_joints: int) -> int:
     )
 
 
-def measure(realtime: bool, n: int) -> dict[str, float]:
-    proc, port = start_rig(realtime)
+def measure(realtime: bool, n: int, faults: str | None = None) -> dict[str, float]:
+    proc, port = start_rig(realtime, faults)
     try:
         be = DynamixelBackend(port=port, operator=NoOperator())
         be.home()
@@ -77,6 +83,8 @@ def measure(realtime: bool, n: int) -> dict[str, float]:
             be._read_joint_steps()
             be._read_valve_step()
             times.append(time.perf_counter() - t0)
+        retries = sum(be.bus.stats.retries.values())
+        faults_seen = be.fault_count
         be.close()
     finally:
         proc.terminate()
@@ -86,7 +94,11 @@ def measure(realtime: bool, n: int) -> dict[str, float]:
     times.sort()
     return {
         "median_s": statistics.median(times),
+        "mean_s": statistics.fmean(times),
         "p95_s": times[int(0.95 * (len(times) - 1))],
+        "p99_s": times[int(0.99 * (len(times) - 1))],
+        "retries": retries,
+        "faults": faults_seen,
         "bytes": n_bytes,
         "wire_s": wire,
         "return_delay_s": sum(delays_s),
@@ -116,6 +128,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--round-trips", type=int, default=300)
     ap.add_argument("--episode-steps", type=int, default=50)
+    ap.add_argument("--lossy", default="seed=3,drop=0.01,crc=0.005", metavar="SPEC",
+                    help="fault spec of the lossy-bus measurement ('' to skip)")
     args = ap.parse_args()
 
     print("control round trip = Sync Write 9 goals + Sync Read 9 positions + READ valve position")
@@ -138,6 +152,18 @@ def main() -> int:
         else:
             overhead = m["median_s"] - ref
             print(f"  overhead beyond the emulated bus {overhead * 1e3:.2f} ms ({overhead / ref:.2f}x of the reference)")
+    if args.lossy:
+        clean = measure(False, args.round_trips)
+        m = measure(False, args.round_trips, args.lossy)
+        print(f"\nlockstep rig, lossy bus ({args.lossy}), {args.round_trips} round trips each:")
+        print(f"  clean bus                    mean {clean['mean_s'] * 1e3:.2f} ms, p99 {clean['p99_s'] * 1e3:.2f} ms")
+        print(f"  lossy bus                    mean {m['mean_s'] * 1e3:.2f} ms, p99 {m['p99_s'] * 1e3:.2f} ms")
+        print(f"  packets sent for again       {m['retries']} ({m['retries'] / (10 * args.round_trips):.2%} of status packets), "
+              f"faults {m['faults']}")
+        if m["retries"]:
+            print(f"  cost per retried packet      {(m['mean_s'] - clean['mean_s']) * args.round_trips / m['retries'] * 1e3:.1f} ms")
+        print(f"  ratio mean lossy / clean     {m['mean_s'] / clean['mean_s']:.2f}x")
+        ok &= m["faults"] == 0
     if args.episode_steps:
         dt = episode_time(args.episode_steps)
         print(f"\n{args.episode_steps}-step episode (home, valve reset, random targets) on the virtual rig: {dt:.1f} s wall")

@@ -38,6 +38,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TypeVar
 
 import serial
@@ -121,14 +122,14 @@ def port_holders(port: str) -> list[str]:
     """
     try:
         st = os.stat(port)
-        lines = open("/proc/locks", encoding="utf-8").read().splitlines()
+        lines = Path("/proc/locks").read_text(encoding="utf-8").splitlines()
     except OSError:
         return []
     want = (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino)
     holders: list[str] = []
     for line in lines:
         parts = line.split()
-        if len(parts) < 6 or parts[1] == "->" or parts[1] != "FLOCK":
+        if len(parts) < 6 or parts[1] != "FLOCK":  # "N: -> FLOCK ..." rows are waiters, not holders
             continue
         try:
             major, minor, inode = parts[5].split(":")
@@ -138,7 +139,7 @@ def port_holders(port: str) -> list[str]:
         except ValueError:
             continue
         try:
-            cmd = open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode(errors="replace").strip()
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
         except OSError:
             cmd = "?"
         holders.append(f"PID {pid} ({cmd or '?'})")
@@ -398,9 +399,13 @@ class DynamixelBus:
             if sid in ids and sid not in answers:
                 answers[sid] = (packet[PKT_ERROR], packet[PKT_PARAMETER0 + 1: PKT_PARAMETER0 + 1 + reg.size])
         values: dict[int, int] = {}
+        # A corrupt packet's ID cannot be trusted, so the missing servos take the kinds in count:
+        # as many "corrupt" as corrupt packets came, the rest "lost".
+        corrupt_left = sum(1 for r in failed if r != COMM_RX_TIMEOUT)
         for sid in ids:
             if sid not in answers:
-                kind = _comm_kind(failed[0]) if failed else "lost"
+                kind = "corrupt" if corrupt_left > 0 else "lost"
+                corrupt_left -= 1
                 self.stats.faults[kind] += 1
                 self.stats.retries[kind] += 1
                 self.stats.retries_by_servo[sid] += 1
@@ -421,7 +426,7 @@ class DynamixelBus:
     def reboot(self, servo_id: int) -> bool:
         """Protocol 2.0 REBOOT. True if the servo acknowledged; False if no status came back.
 
-        FACTS.md: the first reboot can report a communication error although the servo did
+        docs/sources.md: the first reboot can report a communication error although the servo did
         reboot, so a False here is not a failure; the caller checks with a ping afterwards.
         """
         self.stats.transactions["reboot"] += 1

@@ -1,7 +1,7 @@
 """Control tables of the rig's two servo models, in one place for the backend and the virtual rig.
 
 Sources: ROBOTIS e-Manual, XL-320 (docs/en/dxl/x/xl320) and XL330-M077-T (docs/en/dxl/x/xl330-m077)
-control tables, and ../shared/FACTS.md ("Servos"). Each register has its address, size, access
+control tables, and docs/sources.md ("Servos"). Each register has its address, size, access
 (R or RW), area (EEPROM or RAM), initial value and writable range as the manual gives them; where
 the manual gives no initial value ("-") the servo computes it at boot (see `boot_value`).
 
@@ -15,7 +15,7 @@ import enum
 import math
 from dataclasses import dataclass, field
 
-# Datasheet figures (../shared/FACTS.md, "Servos"; e-Manual specifications).
+# Datasheet figures (docs/sources.md, "Servos"; e-Manual specifications).
 XL320_STALL_NM = 0.39  # at 7.4 V
 XL320_NO_LOAD_RAD_S = 114.0 * 2.0 * math.pi / 60.0  # 114 rpm at 7.4 V
 XL330_STALL_NM = 0.215  # at 5.0 V, 1.47 A
@@ -155,7 +155,7 @@ XL320 = ControlTable(
         Register("hardware_error_status", "Hardware Error Status", 50, 1, R, RAM, 0),
         Register("punch", "Punch", 51, 2, RW, RAM, 32, 0, 1023),
     ),
-    # FACTS.md / e-Manual "Shutdown(18)": bit0 overload, bit1 overheating, bit2 input voltage.
+    # docs/sources.md / e-Manual "Shutdown(18)": bit0 overload, bit1 overheating, bit2 input voltage.
     error_bits={0: "overload", 1: "overheat", 2: "voltage"},
     # e-Manual "LED(25)": bit0 red, bit1 green, bit2 blue; combinations mix.
     led_values=tuple(range(8)),

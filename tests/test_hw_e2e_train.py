@@ -57,6 +57,7 @@ def stop_rig(rig):
     _, err = rig.communicate(timeout=20)
     assert rig.returncode == 0, err
     found = re.findall(r"fault (\w+) on servo (\d+) at goal write (\d+) \(monotonic ([\d.]+) s\)", err)
+    stop_rig.status_packets = int(re.search(r"(\d+) status packets", err).group(1))  # type: ignore[attr-defined]
     return [(kind, int(sid), int(k), float(t)) for kind, sid, k, t in found]
 
 
@@ -90,7 +91,8 @@ def check_run(run_dir, injected, steps, every_fault_its_own=True):
         expected_kind = {"drop": "lost", "crc": "corrupt", "vanish": "lost"}.get(kind, kind)
         own = any(r["servo_id"] == str(servo) and r["kind"] == expected_kind for r in detections)
         if kind in ("drop", "crc"):
-            assert not own or not every_fault_its_own, ("a single bad packet was taken for a fault", kind, servo, t)
+            vanished = any(k == "vanish" and s == servo for k, s, *_ in injected)  # its own "lost" detection
+            assert not own or vanished or not every_fault_its_own, ("a single bad packet was taken for a fault", kind, servo, t)
             continue
         # With random faults one may strike while a recovery is already under way (a ping in
         # its scan, a poll of its homing): that recovery absorbs it.
@@ -219,3 +221,38 @@ def test_a_pulled_cable_stops_the_run_cleanly_and_resume_goes_on_from_a_new_port
     assert rows[:len(stopped)] == stopped  # nothing done before the stop was lost or redone
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
     assert sum(int(r["length"]) for r in rows) == int(rows[-1]["total_steps"]) == 60
+
+
+def test_the_readmes_fault_example_completes_recovering_the_overload_and_the_vanished_servo(tmp_path):
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(CONFIG)
+    run_dir = tmp_path / "run"
+    rig, port = start_rig("seed=1,drop=0.01,overload=5@40,vanish=7@80:2")  # as in README.md
+    try:
+        result = train(port, run_dir, cfg, steps=90)
+    finally:
+        injected = stop_rig(rig)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    kinds = {(kind, servo) for kind, servo, *_ in injected}
+    assert ("overload", 5) in kinds and ("vanish", 7) in kinds
+    rows, log_rows = check_run(run_dir, injected, steps=90)
+    detected = {(r["kind"], r["servo_id"]) for r in log_rows if r["action"] == "detected" and r["attempt"] == "0"}
+    assert detected == {("overload", "5"), ("lost", "7")}  # the two servo faults, and no lost packet
+
+
+@pytest.mark.slow
+def test_fault_soak_every_kind_at_once(tmp_path):
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(CONFIG.replace("max_episode_steps = 10", "max_episode_steps = 20"))
+    run_dir = tmp_path / "run"
+    spec = ("seed=13,drop=0.01,crc=0.005,overload=0.01,overheat=0.005,voltage=0.005,vanish=0.005:0.5,"
+            "encoder-delay=0.02")
+    rig, port = start_rig(spec)
+    try:
+        result = train(port, run_dir, cfg, steps=400)  # ~5000 position polls
+    finally:
+        injected = stop_rig(rig)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert {kind for kind, *_ in injected} >= {"drop", "crc", "overload"}
+    assert stop_rig.status_packets >= 30_000  # a few thousand polls of ten servos
+    check_run(run_dir, injected, steps=400, every_fault_its_own=False)

@@ -60,7 +60,7 @@ def test_a_hardware_error_is_flagged_rebooted_restored_and_homed(make, tmp_path,
     for step in ("reboot", "restore-settings", "home", "verify", "recovered"):
         assert step in seq
     reboot = next(r for r in log_rows if r["action"] == "reboot")
-    assert reboot["servo_id"] == "5" and reboot["outcome"] == "no-status"  # FACTS: the first reboot is silent
+    assert reboot["servo_id"] == "5" and reboot["outcome"] == "no-status"  # docs/sources.md: the first reboot is silent
     assert be.move_joints(TARGET).fault is None  # and the rig works again
     assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(5, kind)]
 

@@ -9,7 +9,7 @@ from twin.units import xl320_deg_to_step, xl320_step_to_deg, xl330_deg_to_step, 
 
 
 def test_xl320_conversion_ends_and_centre():
-    # FACTS.md: 0..1023 over 300 deg, centre 511.5, deg = (step - 511.5) / 3.41
+    # docs/sources.md: 0..1023 over 300 deg, centre 511.5, deg = (step - 511.5) / 3.41
     assert xl320_step_to_deg(0) == pytest.approx(-150.0, abs=0.01)
     assert xl320_step_to_deg(1023) == pytest.approx(150.0, abs=0.01)
     assert xl320_step_to_deg(512) == pytest.approx(0.5 / 3.41)
@@ -38,7 +38,7 @@ def test_rig_limits_and_home_convert_to_their_steps():
 
 
 def test_control_tables_hold_the_facts_registers():
-    # FACTS.md "Servos" table.
+    # docs/sources.md "Servos" table.
     expected = {
         XL320: {"model_number": (0, 2), "torque_enable": (24, 1), "led": (25, 1), "goal_position": (30, 2),
                 "moving_speed": (32, 2), "torque_limit": (35, 2), "present_position": (37, 2),

@@ -56,7 +56,7 @@ def test_reboot_restores_ram_keeps_eeprom_and_the_first_one_is_silent(bus):
     rig, port, ph = bus
     assert ph.write1ByteTxRx(port, 3, XL320["led"].address, 5) == (COMM_SUCCESS, 0)
     assert ph.write1ByteTxRx(port, 3, XL320["return_delay_time"].address, 0) == (COMM_SUCCESS, 0)
-    assert ph.reboot(port, 3)[0] == COMM_RX_TIMEOUT  # FACTS: the first reboot reports no status...
+    assert ph.reboot(port, 3)[0] == COMM_RX_TIMEOUT  # docs/sources.md: the first reboot reports no status...
     import time
 
     time.sleep(rig.boot_time_s + 0.02)

@@ -82,7 +82,7 @@ def test_servo_actuators_are_saturating_position_servos(model: mujoco.MjModel) -
         assert model.actuator_biasprm[i, 2] < 0  # kv from dampratio
         dof = model.jnt_dofadr[model.joint(JOINT_NAMES[i]).id]
         assert model.dof_armature[dof] == pytest.approx(1e-3)
-        # Damping ~ stall / no-load speed caps the speed near 114 rpm (FACTS.md).
+        # Damping ~ stall / no-load speed caps the speed near 114 rpm (docs/sources.md).
         assert 0.39 / model.dof_damping[dof] == pytest.approx(114 * 2 * np.pi / 60, rel=0.1)
     np.testing.assert_allclose(model.actuator_forcerange[9], [-0.215, 0.215])
 

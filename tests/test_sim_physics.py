@@ -21,7 +21,7 @@ from twin.units import (
     xl330_step_to_deg,
 )
 
-XL320_NO_LOAD_RAD_S = 114 * 2 * np.pi / 60  # datasheet (FACTS.md)
+XL320_NO_LOAD_RAD_S = 114 * 2 * np.pi / 60  # datasheet (docs/sources.md)
 XL320_STALL_NM = 0.39
 BASE = 0  # finger 1 base joint: at home, gravity exerts no torque about its (horizontal, radial) axis
 

@@ -186,7 +186,7 @@ def write_report(spec: GridSpec, out: Path) -> None:
         "# Success rate of the final policies (final test: 20 episodes of 50 steps)",
         "",
         "Twin (sim): mean ± standard deviation over seeds [min-max], n seeds (one seed: its value, "
-        "no spread); paper: the real rig (../shared/FACTS.md). Empty: no finished run.",
+        "no spread); paper: the real rig (docs/sources.md). Empty: no finished run.",
         "",
         "| Algorithm | " + " | ".join(tasks) + " |",
         "|---|" + "---|" * len(tasks),

@@ -1,6 +1,6 @@
 """The paper's numbers that results are compared against: one table, in one place.
 
-Success rate of the final policies on the real rig (../shared/FACTS.md, "The paper's benchmark";
+Success rate of the final policies on the real rig (docs/sources.md, "The paper's benchmark";
 the paper's Table "Success rate of the final trained RL models").
 """
 

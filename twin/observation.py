@@ -1,6 +1,6 @@
 """The paper's 19-value observation, with one fixed normalisation for sim and real.
 
-Order (the paper's, ../shared/seed/ "State and Action Space"):
+Order (the paper's, Cutler et al., section "State and Action Space"; docs/sources.md):
     [0:9]   the 9 joint angles, servo-ID order            deg / 150        -> [-1, 1]
     [9:17]  X, Y of prong tips 0..3 (x0, y0, x1, y1, ...)  / prong radius   -> [-1, 1]
     [17]    the valve angle                               deg / 180 - 1    -> [-1, 1)

@@ -1,4 +1,4 @@
-"""The paper's reward, the one implementation for sim and real (../shared/FACTS.md).
+"""The paper's reward, the one implementation for sim and real (docs/sources.md).
 
     d_before = |goal - angle before|, d_after = |goal - angle after|  (the short way round)
     progress = d_before - d_after

@@ -1,6 +1,6 @@
 """The rig's configuration shared by sim and real: IDs, joint limits, home pose, step semantics.
 
-Defaults are the lab's rig (../shared/FACTS.md, "The rig"). Limits differ per build, so every
+Defaults are the lab's rig (docs/sources.md, "The rig"). Limits differ per build, so every
 value is per joint and can be overridden from a config file (`RigConfig.from_dict`).
 """
 

@@ -1,6 +1,6 @@
 """Servo units: the one place where raw steps and degrees are converted.
 
-Sources (../shared/FACTS.md, ROBOTIS e-Manual):
+Sources (docs/sources.md, ROBOTIS e-Manual):
 - XL-320: position 0..1023 over 300 deg, centre 511.5, deg = (step - 511.5) / 3.41.
 - XL330-M077-T: 4096 steps per turn, deg = step * 360 / 4096.
 

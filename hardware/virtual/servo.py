@@ -34,7 +34,7 @@ from twin.units import XL320_SPEED_RPM_PER_UNIT, XL330_STEPS_PER_REV
 
 log = logging.getLogger(__name__)
 
-BUS_VOLTAGE_DECIVOLT_XL320 = 77  # the rig's OpenCM 485 board at 7.7 V (FACTS.md, "Bus")
+BUS_VOLTAGE_DECIVOLT_XL320 = 77  # the rig's OpenCM 485 board at 7.7 V (docs/sources.md, "Bus")
 BUS_VOLTAGE_DECIVOLT_XL330 = 50
 IDLE_TEMPERATURE_C = 32
 MOVING_THRESHOLD_RAD_S = 0.02

@@ -55,7 +55,7 @@ class ServoNumbers:
 
     @property
     def damping_emf(self) -> float:
-        # Back-EMF of a torque-on DC servo: stall torque / no-load speed (FACTS.md). With the
+        # Back-EMF of a torque-on DC servo: stall torque / no-load speed (docs/sources.md). With the
         # actuator's force clipped at stall, this caps the speed at the no-load speed.
         return self.stall_torque / self.no_load_speed
 
