@@ -2,7 +2,11 @@
 
 Columns: time_utc, monotonic_s, servo_id, kind, action, attempt, outcome, detail.
 `action` is one of detected, reopen-port, reboot, wait-boot, restore-settings, home, verify,
-recovered, attempt-failed, manual, operator, given-up. Each row is formatted in memory and written
+recovered, attempt-failed, manual, operator, given-up, and episode-summary: one row per episode
+(kind "packets", attempt = the episode's number since the backend connected, counting training,
+evaluation and test episodes; outcome ok or faulted) with the packets retried in it, by kind and
+by servo, and its faults and recoveries. A retried packet is no fault: it gets a count there, not
+a row of its own. Each row is formatted in memory and written
 with a single write() on a file opened for appending, then flushed, so a crash never leaves half a
 row (an O_APPEND write of a short line is atomic on POSIX).
 """
