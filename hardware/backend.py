@@ -94,6 +94,12 @@ class DynamixelBackend(ServoBackend):
         `connect` (False: do not touch the bus until connect() is called).
         """
         super().__init__(rig)
+        if "params" in options:
+            raise ValueError(
+                "params (a parameter overlay) changes the simulated twin; the real rig is as it was built. To stand "
+                "in for a rig whose build differs, give the overlay to the virtual rig: "
+                "gripper-twin virtual-rig --params FILE"
+            )
         operator = options.pop("operator", None)
         fault_log = options.pop("fault_log", None)
         connect = bool(options.pop("connect", True))

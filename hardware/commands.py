@@ -56,7 +56,7 @@ def _virtual_rig(args: argparse.Namespace) -> int:
 
     spec = FaultSpec.parse(args.faults)  # bad syntax: a clean one-line error before anything starts
     rig_config = load_rig_config(args.rig_config)
-    world = make_world(args.world, rig_config)
+    world = make_world(args.world, rig_config, args.params)
     rig = VirtualRig(world, rig_config, spec, realtime=args.realtime, sim_dt_per_poll_s=args.sim_dt_per_poll)
     done = threading.Event()
 
@@ -123,6 +123,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     v.add_argument("--world", choices=("mujoco", "kinematic"), default="mujoco",
                    help="what moves behind the servos: the MuJoCo twin (default) or a contact-free stand-in")
     v.add_argument("--rig-config", default=None, help="TOML file of RigConfig fields (IDs, joint limits, ...)")
+    v.add_argument("--params", default=None, metavar="FILE",
+                   help="parameter overlay (TOML, the schema of models/gripper_params.toml, any subset of its "
+                   "run-time entries): a rig whose build differs from the nominal twin")
     v.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     v.set_defaults(handler=_virtual_rig)
 

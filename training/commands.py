@@ -71,6 +71,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=_count(0), default=None, help="seed (default 10, the paper's)")
     p.add_argument("--run-dir", type=Path, default=None, help="output folder (default runs/<algo>-<task>-seed<seed>)")
     p.add_argument("--config", type=Path, default=None, help="a .json or .toml file of settings (see config.json of a run)")
+    p.add_argument("--params", type=Path, default=None, metavar="FILE",
+                   help="parameter overlay of the twin (TOML in the schema of models/gripper_params.toml, any "
+                   "subset of its run-time entries); written to config.json")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
                         "one core less, which the env worker steps on)")
@@ -86,6 +89,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=_count(1), default=1000, help="test steps (default 1000 = 20 episodes of 50)")
     _add_backend_args(p, default=None)
     p.add_argument("--seed", type=_count(0), default=None, help="seed of the test episodes (default: the run's)")
+    p.add_argument("--params", type=Path, default=None, metavar="FILE",
+                   help="evaluate on a twin with this parameter overlay (default: the run's own twin)")
     p.set_defaults(handler=cmd_evaluate)
 
     p = subparsers.add_parser("benchmark", help="run the paper's grid (algorithms x tasks x seeds) and tabulate")
@@ -115,11 +120,19 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         v = getattr(args, arg, None)
         if v is not None:
             values[key] = v
+    if getattr(args, "params", None) is not None:
+        values["params"] = _overlay_table(args.params)
     options = _backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
                                                   backend=values.get("backend", "sim")))
     if options:
         values["backend_options"] = {**values.get("backend_options", {}), **options}
     return TrainConfig.from_dict(values, origin="command line").resolved()
+
+
+def _overlay_table(path: Path) -> dict[str, Any]:
+    from twin.sim.overlay import ParamOverlay
+
+    return ParamOverlay.load(path).to_dict()
 
 
 def default_run_dir(cfg: TrainConfig) -> Path:
@@ -150,6 +163,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                 values[key] = v
         if args.config is not None:
             values.update(load_overrides(args.config))
+        if args.params is not None:
+            values["params"] = _overlay_table(args.params)
         if args.port is not None or args.baudrate is not None:
             values["backend_options"] = {**values.get("backend_options", {}),
                                          **_backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
@@ -181,7 +196,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     try:
         result = evaluate_run(args.run_dir, steps=args.steps, backend=args.backend, seed=args.seed,
-                              backend_options=_backend_options(args) if args.backend not in (None, "sim") else {})
+                              backend_options=_backend_options(args) if args.backend not in (None, "sim") else {},
+                              params=_overlay_table(args.params) if args.params is not None else None,
+                              label=args.params.stem if args.params is not None else None)
     except RigUnavailableError as exc:
         print(f"gripper-twin evaluate: the rig is unavailable: {exc}", file=sys.stderr)
         return 3

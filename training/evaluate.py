@@ -12,11 +12,13 @@ from training.loop import KIND_TEST, Trainer, default_env_factory, load_agent_fr
 
 
 def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, seed: int | None = None,
-                 backend_options: dict[str, Any] | None = None) -> dict[str, Any]:
+                 backend_options: dict[str, Any] | None = None,
+                 params: dict[str, Any] | None = None, label: str | None = None) -> dict[str, Any]:
     """Run `steps // max_episode_steps` test episodes with the run's newest checkpointed policy.
 
     In sim with the run's own seed this reproduces the run's final test episode for episode.
-    Writes evaluate-<backend>.csv and .json into the run folder and returns the summary.
+    Writes evaluate-<backend>[-<label>].csv and .json into the run folder and returns the summary
+    (`label`: e.g. the name of the parameter overlay the twin was evaluated with).
     """
     run_dir = Path(run_dir)
     if steps < 1:
@@ -30,18 +32,25 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
         changes["backend_options"] = {**cfg.backend_options, **backend_options}
     if seed is not None:
         changes["seed"] = seed
+    if params is not None:
+        changes["params"] = params  # another build of the twin than the one the policy trained on
+    elif "backend" in changes:
+        changes["params"] = {}  # the run's overlay described its twin, not the other backend
     eval_cfg = dataclasses.replace(cfg, **changes)
+    eval_cfg.validate()
     trainer = Trainer(eval_cfg, run_dir, resume=True, progress=False)
     trainer.agent = agent
     trainer.env = default_env_factory(eval_cfg, None)
     n = max(1, steps // eval_cfg.max_episode_steps)
+    name = f"evaluate-{eval_cfg.backend}" + (f"-{label}" if label else "")
     try:
-        result = run_test(trainer, n, run_dir / f"evaluate-{eval_cfg.backend}.csv")
+        result = run_test(trainer, n, run_dir / f"{name}.csv")
     finally:
         trainer.close()
     result.update({
         "run_dir": str(run_dir), "backend": eval_cfg.backend, "seed": eval_cfg.seed, "algo": cfg.algo,
         "task": cfg.task, "checkpoint_steps": payload["counters"]["total_steps"], "episode_kind": KIND_TEST,
+        "params": eval_cfg.params,
     })
-    atomic_write_text(run_dir / f"evaluate-{eval_cfg.backend}.json", json.dumps(result, indent=2) + "\n")
+    atomic_write_text(run_dir / f"{name}.json", json.dumps(result, indent=2) + "\n")
     return result

@@ -130,6 +130,8 @@ def default_env_factory(cfg: TrainConfig, fault_log: Path | None) -> Any:
     options = dict(cfg.backend_options)
     if fault_log is not None and cfg.backend != "sim":
         options["fault_log"] = fault_log
+    if cfg.params:
+        options["params"] = cfg.params
     return twin.make_env(cfg.task, backend=cfg.backend, seed=cfg.seed, eps_deg=cfg.eps_deg,
                          max_episode_steps=cfg.max_episode_steps, **options)
 

@@ -67,6 +67,8 @@ class Backend(abc.ABC):
     # I/O is in memory and cannot. The training loop runs a step concurrently with the updates only
     # where a step cannot fault (training.loop), since a faulted step must not be followed by updates.
     steps_may_fault: bool = True
+    # Whether the backend simulates the rig (and so takes a parameter overlay, twin.sim.overlay).
+    simulates: bool = False
 
     @abc.abstractmethod
     def move_joints(self, targets_deg: ArrayLike) -> StepReport:

@@ -67,14 +67,17 @@ REALTIME_MAX_CATCH_UP_S = 1.0
 WRITE_STALL_TIMEOUT_S = 0.2  # a client that stops reading: drop what it does not take
 
 
-def make_world(kind: str = "mujoco", rig: RigConfig | None = None) -> ServoWorld:
-    """The world behind the servos: "mujoco" (the twin's ServoSim) or "kinematic" (no contacts)."""
+def make_world(kind: str = "mujoco", rig: RigConfig | None = None, params: object = None) -> ServoWorld:
+    """The world behind the servos: "mujoco" (the twin's ServoSim, with an optional parameter
+    overlay, twin.sim.overlay) or "kinematic" (no contacts)."""
     if kind == "kinematic":
+        if params:
+            raise ValueError("a parameter overlay (--params) needs the mujoco world; the kinematic one has no physics")
         return KinematicWorld(rig)
     if kind == "mujoco":
         from hardware.virtual.simworld import ServoSimWorld
 
-        return ServoSimWorld(rig)
+        return ServoSimWorld(rig, params=params)
     raise ValueError(f"unknown virtual rig world {kind!r}; valid: mujoco, kinematic")
 
 

@@ -10,16 +10,20 @@ values, so the real backend has to configure them exactly as on the rig.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from hardware.virtual.world import ServoWorld
 from twin.rig import RigConfig
 
 
-def ServoSimWorld(rig: RigConfig | None = None, valve_start_deg: float = 0.0) -> ServoWorld:  # noqa: N802
-    """A fresh ServoSim (joints at home, valve at `valve_start_deg`) checked against ServoWorld."""
+def ServoSimWorld(rig: RigConfig | None = None, valve_start_deg: float = 0.0, params: Any = None) -> ServoWorld:  # noqa: N802
+    """A fresh ServoSim (joints at home, valve at `valve_start_deg`) checked against ServoWorld.
+
+    `params`: a parameter overlay (twin.sim.overlay), so that the virtual rig stands in for a rig
+    whose build differs from the nominal twin."""
     from twin.sim.physics import ServoSim
 
-    sim = ServoSim(rig=rig)
+    sim = ServoSim(rig=rig, params=params)
     sim.reset(valve_angle_rad=math.radians(valve_start_deg))
     if not isinstance(sim, ServoWorld):
         missing = [n for n in ServoWorld.__protocol_attrs__ if not hasattr(sim, n)]  # type: ignore[attr-defined]

@@ -38,6 +38,14 @@ UNIT_TO_SI: dict[str, float] = {
     "1": 1.0,
 }
 
+# What each unit measures: an overlay (twin.sim.overlay) may give a value in another unit of the
+# same kind ("mm" for "m"), never of another kind.
+UNIT_DIMENSION: dict[str, str] = {
+    "m": "length", "mm": "length", "kg": "mass", "g": "mass", "s": "time", "ms": "time",
+    "rad": "angle", "deg": "angle", "rpm": "angular speed", "rad/s": "angular speed", "N m": "torque",
+    "N m/rad": "stiffness", "N m s/rad": "damping", "kg m^2": "inertia", "kg/m^3": "density", "1": "number",
+}
+
 
 @dataclass(frozen=True)
 class Param:

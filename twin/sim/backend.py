@@ -27,13 +27,16 @@ log = logging.getLogger(__name__)
 class SimBackend(ServoBackend):
     """The MuJoCo twin behind the same interface as the real rig.
 
-    Options: none yet; unknown options are an error that lists the valid ones. The physics is
+    Options: `params`, a parameter overlay (twin.sim.overlay: a TOML path or a mapping in the
+    schema of models/gripper_params.toml) for a twin whose build differs from the nominal one;
+    unknown options are an error that lists the valid ones. The physics is
     deterministic: the same calls from the same state give the same readings, and `seed()`
     restarts from the connect state.
     """
 
-    OPTIONS: tuple[str, ...] = ()
+    OPTIONS: tuple[str, ...] = ("params",)
     steps_may_fault = False  # raw I/O is in memory: no lost packets, no error bits
+    simulates = True
 
     def __init__(self, rig: RigConfig | None = None, model_path: Path | str | None = None, **options: Any) -> None:
         unknown = set(options) - set(self.OPTIONS)
@@ -43,7 +46,7 @@ class SimBackend(ServoBackend):
                 f"{', '.join(('rig', 'model_path', *self.OPTIONS))}"
             )
         super().__init__(rig)
-        self.sim = ServoSim(model_path=model_path, rig=self.rig)
+        self.sim = ServoSim(model_path=model_path, rig=self.rig, params=options.get("params"))
         self._seed: int | None = None
         # The hooks ServoBackend polls every 10 ms, bound straight to the simulator: the step loop
         # runs ~150 polls per environment step, so each saved call matters (benchmarks/env_speed.py).

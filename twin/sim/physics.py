@@ -23,9 +23,12 @@ addition; the env's overhead over the raw physics stays small (benchmarks/env_sp
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
@@ -40,12 +43,16 @@ from twin.units import (
     XL320_STEPS_PER_DEG,
     XL320_TORQUE_LIMIT_MAX,
     XL330_STEPS_PER_REV,
+    xl320_rad_to_step,
     xl320_speed_raw_to_rad_s,
     xl320_step_to_rad,
     xl320_torque_raw_to_fraction,
     xl330_deg_to_step,
     xl330_step_to_deg,
 )
+
+if TYPE_CHECKING:
+    from twin.sim.overlay import ParamOverlay
 
 log = logging.getLogger(__name__)
 
@@ -88,12 +95,19 @@ class ServoSim:
     N_SERVOS = N_SERVOS
     VALVE_INDEX = VALVE_INDEX
 
-    def __init__(self, model_path: Path | str | None = None, rig: RigConfig | None = None) -> None:
+    def __init__(self, model_path: Path | str | None = None, rig: RigConfig | None = None,
+                 params: "ParamOverlay | Mapping[str, Any] | str | Path | None" = None) -> None:
+        """`params`: a parameter overlay (twin.sim.overlay: a TOML path or a mapping of the
+        parameter file's schema) applied to the model in memory; None is the nominal twin."""
+        from twin.sim.overlay import ParamOverlay
+
         path = Path(model_path) if model_path is not None else SCENE_XML
         if not path.is_file():
             raise FileNotFoundError(f"MJCF model {path} not found (the default is {SCENE_XML})")
         self.rig = rig or RigConfig()
+        self.params = ParamOverlay.load(params)
         self.model = mujoco.MjModel.from_xml_path(str(path))
+        self.params.apply(self.model)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._check_contract()
@@ -130,6 +144,13 @@ class ServoSim:
         self._gain0 = m.actuator_gainprm[:N_SERVOS, 0].copy()
         self._bias0 = m.actuator_biasprm[:N_SERVOS, :3].copy()
         self._renderer: mujoco.Renderer | None = None
+        # Readings that lag the motion (bus.reading_delay): the positions of that many control
+        # ticks ago. The default, no lag, keeps the per-poll methods as they are.
+        self._delay_ticks = round(self.params.reading_delay_s() / self.control_dt_s) if self.params else 0
+        self._history: collections.deque[NDArray[np.float64]] = collections.deque(maxlen=self._delay_ticks + 1)
+        if self._delay_ticks:
+            self.joint_steps = self._delayed_joint_steps  # type: ignore[method-assign]
+            self.valve_step = self._delayed_valve_step  # type: ignore[method-assign]
         self.reset()
 
     # --- set-up ----------------------------------------------------------------------------------
@@ -195,6 +216,12 @@ class ServoSim:
                 break
             self.advance(self.control_dt_s)
         d.time = 0.0
+        self._history.clear()
+        self._record()
+
+    def _record(self) -> None:
+        if self._delay_ticks:
+            self._history.append(self.data.qpos[self._qadr].copy())
 
     # --- registers -------------------------------------------------------------------------------
     def set_goal_steps(self, steps: ArrayLike) -> None:
@@ -298,6 +325,13 @@ class ServoSim:
             steps = [min(max(v, XL320_STEP_MIN), XL320_STEP_MAX) for v in steps]
         return np.array(steps, dtype=np.int64)
 
+    def _delayed_joint_steps(self) -> NDArray[np.int64]:
+        """`joint_steps()` as it was `bus.reading_delay` ago (whole control ticks)."""
+        return np.asarray(xl320_rad_to_step(self._history[0][:N_JOINTS]), dtype=np.int64)
+
+    def _delayed_valve_step(self) -> int:
+        return int(xl330_deg_to_step(math.degrees(float(self._history[0][VALVE_INDEX]))))
+
     def joint_angles_rad(self) -> NDArray[np.float64]:
         """Exact joint angles (rad), for tests and analysis; a servo reports `joint_steps()`."""
         return self.data.qpos[self._joint_qadr].copy()
@@ -336,6 +370,8 @@ class ServoSim:
                     self._arrive()
                 self._ctrl[:] = self._setpoint
             mujoco.mj_step(self.model, self.data, nstep=self._substeps)
+            if self._delay_ticks:
+                self._record()
 
     def _arrive(self) -> None:
         arrived = self._arrive_tick <= self._tick
