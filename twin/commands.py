@@ -1,7 +1,9 @@
-"""`gripper-twin` subcommands of the twin: `render` and `export-valve-stl`.
+"""`gripper-twin` subcommands of the twin: `render`, `export-valve-stl`, `record` and `calibrate`.
 
     gripper-twin render --out rig.png [--width 800 --height 600] [--valve-deg 30]
     gripper-twin export-valve-stl valve.stl
+    gripper-twin record --port /dev/ttyUSB0 --out rec/ [--duration 120]     # or --backend sim [--params F]
+    gripper-twin calibrate rec/ --out calibrated.toml [--fit KEY,KEY...]
 
 Both build on the generated model: the picture is the MuJoCo scene (headless through EGL), the
 STL is the very valve mesh the simulation uses, in millimetres for the slicer.
@@ -35,6 +37,103 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("path", type=Path, help="STL file to write")
     e.add_argument("--params", type=Path, default=None, help="parameter file (default models/gripper_params.toml)")
     e.set_defaults(handler=_export_valve_stl)
+
+
+    r = subparsers.add_parser(
+        "record", help="run a fixed, safe excitation script on the rig and log every poll (for calibrate)",
+        description="Steps and sweeps every joint inside the rig's limits, lowers each fingertip between two "
+        "prongs and pushes one, resets the valve with the XL330 and lets it spin down, logging every poll "
+        "(time, goals, positions, valve). Writes DIR/polls.npz and DIR/meta.json; a fault ends the recording "
+        "cleanly with what it has.")
+    r.add_argument("--out", type=Path, required=True, help="folder for polls.npz and meta.json")
+    r.add_argument("--duration", type=float, default=120.0, metavar="S", help="seconds to record (default 120)")
+    r.add_argument("--backend", default="real", help="real (default) or sim (the twin, e.g. with --params)")
+    r.add_argument("--port", default=None, help="serial port of the rig (backend real), e.g. /dev/ttyUSB0")
+    r.add_argument("--params", type=Path, default=None, metavar="FILE", help="parameter overlay (backend sim)")
+    r.set_defaults(handler=_record)
+
+    c = subparsers.add_parser(
+        "calibrate", help="fit the twin's parameters to recordings of a rig (writes a parameter overlay)",
+        description="Replays the recorded commands in the twin and fits the chosen parameters by box-constrained "
+        "nonlinear least squares on the recorded joint and valve trajectories (mujoco.sysid's optimizer and "
+        "confidence intervals). Prints and writes every fitted value with its 95 % interval and its nominal "
+        "value, the replay error before and after, and a figure of recorded vs simulated traces.")
+    c.add_argument("recordings", nargs="+", type=Path, help="folders written by `gripper-twin record`")
+    c.add_argument("--out", type=Path, required=True, help="the overlay to write (.toml), for --params")
+    c.add_argument("--fit", default=None, metavar="KEY,KEY", help="entries to fit (default: twin.calibrate.DEFAULT_FIT)")
+    c.add_argument("--max-iters", type=int, default=30, help="optimizer iterations (default 30)")
+    c.set_defaults(handler=_calibrate)
+
+
+def _record(args: argparse.Namespace) -> int:
+    import sys
+
+    from tqdm import tqdm
+
+    from twin.backend import BackendFault, RigUnavailableError, make_backend
+    from twin.recording import PollRecorder, excite, recording_meta
+
+    if not args.duration > 0:
+        raise ValueError(f"--duration must be > 0 seconds, got {args.duration}")
+    options: dict = {}
+    if args.backend == "sim":
+        if args.port is not None:
+            raise ValueError("--port is an option of the real rig; leave it out with --backend sim")
+        if args.params is not None:
+            options["params"] = args.params
+    else:
+        if args.params is not None:
+            raise ValueError("--params changes the simulated twin; with --backend real record the rig as it is")
+        if args.port is not None:
+            options["port"] = args.port
+        options["fault_log"] = args.out
+    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        backend = make_backend(args.backend, **options)
+    except RigUnavailableError as exc:
+        print(f"gripper-twin record: cannot start on the {args.backend} backend: {exc}", file=sys.stderr)
+        return 3
+    recorder = PollRecorder().attach(backend)
+    ended, code = "complete", 0
+    bar = tqdm(total=args.duration, unit="s", desc=f"recording ({args.backend})", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s")
+    try:
+        excite(backend, args.duration, progress=lambda t: bar.update(t - bar.n))
+    except (BackendFault, RigUnavailableError) as exc:
+        ended, code = f"stopped by a fault: {exc}", 3
+        print(f"gripper-twin record: the rig faulted ({exc}); saving what was recorded", file=sys.stderr)
+    except KeyboardInterrupt:
+        ended, code = "interrupted", 130
+    finally:
+        bar.close()
+        recorder.detach()
+        rec = recorder.recording(recording_meta(backend, args.backend, ended,
+                                                options.get("params") and _overlay_dict(options["params"])))
+        rec.save(args.out)
+        backend.close()
+    print(f"recorded {rec.duration_s:.1f} s: {len(rec.joint_t)} polls, {len(rec.goal_t)} goal writes -> "
+          f"{args.out}/polls.npz, meta.json ({ended})")
+    return code
+
+
+def _overlay_dict(path: Path) -> dict:
+    from twin.sim.overlay import ParamOverlay
+
+    return ParamOverlay.load(path).to_dict()
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from twin.calibrate import DEFAULT_FIT, calibrate
+
+    keys = [k.strip() for k in args.fit.split(",") if k.strip()] if args.fit else list(DEFAULT_FIT)
+    if args.out.suffix != ".toml":
+        raise ValueError(f"--out must name a .toml file (a parameter overlay), got {args.out}")
+    if args.max_iters < 1:
+        raise ValueError(f"--max-iters must be >= 1, got {args.max_iters}")
+    result = calibrate(args.recordings, keys, max_iters=args.max_iters)
+    written = result.write(args.out)
+    print(result.report())
+    print(f"wrote {', '.join(str(p) for p in written)}")
+    return 0
 
 
 def _render(args: argparse.Namespace) -> int:

@@ -1,0 +1,116 @@
+"""Recording a rig poll by poll, replaying it in the twin, and calibrating the twin from it."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hardware.backend import DynamixelBackend
+from hardware.operator import NoOperator
+from hardware.virtual.rig import VirtualRig
+from twin.backend import BackendClosedError
+from twin.calibrate import calibrate
+from twin.recording import POLLS_NAME, PollRecorder, Recording, excite, recording_meta, replay, replay_error
+from twin.sim.backend import SimBackend
+
+# A "rig" that is not the nominal twin: valve friction x2.5, servos 20 % weaker.
+RIG = {"valve": {"frictionloss": {"value": 0.015, "unit": "N m"}},
+       "xl320": {"stall_torque": {"value": 0.312, "unit": "N m"}}}
+
+
+def record_sim(out: Path, duration_s: float, params=None) -> Recording:
+    be = SimBackend(params=params)
+    rec = PollRecorder().attach(be)
+    excite(be, duration_s)
+    rec.detach()
+    recording = rec.recording(recording_meta(be, "sim", "complete", params))
+    recording.save(out)
+    be.close()
+    return recording
+
+
+def test_a_recording_replays_in_the_twin_to_the_servos_resolution(tmp_path):
+    rec = record_sim(tmp_path / "rec", 12.0)
+    again = Recording.load(tmp_path / "rec")
+    assert again.joint_step.shape == (len(again.joint_t), 9) and len(again.goal_t) > 20
+    assert len(again.valve_t) > len(again.joint_t)  # a reading at every poll, and the resets' and spin-downs' own
+    assert len(again.torque_t) >= 2 and set(again.torque_on.tolist()) == {0, 1}
+    meta = json.loads((tmp_path / "rec" / "meta.json").read_text())
+    assert meta["clock"] == "simulated time" and meta["polls"] == len(rec.joint_t) and meta["rig"]["joint_ids"]
+    err = replay_error(again, replay(again))
+    assert err["joints_rms_step"] < 0.35  # what rounding to whole steps leaves (1/sqrt(12) = 0.29)
+    assert err["valve_rms_deg"] < 0.1
+    other = replay_error(again, replay(again, RIG))
+    assert other["joints_rms_step"] > 3 * err["joints_rms_step"] or other["valve_rms_deg"] > 1.0  # the replay sees a build
+
+
+def test_calibration_recovers_a_rig_that_is_not_the_nominal_twin(tmp_path):
+    record_sim(tmp_path / "rec", 25.0, RIG)
+    result = calibrate([tmp_path / "rec"], ["valve.frictionloss", "xl320.stall_torque"], max_iters=15)
+    got = {f.key: f for f in result.fitted}
+    assert got["valve.frictionloss"].value_si == pytest.approx(0.015, rel=0.15)
+    assert got["xl320.stall_torque"].value_si == pytest.approx(0.312, rel=0.15)
+    assert all(f.identifiable for f in result.fitted)
+    before, after = result.error_before[0], result.error_after[0]
+    assert after["joints_rms_step"] <= 0.5 * before["joints_rms_step"]
+    assert after["valve_rms_deg"] <= 0.5 * before["valve_rms_deg"]
+    written = result.write(tmp_path / "calibrated.toml")
+    assert [p.suffix for p in written] == [".toml", ".json", ".png"] and written[2].stat().st_size > 20_000
+    from twin.sim.overlay import ParamOverlay
+
+    overlay = ParamOverlay.load(tmp_path / "calibrated.toml")  # usable as --params
+    assert overlay.overrides["valve.frictionloss"].si == pytest.approx(got["valve.frictionloss"].value_si, rel=1e-5)
+
+
+def test_calibrate_and_record_commands_check_their_input(tmp_path, capsys):
+    from training.cli import main
+
+    assert main(["calibrate", str(tmp_path / "nothing"), "--out", str(tmp_path / "c.toml")]) == 2
+    assert "holds no recording" in capsys.readouterr().err
+    record_sim(tmp_path / "rec", 3.0)
+    assert main(["calibrate", str(tmp_path / "rec"), "--out", str(tmp_path / "c.toml"), "--fit", "finger.base_to_middle"]) == 2
+    assert "cannot fit finger.base_to_middle" in capsys.readouterr().err
+    assert main(["record", "--backend", "sim", "--port", "/dev/ttyUSB0", "--out", str(tmp_path / "r")]) == 2
+    assert main(["record", "--backend", "sim", "--duration", "2", "--out", str(tmp_path / "r2")]) == 0
+    assert (tmp_path / "r2" / POLLS_NAME).is_file()
+
+
+def test_a_recording_on_the_rig_ends_cleanly_on_a_fault_with_what_it_has(tmp_path, monkeypatch, capsys):
+    import twin.backend
+    from training.cli import main
+
+    made = []
+
+    def fast_backend(name, rig=None, **options):  # the command's backend, with recovery that gives up fast
+        be = DynamixelBackend(rig=rig, operator=NoOperator(), reboot_interval_s=0.01, boot_grace_s=0.01,
+                              boot_timeout_s=0.05, max_recovery_attempts=1, **options)
+        made.append(be)
+        return be
+
+    monkeypatch.setattr(twin.backend, "make_backend", fast_backend)
+    with VirtualRig(faults="vanish=4@6:30") as rig:  # servo 4 goes for good at the 6th goal write
+        code = main(["record", "--port", rig.port, "--out", str(tmp_path / "rec"), "--duration", "60"])
+    err = capsys.readouterr().err
+    assert code == 3 and "saving what was recorded" in err
+    rec = Recording.load(tmp_path / "rec")
+    assert len(rec.goal_t) >= 5 and len(rec.joint_t) > 10
+    meta = json.loads((tmp_path / "rec" / "meta.json").read_text())
+    assert meta["ended"].startswith("stopped by a fault") and meta["clock"] == "wall time"
+    assert made[0].closed
+
+
+def test_the_rig_recording_has_what_the_sim_recording_has(tmp_path):
+    with VirtualRig() as rig:
+        be = DynamixelBackend(port=rig.port, operator=NoOperator())
+        rec = PollRecorder().attach(be)
+        be.home()
+        be.reset_valve(90.0)
+        rec.detach()
+        recording = rec.recording()
+        be.close()
+    assert len(recording.goal_t) == 2 and len(recording.joint_t) >= 2 and len(recording.valve_t) > len(recording.joint_t)
+    assert np.all(np.diff(recording.joint_t) > 0)
+    assert "_read_joint_steps" not in be.__dict__  # detach put the backend back as it was
+    with pytest.raises(BackendClosedError):
+        be.home()

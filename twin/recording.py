@@ -1,0 +1,358 @@
+"""Recording a rig (or the twin) poll by poll, and replaying a recording in the twin.
+
+A `PollRecorder` attaches to any `twin.backend.ServoBackend` and logs every raw call of the rig's
+step semantics with the backend's clock (wall time on the rig, simulated time in the twin): the 9
+goals written, every position poll (and, while recording, the valve encoder at each poll too),
+the XL330's torque on/off and its goals. The same log comes from the real backend and from the
+sim, since both share `ServoBackend`: that is what makes a recording of the rig comparable with a
+replay in the twin.
+
+`excite(backend, duration_s)` is the fixed, safe excitation script of `gripper-twin record`:
+inside the rig's joint limits, at its torque and speed settings, it steps and sweeps each joint,
+lowers each fingertip onto a prong's top (where it stops tells the valve's height), lowers it
+between two prongs and pushes one, resets the valve with the XL330 and lets it spin down with
+torque off. It repeats until `duration_s` of backend time has passed.
+
+`replay(recording, params)` drives the twin (`SimBackend`, optionally with a parameter overlay)
+with the recorded commands at the recorded times and returns what it reads at each recorded poll,
+unquantised (joint angles in XL-320 steps as floats, the valve in degrees), so that the
+difference from the recording is smooth in the parameters (twin.calibrate fits it).
+
+Files: `DIR/polls.npz` (compressed arrays, below) and `DIR/meta.json` (rig config, backend,
+firmware settings, versions, what ended the recording).
+
+    goal_t, goal_step (n, 9)      goal Sync Writes          joint_t, joint_step (n, 9)  position polls
+    valve_t, valve_step (n,)      encoder readings          torque_t, torque_on (n,)   XL330 torque
+    vgoal_t, vgoal_deg (n,)       XL330 goals
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from twin.backend import ServoBackend
+from twin.rig import JOINTS_PER_FINGER, N_FINGERS, N_JOINTS, RigConfig
+from twin.units import angular_distance_deg, xl320_deg_to_step, xl330_step_to_deg
+
+log = logging.getLogger(__name__)
+
+POLLS_NAME = "polls.npz"
+META_NAME = "meta.json"
+FORMAT = "gripper-twin poll log v1"
+RAW_HOOKS = ("_write_goal_steps", "_read_joint_steps", "_set_valve_torque", "_write_valve_goal_deg", "_read_valve_step")
+
+
+@dataclass
+class Recording:
+    """A poll log: the commands a rig got and what it read, on one clock."""
+
+    goal_t: NDArray[np.float64]
+    goal_step: NDArray[np.int64]
+    joint_t: NDArray[np.float64]
+    joint_step: NDArray[np.int64]
+    valve_t: NDArray[np.float64]
+    valve_step: NDArray[np.int64]
+    torque_t: NDArray[np.float64]
+    torque_on: NDArray[np.int64]
+    vgoal_t: NDArray[np.float64]
+    vgoal_deg: NDArray[np.float64]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    ARRAYS = ("goal_t", "goal_step", "joint_t", "joint_step", "valve_t", "valve_step", "torque_t", "torque_on",
+              "vgoal_t", "vgoal_deg")
+
+    @property
+    def duration_s(self) -> float:
+        ends = [a[-1] for a in (self.goal_t, self.joint_t, self.valve_t) if len(a)]
+        return float(max(ends)) if ends else 0.0
+
+    def save(self, out_dir: Path) -> Path:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tmp = out_dir / f".{POLLS_NAME}.tmp.npz"
+        np.savez_compressed(tmp, **{name: getattr(self, name) for name in self.ARRAYS})
+        tmp.replace(out_dir / POLLS_NAME)
+        meta = {**self.meta, "format": FORMAT, "duration_s": round(self.duration_s, 3),
+                "polls": int(len(self.joint_t)), "goal_writes": int(len(self.goal_t))}
+        (out_dir / META_NAME).write_text(json.dumps(meta, indent=2) + "\n")
+        return out_dir
+
+    @classmethod
+    def load(cls, path: Path) -> "Recording":
+        path = Path(path)
+        folder = path if path.is_dir() else path.parent
+        polls = folder / POLLS_NAME
+        if not polls.is_file():
+            raise FileNotFoundError(f"{folder} holds no recording ({POLLS_NAME}); make one with `gripper-twin record`")
+        try:
+            with np.load(polls) as data:
+                arrays = {name: data[name] for name in cls.ARRAYS}
+            meta = json.loads((folder / META_NAME).read_text()) if (folder / META_NAME).is_file() else {}
+        except (OSError, KeyError, ValueError) as exc:
+            raise ValueError(f"{polls} is not a readable gripper-twin recording ({exc}); record it again") from exc
+        return cls(**arrays, meta=meta)
+
+
+class PollRecorder:
+    """Logs every raw call of a ServoBackend (see the module docstring). `attach` / `detach`."""
+
+    def __init__(self, read_valve_each_poll: bool = True) -> None:
+        self.read_valve_each_poll = read_valve_each_poll
+        self.rows: dict[str, list] = {name: [] for name in Recording.ARRAYS}
+        self._backend: ServoBackend | None = None
+        self._saved: dict[str, Any] = {}
+
+    def attach(self, backend: ServoBackend) -> "PollRecorder":
+        if self._backend is not None:
+            raise RuntimeError("this recorder is attached already")
+        self._backend = backend
+        self._saved = {name: backend.__dict__.get(name) for name in RAW_HOOKS}
+        raw = {name: getattr(backend, name) for name in RAW_HOOKS}
+        now, rows = backend._now_s, self.rows
+
+        def write_goals(goal: NDArray[np.int64]) -> None:
+            raw["_write_goal_steps"](goal)
+            rows["goal_t"].append(now())
+            rows["goal_step"].append(backend.rig.clamp_steps(goal))
+
+        def read_joints() -> NDArray[np.int64]:
+            steps = raw["_read_joint_steps"]()
+            rows["joint_t"].append(now())
+            rows["joint_step"].append(np.asarray(steps, dtype=np.int64))
+            if self.read_valve_each_poll:
+                read_valve()
+            return steps
+
+        def read_valve() -> int:
+            step = raw["_read_valve_step"]()
+            rows["valve_t"].append(now())
+            rows["valve_step"].append(int(step))
+            return step
+
+        def valve_torque(enabled: bool) -> None:
+            raw["_set_valve_torque"](enabled)
+            rows["torque_t"].append(now())
+            rows["torque_on"].append(int(bool(enabled)))
+
+        def valve_goal(angle_deg: float) -> None:
+            raw["_write_valve_goal_deg"](angle_deg)
+            rows["vgoal_t"].append(now())
+            rows["vgoal_deg"].append(float(angle_deg))
+
+        for name, fn in zip(RAW_HOOKS, (write_goals, read_joints, valve_torque, valve_goal, read_valve)):
+            setattr(backend, name, fn)
+        return self
+
+    def detach(self) -> None:
+        backend, self._backend = self._backend, None
+        if backend is None:
+            return
+        for name, saved in self._saved.items():
+            if saved is None:
+                backend.__dict__.pop(name, None)
+            else:
+                setattr(backend, name, saved)
+
+    def recording(self, meta: dict[str, Any] | None = None) -> Recording:
+        shapes = {"goal_step": (0, N_JOINTS), "joint_step": (0, N_JOINTS)}
+        arrays: dict[str, NDArray] = {}
+        for name in Recording.ARRAYS:
+            dtype = np.float64 if name.endswith("_t") or name == "vgoal_deg" else np.int64
+            values = self.rows[name]
+            arrays[name] = np.asarray(values, dtype=dtype) if values else np.zeros(shapes.get(name, (0,)), dtype=dtype)
+        return Recording(**arrays, meta=dict(meta or {}))
+
+
+# --- the excitation script --------------------------------------------------------------------------
+def _lowered(rig: RigConfig, finger: int) -> NDArray[np.int64]:
+    """Home, with one finger's fingertip lowered between two prongs (middle -18 deg, tip 60 deg:
+    twin's reachability check, tests/test_sim_physics.py)."""
+    goal = np.asarray(rig.home_step, dtype=np.int64).copy()
+    j = finger * JOINTS_PER_FINGER
+    goal[j + 1: j + 3] = xl320_deg_to_step([-18.0, 60.0])
+    return rig.clamp_steps(goal)
+
+
+def excitation_blocks(rig: RigConfig) -> list[tuple[str, Any]]:
+    """One round of the script: (kind, argument) items, all inside the rig's limits."""
+    home = np.asarray(rig.home_step, dtype=np.int64)
+    lo, hi = np.asarray(rig.joint_min_step), np.asarray(rig.joint_max_step)
+    blocks: list[tuple[str, Any]] = [("home", None)]
+    for j in range(N_JOINTS):  # per-joint steps: a quarter of the range each way from home
+        for frac in (0.25, -0.25, 0.0):
+            goal = home.copy()
+            span = (hi[j] - home[j]) if frac > 0 else (home[j] - lo[j])
+            goal[j] = int(home[j] + frac * span)
+            blocks.append(("move", rig.clamp_steps(goal)))
+    for frac in (0.15, 0.85, 0.5):  # a sweep of every base joint together
+        goal = home.copy()
+        base = np.arange(N_FINGERS) * JOINTS_PER_FINGER
+        goal[base] = (lo[base] + frac * (hi[base] - lo[base])).astype(np.int64)
+        blocks.append(("move", rig.clamp_steps(goal)))
+    blocks.append(("home", None))
+    for finger in range(N_FINGERS):  # each fingertip lowered onto a held prong: it stops where the prong is
+        blocks.append(("valve", 120.0 * finger))
+        blocks.append(("probe", finger))
+    for finger in range(N_FINGERS):  # each fingertip down between two prongs, then a push on one
+        blocks.append(("valve", 45.0 + 120.0 * finger))
+        lowered = _lowered(rig, finger)
+        blocks.append(("move", lowered))
+        for base_deg in (10.0, 20.0):
+            push = lowered.copy()
+            push[finger * JOINTS_PER_FINGER] = int(xl320_deg_to_step(base_deg))
+            blocks.append(("move", rig.clamp_steps(push)))
+        blocks.append(("home", None))
+    blocks += [("valve", 200.0), ("spin", 170.0), ("valve", 20.0), ("spin", -170.0)]
+    return blocks
+
+
+def excite(backend: ServoBackend, duration_s: float, progress: Any = None) -> int:
+    """Run the excitation script until `duration_s` of backend time has passed; rounds done."""
+    rig = backend.rig
+    t0 = backend._now_s()
+    rounds = 0
+    while backend._now_s() - t0 < duration_s:
+        for kind, arg in excitation_blocks(rig):
+            if kind == "home":
+                backend.home()
+            elif kind == "move":
+                backend._move_to_steps(np.asarray(arg, dtype=np.int64))
+            elif kind == "valve":
+                backend.reset_valve(float(arg))
+            elif kind == "spin":
+                spin_down(backend, float(arg))
+            elif kind == "probe":
+                probe(backend, int(arg))
+            if progress is not None:
+                progress(min(backend._now_s() - t0, duration_s))
+            if backend._now_s() - t0 >= duration_s:
+                break
+        rounds += 1
+    return rounds
+
+
+def probe(backend: ServoBackend, finger: int) -> None:
+    """The XL330 holds the valve (a prong under `finger`) while that fingertip is lowered onto
+    the prong's top and lifted again: where it stops tells how high the prong is."""
+    backend._set_valve_torque(True)
+    try:
+        backend._move_to_steps(_lowered(backend.rig, finger))
+        backend.home()
+    finally:
+        backend._set_valve_torque(False)
+
+
+def spin_down(backend: ServoBackend, by_deg: float, drive_s: float = 0.06, coast_s: float = 1.0) -> None:
+    """The XL330 flings the valve towards `by_deg` away, lets go after `drive_s`, and the valve
+    coasts to a stop on its gearbox friction and damping while the encoder is polled."""
+    rig = backend.rig
+    start = float(xl330_step_to_deg(backend._read_valve_step()))
+    backend._set_valve_torque(True)
+    try:
+        backend._write_valve_goal_deg(float(np.mod(start + by_deg, 360.0)))
+        t0 = backend._now_s()
+        while backend._now_s() - t0 < drive_s:
+            backend._wait_s(rig.poll_interval_s)
+            backend._read_valve_step()
+    finally:
+        backend._set_valve_torque(False)
+    t0 = backend._now_s()
+    while backend._now_s() - t0 < coast_s:
+        backend._wait_s(rig.poll_interval_s)
+        backend._read_valve_step()
+
+
+def recording_meta(backend: ServoBackend, backend_name: str, ended: str, params: Any = None) -> dict[str, Any]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions = {"python": platform.python_version()}
+    for name in ("gripper-twin", "mujoco", "dynamixel-sdk"):
+        try:
+            versions[name] = version(name)
+        except PackageNotFoundError:
+            versions[name] = "not installed"
+    return {
+        "backend": backend_name,
+        "clock": "simulated time" if backend.simulates else "wall time",
+        "rig": backend.rig.to_dict(),
+        "firmware": {"torque_limit_raw": backend.rig.torque_limit_raw, "speed_limit_raw": backend.rig.speed_limit_raw,
+                     "xl330_mode": "position control, torque off but for resets and the spin-down drive"},
+        "params": params or {},
+        "ended": ended,
+        "recorded_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "versions": versions,
+    }
+
+
+# --- replay ---------------------------------------------------------------------------------------
+@dataclass
+class Replay:
+    """What the twin read at the recording's polls: joints in XL-320 steps and the valve in degrees,
+    both unquantised."""
+
+    joint_step: NDArray[np.float64]  # (n_polls, 9)
+    valve_deg: NDArray[np.float64]  # (n_valve_readings,)
+
+
+def replay(rec: Recording, params: Any = None, rig: RigConfig | None = None) -> Replay:
+    """Drive the twin with `rec`'s commands at its times; read where it polled (see the module docstring)."""
+    from twin.sim.backend import SimBackend
+    from twin.units import XL320_CENTER_STEP, XL320_STEPS_PER_DEG
+
+    rig = rig or (RigConfig.from_dict(rec.meta["rig"]) if rec.meta.get("rig") else RigConfig())
+    be = SimBackend(rig=rig, params=params)
+    sim = be.sim
+    start_deg = float(xl330_step_to_deg(int(rec.valve_step[0]))) if len(rec.valve_step) else 0.0
+    be.reset_state(start_deg)
+    tick = sim.control_dt_s
+    events = sorted(
+        [(t, 0, i) for i, t in enumerate(rec.goal_t)] + [(t, 1, i) for i, t in enumerate(rec.torque_t)]
+        + [(t, 2, i) for i, t in enumerate(rec.vgoal_t)] + [(t, 3, i) for i, t in enumerate(rec.joint_t)]
+        + [(t, 4, i) for i, t in enumerate(rec.valve_t)]
+    )
+    t_origin = min((e[0] for e in events), default=0.0)
+    joints = np.empty((len(rec.joint_t), N_JOINTS))
+    valve = np.empty(len(rec.valve_t))
+    k, c = 180.0 / math.pi * XL320_STEPS_PER_DEG, XL320_CENTER_STEP
+    qadr, vadr = sim._joint_qadr, sim._valve_qadr
+    for t, kind, i in events:
+        ticks = int((t - t_origin - sim.time_s) / tick + 0.5)  # whole control ticks, as the firmware runs
+        if ticks > 0:
+            sim.advance(ticks * tick)
+        if kind == 0:
+            be._write_goal_steps(rec.goal_step[i])
+        elif kind == 1:
+            be._set_valve_torque(bool(rec.torque_on[i]))
+        elif kind == 2:
+            be._write_valve_goal_deg(float(rec.vgoal_deg[i]))
+        elif kind == 3:
+            joints[i] = sim.data.qpos[qadr] * k + c
+        else:
+            valve[i] = math.degrees(float(sim.data.qpos[vadr])) % 360.0
+    be.close()
+    return Replay(joints, valve)
+
+
+def replay_error(rec: Recording, rep: Replay) -> dict[str, Any]:
+    """RMS of recorded minus replayed: per joint in XL-320 steps, the valve in degrees."""
+    dj = rep.joint_step - rec.joint_step
+    recorded_deg = np.asarray(xl330_step_to_deg(rec.valve_step), dtype=np.float64)
+    dv = np.array([angular_distance_deg(a, b) for a, b in zip(rep.valve_deg, recorded_deg)])
+    return {
+        "joint_rms_step": [round(float(v), 3) for v in np.sqrt(np.mean(dj**2, axis=0))] if len(dj) else [],
+        "joints_rms_step": round(float(np.sqrt(np.mean(dj**2))), 3) if len(dj) else None,
+        "valve_rms_deg": round(float(np.sqrt(np.mean(dv**2))), 3) if len(dv) else None,
+    }
+
+
+__all__ = ["PollRecorder", "Recording", "Replay", "excite", "replay", "replay_error"]
