@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py
 	$(BIN)/python benchmarks/train_speed.py
 	$(BIN)/python benchmarks/bus_speed.py
+	$(BIN)/python benchmarks/calibrate_speed.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -94,6 +94,9 @@ class DynamixelBackend(ServoBackend):
         `connect` (False: do not touch the bus until connect() is called).
         """
         super().__init__(rig)
+        if "randomize" in options:
+            raise ValueError("randomize (domain randomisation) draws a simulated twin per episode; the real rig "
+                             "is as it was built: train on the sim backend with --randomize")
         if "params" in options:
             raise ValueError(
                 "params (a parameter overlay) changes the simulated twin; the real rig is as it was built. To stand "

@@ -114,3 +114,25 @@ def test_the_rig_recording_has_what_the_sim_recording_has(tmp_path):
     assert "_read_joint_steps" not in be.__dict__  # detach put the backend back as it was
     with pytest.raises(BackendClosedError):
         be.home()
+
+
+def test_evaluate_renders_a_video_in_sim_and_of_a_rig_through_its_poll_log(tmp_path):
+    import imageio.v3 as iio
+
+    from training.cli import main
+
+    cfg = tmp_path / "small.toml"
+    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 0\n"
+                   "hidden_sizes = [8, 8]\noverlap_env = false\n")
+    assert main(["train", "--config", str(cfg), "--run-dir", str(tmp_path / "run"), "--no-progress"]) == 0
+    sim_video = tmp_path / "sim.mp4"
+    assert main(["evaluate", str(tmp_path / "run"), "--steps", "6", "--video", str(sim_video), "--video-seconds", "2"]) == 0
+    frames = list(iio.imiter(sim_video))
+    assert 10 <= len(frames) <= 21 and frames[0].shape == (360, 480, 3)  # 10 per second of the twin's time, capped
+    assert frames[0].std() > 5  # a picture, not a blank
+    rig_video = tmp_path / "rig.mp4"
+    with VirtualRig(realtime=True) as rig:  # wall-clock physics: the poll log's times are the rig's
+        assert main(["evaluate", str(tmp_path / "run"), "--steps", "6", "--backend", "real", "--port", rig.port,
+                     "--video", str(rig_video), "--video-seconds", "2"]) == 0
+    assert 10 <= len(list(iio.imiter(rig_video))) <= 21
+    assert main(["evaluate", str(tmp_path / "run"), "--video", str(tmp_path / "x.avi")]) == 2

@@ -74,6 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--params", type=Path, default=None, metavar="FILE",
                    help="parameter overlay of the twin (TOML in the schema of models/gripper_params.toml, any "
                    "subset of its run-time entries); written to config.json")
+    p.add_argument("--randomize", default=None, metavar="FILE",
+                   help="domain randomisation per episode: a TOML file of ranges, or 'default' "
+                   "(models/randomize.toml); the ranges go into config.json")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
                         "one core less, which the env worker steps on)")
@@ -91,6 +94,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=_count(0), default=None, help="seed of the test episodes (default: the run's)")
     p.add_argument("--params", type=Path, default=None, metavar="FILE",
                    help="evaluate on a twin with this parameter overlay (default: the run's own twin)")
+    p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
+                   help="render the test episodes headless (sim: the twin; a rig: the twin replaying its poll log)")
+    p.add_argument("--video-seconds", type=float, default=120.0, metavar="S", help="length of the video (default 120)")
     p.set_defaults(handler=cmd_evaluate)
 
     p = subparsers.add_parser("benchmark", help="run the paper's grid (algorithms x tasks x seeds) and tabulate")
@@ -122,6 +128,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
             values[key] = v
     if getattr(args, "params", None) is not None:
         values["params"] = _overlay_table(args.params)
+    if getattr(args, "randomize", None) is not None:
+        values["randomize"] = _randomize_table(args.randomize)
     options = _backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
                                                   backend=values.get("backend", "sim")))
     if options:
@@ -133,6 +141,12 @@ def _overlay_table(path: Path) -> dict[str, Any]:
     from twin.sim.overlay import ParamOverlay
 
     return ParamOverlay.load(path).to_dict()
+
+
+def _randomize_table(source: str) -> dict[str, Any]:
+    from twin.sim.randomize import Randomization
+
+    return Randomization.load(source).to_dict()
 
 
 def default_run_dir(cfg: TrainConfig) -> Path:
@@ -165,6 +179,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             values.update(load_overrides(args.config))
         if args.params is not None:
             values["params"] = _overlay_table(args.params)
+        if args.randomize is not None:
+            values["randomize"] = _randomize_table(args.randomize)
         if args.port is not None or args.baudrate is not None:
             values["backend_options"] = {**values.get("backend_options", {}),
                                          **_backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
@@ -198,7 +214,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         result = evaluate_run(args.run_dir, steps=args.steps, backend=args.backend, seed=args.seed,
                               backend_options=_backend_options(args) if args.backend not in (None, "sim") else {},
                               params=_overlay_table(args.params) if args.params is not None else None,
-                              label=args.params.stem if args.params is not None else None)
+                              label=args.params.stem if args.params is not None else None,
+                              video=args.video, video_s=args.video_seconds)
     except RigUnavailableError as exc:
         print(f"gripper-twin evaluate: the rig is unavailable: {exc}", file=sys.stderr)
         return 3

@@ -117,6 +117,7 @@ SOURCES: dict[str, str] = {
     "num_threads": "the cores available, at most 2 (benchmarks/train_speed.py --threads 1,2 on 2 cores); "
                    "with the env beside the updates, one core less (summary.json: update_threads)",
     "params": "parameter overlay of the twin (models/gripper_params.toml schema); empty: the nominal twin",
+    "randomize": "domain randomisation per episode (twin/sim/randomize.py; models/randomize.toml); empty: none",
     "overlap_env": "run each env step beside the previous data's updates where that computes the same "
                    "(a step that cannot fault, no sampled row is the new one); results are bit-identical",
 }
@@ -164,6 +165,8 @@ class TrainConfig:
     backend_options: dict[str, Any] = field(default_factory=dict)
     # A parameter overlay of the twin (twin.sim.overlay; {} = the nominal twin), for sim backends.
     params: dict[str, Any] = field(default_factory=dict)
+    # Domain randomisation per episode (twin.sim.randomize; {} = none), for sim backends.
+    randomize: dict[str, Any] = field(default_factory=dict)
 
     def resolved(self) -> "TrainConfig":
         """A copy with every open value filled from the algorithm's defaults, then validated."""
@@ -224,15 +227,18 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if self.policy_delay is not None and self.policy_delay < 1:
             raise ValueError(f"policy_delay must be >= 1, got {self.policy_delay}")
-        if self.params:
+        if self.params or self.randomize:
             from twin.backend import load_backend_class
             from twin.sim.overlay import ParamOverlay
+            from twin.sim.randomize import Randomization
 
             ParamOverlay.from_table(self.params, "params")  # names a bad key, unit or value
+            Randomization.from_table(self.randomize, "randomize")
             if not load_backend_class(self.backend).simulates:
+                which = "params (a parameter overlay)" if self.params else "randomize (domain randomisation)"
                 raise ValueError(
-                    f"params (a parameter overlay) changes a simulated twin, and the {self.backend} backend does not "
-                    "simulate: leave --params out, or for a virtual rig give it to `gripper-twin virtual-rig --params`"
+                    f"{which} changes a simulated twin, and the {self.backend} backend does not simulate: leave "
+                    "--params/--randomize out (for a virtual rig, give --params to `gripper-twin virtual-rig`)"
                 )
         if self.buffer_size < self.batch_size:
             raise ValueError(f"buffer_size ({self.buffer_size}) must hold at least one batch ({self.batch_size})")

@@ -13,12 +13,15 @@ from training.loop import KIND_TEST, Trainer, default_env_factory, load_agent_fr
 
 def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, seed: int | None = None,
                  backend_options: dict[str, Any] | None = None,
-                 params: dict[str, Any] | None = None, label: str | None = None) -> dict[str, Any]:
+                 params: dict[str, Any] | None = None, label: str | None = None,
+                 video: Path | None = None, video_s: float = 120.0) -> dict[str, Any]:
     """Run `steps // max_episode_steps` test episodes with the run's newest checkpointed policy.
 
     In sim with the run's own seed this reproduces the run's final test episode for episode.
     Writes evaluate-<backend>[-<label>].csv and .json into the run folder and returns the summary
-    (`label`: e.g. the name of the parameter overlay the twin was evaluated with).
+    (`label`: e.g. the name of the parameter overlay the twin was evaluated with). `video`: an .mp4
+    of the first `video_s` seconds of the test, rendered headless: the twin itself in sim; on a rig,
+    the twin replaying the poll log of the test (where sim and rig part ways is where they differ).
     """
     run_dir = Path(run_dir)
     if steps < 1:
@@ -36,6 +39,7 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
         changes["params"] = params  # another build of the twin than the one the policy trained on
     elif "backend" in changes:
         changes["params"] = {}  # the run's overlay described its twin, not the other backend
+    changes["randomize"] = {}  # a policy is tested on one twin (or rig), not on a randomised one
     eval_cfg = dataclasses.replace(cfg, **changes)
     eval_cfg.validate()
     trainer = Trainer(eval_cfg, run_dir, resume=True, progress=False)
@@ -43,10 +47,34 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     trainer.env = default_env_factory(eval_cfg, None)
     n = max(1, steps // eval_cfg.max_episode_steps)
     name = f"evaluate-{eval_cfg.backend}" + (f"-{label}" if label else "")
+    recorder = frames = None
+    if video is not None:
+        from twin.recording import PollRecorder, VideoWriter
+
+        backend = trainer.env.backend
+        if backend.simulates:
+            frames = VideoWriter(video, max_s=video_s)
+            wait, sim = backend._wait_s, backend.sim
+
+            def wait_and_film(duration_s: float) -> None:
+                wait(duration_s)
+                frames.tick(sim)
+
+            backend._wait_s = wait_and_film
+        else:
+            recorder = PollRecorder().attach(backend)
     try:
         result = run_test(trainer, n, run_dir / f"{name}.csv")
     finally:
+        if frames is not None:
+            frames.close()
+        if recorder is not None:
+            recorder.detach()
         trainer.close()
+    if recorder is not None:
+        from twin.recording import render_recording
+
+        render_recording(recorder.recording({"rig": backend.rig.to_dict()}), video, max_s=video_s)
     result.update({
         "run_dir": str(run_dir), "backend": eval_cfg.backend, "seed": eval_cfg.seed, "algo": cfg.algo,
         "task": cfg.task, "checkpoint_steps": payload["counters"]["total_steps"], "episode_kind": KIND_TEST,

@@ -132,6 +132,8 @@ def default_env_factory(cfg: TrainConfig, fault_log: Path | None) -> Any:
         options["fault_log"] = fault_log
     if cfg.params:
         options["params"] = cfg.params
+    if cfg.randomize:
+        options["randomize"] = cfg.randomize
     return twin.make_env(cfg.task, backend=cfg.backend, seed=cfg.seed, eps_deg=cfg.eps_deg,
                          max_episode_steps=cfg.max_episode_steps, **options)
 

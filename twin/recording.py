@@ -73,8 +73,10 @@ class Recording:
 
     @property
     def duration_s(self) -> float:
-        ends = [a[-1] for a in (self.goal_t, self.joint_t, self.valve_t) if len(a)]
-        return float(max(ends)) if ends else 0.0
+        times = [a for a in (self.goal_t, self.joint_t, self.valve_t, self.torque_t, self.vgoal_t) if len(a)]
+        if not times:
+            return 0.0
+        return float(max(a.max() for a in times) - min(a.min() for a in times))
 
     def save(self, out_dir: Path) -> Path:
         out_dir = Path(out_dir)
@@ -304,8 +306,10 @@ class Replay:
     valve_deg: NDArray[np.float64]  # (n_valve_readings,)
 
 
-def replay(rec: Recording, params: Any = None, rig: RigConfig | None = None) -> Replay:
-    """Drive the twin with `rec`'s commands at its times; read where it polled (see the module docstring)."""
+def replay(rec: Recording, params: Any = None, rig: RigConfig | None = None,
+           on_tick: Any = None) -> Replay:
+    """Drive the twin with `rec`'s commands at its times; read where it polled (see the module
+    docstring). `on_tick(sim)`, if given, is called after every control tick (a video's frames)."""
     from twin.sim.backend import SimBackend
     from twin.units import XL320_CENTER_STEP, XL320_STEPS_PER_DEG
 
@@ -327,8 +331,11 @@ def replay(rec: Recording, params: Any = None, rig: RigConfig | None = None) -> 
     qadr, vadr = sim._joint_qadr, sim._valve_qadr
     for t, kind, i in events:
         ticks = int((t - t_origin - sim.time_s) / tick + 0.5)  # whole control ticks, as the firmware runs
-        if ticks > 0:
+        if ticks > 0 and on_tick is None:
             sim.advance(ticks * tick)
+        for _ in range(ticks if on_tick is not None else 0):
+            sim.advance(tick)
+            on_tick(sim)
         if kind == 0:
             be._write_goal_steps(rec.goal_step[i])
         elif kind == 1:
@@ -356,3 +363,55 @@ def replay_error(rec: Recording, rep: Replay) -> dict[str, Any]:
 
 
 __all__ = ["PollRecorder", "Recording", "Replay", "excite", "replay", "replay_error"]
+
+
+# --- video ----------------------------------------------------------------------------------------
+class VideoWriter:
+    """Frames of the twin every `frame_s` of its time, into an .mp4 (imageio's ffmpeg, headless).
+
+    `tick(sim)` after each control tick takes a frame when one is due; a simulation whose clock
+    went back (a new episode) starts its frame clock again.
+    """
+
+    def __init__(self, path: Path, frame_s: float = 0.1, width: int = 480, height: int = 360,
+                 max_s: float = math.inf) -> None:
+        import os
+
+        if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+            os.environ["MUJOCO_GL"] = "egl"
+        import imageio.v2 as imageio
+
+        path = Path(path)
+        if path.suffix.lower() != ".mp4":
+            raise ValueError(f"--video must name an .mp4 file, got {path}")
+        if not path.parent.exists():
+            raise FileNotFoundError(f"folder {path.parent} does not exist; create it or choose another --video")
+        self.path, self.frame_s, self.size = path, frame_s, (width, height)
+        self._writer = imageio.get_writer(str(path), fps=round(1.0 / frame_s), macro_block_size=8)
+        self._last = -math.inf
+        self.frames = 0
+        self.max_frames = max_s / frame_s
+
+    def tick(self, sim: Any) -> None:
+        if self.frames >= self.max_frames:
+            return
+        now = sim.time_s
+        if now < self._last:
+            self._last = -math.inf
+        if now - self._last >= self.frame_s - 1e-9:
+            self._last = now
+            self._writer.append_data(sim.render(*self.size))
+            self.frames += 1
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+def render_recording(rec: Recording, path: Path, params: Any = None, max_s: float = math.inf) -> int:
+    """A video of the twin replaying a poll log (what a rig did, seen in the twin); frames written."""
+    video = VideoWriter(path, max_s=max_s)
+    try:
+        replay(rec, params, on_tick=video.tick)
+    finally:
+        video.close()
+    return video.frames
