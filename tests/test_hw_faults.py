@@ -117,7 +117,7 @@ def test_connect_rides_through_lost_and_corrupt_packets(tmp_path):
 
 
 def test_a_vanished_servo_takes_several_attempts(make, tmp_path):
-    rig, be = make("vanish=4@3:0.6", boot_timeout_s=0.25)
+    rig, be = make("vanish=4@3:1.5", boot_timeout_s=0.25)  # longer than one attempt (retries included)
     be.home()
     report = be.move_joints(TARGET)
     assert report.fault is not None

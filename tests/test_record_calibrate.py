@@ -136,3 +136,19 @@ def test_evaluate_renders_a_video_in_sim_and_of_a_rig_through_its_poll_log(tmp_p
                      "--video", str(rig_video), "--video-seconds", "2"]) == 0
     assert 10 <= len(list(iio.imiter(rig_video))) <= 21
     assert main(["evaluate", str(tmp_path / "run"), "--video", str(tmp_path / "x.avi")]) == 2
+
+
+def test_log_polls_writes_every_episodes_poll_log_for_calibrate(tmp_path):
+    from training.cli import main
+
+    cfg = tmp_path / "small.toml"
+    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 6\n"
+                   "hidden_sizes = [8, 8]\neval_every_episodes = 100\n")
+    assert main(["train", "--log-polls", "--config", str(cfg), "--run-dir", str(tmp_path / "run"), "--no-progress"]) == 0
+    logs = sorted(p.name for p in (tmp_path / "run" / "polls").iterdir())
+    assert logs == ["test-000000", "train-000000", "train-000001"]
+    rec = Recording.load(tmp_path / "run" / "polls" / "train-000001")
+    assert len(rec.goal_t) >= 6 + 2  # homing (lift, swing) and six steps
+    assert replay_error(rec, replay(rec))["joints_rms_step"] < 0.35  # the twin replays its own episode
+    assert main(["evaluate", str(tmp_path / "run"), "--steps", "6", "--log-polls"]) == 0
+    assert (tmp_path / "run" / "polls" / "evaluate-sim" / "test-000000" / POLLS_NAME).is_file()

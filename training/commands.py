@@ -77,6 +77,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--randomize", default=None, metavar="FILE",
                    help="domain randomisation per episode: a TOML file of ranges, or 'default' "
                    "(models/randomize.toml); the ranges go into config.json")
+    p.add_argument("--log-polls", dest="log_polls", action="store_const", const=True, default=None,
+                   help="write every episode's poll log under RUN/polls/ (for gripper-twin calibrate)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
                         "one core less, which the env worker steps on)")
@@ -94,6 +96,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=_count(0), default=None, help="seed of the test episodes (default: the run's)")
     p.add_argument("--params", type=Path, default=None, metavar="FILE",
                    help="evaluate on a twin with this parameter overlay (default: the run's own twin)")
+    p.add_argument("--log-polls", action="store_true",
+                   help="write each test episode's poll log under RUN/polls/evaluate-<backend>/ (for calibrate)")
     p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
                    help="render the test episodes headless (sim: the twin; a rig: the twin replaying its poll log)")
     p.add_argument("--video-seconds", type=float, default=120.0, metavar="S", help="length of the video (default 120)")
@@ -122,7 +126,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     values: dict[str, Any] = load_overrides(args.config)
     for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("steps", "total_steps"),
                      ("seed", "seed"), ("threads", "num_threads"), ("impl", "impl"),
-                     ("overlap", "overlap_env")):
+                     ("overlap", "overlap_env"), ("log_polls", "log_polls")):
         v = getattr(args, arg, None)
         if v is not None:
             values[key] = v
@@ -171,7 +175,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 )
         for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("seed", "seed"),
                          ("impl", "impl"), ("steps", "total_steps"), ("threads", "num_threads"),
-                         ("overlap", "overlap_env")):
+                         ("overlap", "overlap_env"), ("log_polls", "log_polls")):
             v = getattr(args, arg, None)
             if v is not None:
                 values[key] = v
@@ -215,7 +219,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                               backend_options=_backend_options(args) if args.backend not in (None, "sim") else {},
                               params=_overlay_table(args.params) if args.params is not None else None,
                               label=args.params.stem if args.params is not None else None,
-                              video=args.video, video_s=args.video_seconds)
+                              video=args.video, video_s=args.video_seconds, log_polls=args.log_polls)
     except RigUnavailableError as exc:
         print(f"gripper-twin evaluate: the rig is unavailable: {exc}", file=sys.stderr)
         return 3

@@ -118,6 +118,8 @@ SOURCES: dict[str, str] = {
                    "with the env beside the updates, one core less (summary.json: update_threads)",
     "params": "parameter overlay of the twin (models/gripper_params.toml schema); empty: the nominal twin",
     "randomize": "domain randomisation per episode (twin/sim/randomize.py; models/randomize.toml); empty: none",
+    "log_polls": "every episode's poll log in <run>/polls/KIND-NNNNNN/ (gripper-twin calibrate reads them); "
+                 "the env then steps in the trainer's process",
     "overlap_env": "run each env step beside the previous data's updates where that computes the same "
                    "(a step that cannot fault, no sampled row is the new one); results are bit-identical",
 }
@@ -160,6 +162,7 @@ class TrainConfig:
     impl: str = "fused"
     num_threads: int = field(default_factory=default_num_threads)
     overlap_env: bool = True
+    log_polls: bool = False  # write every episode's poll log (twin.recording) under <run>/polls/
     checkpoint_every_episodes: int = 5
     rolling_window_episodes: int = 20
     backend_options: dict[str, Any] = field(default_factory=dict)

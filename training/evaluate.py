@@ -14,7 +14,7 @@ from training.loop import KIND_TEST, Trainer, default_env_factory, load_agent_fr
 def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, seed: int | None = None,
                  backend_options: dict[str, Any] | None = None,
                  params: dict[str, Any] | None = None, label: str | None = None,
-                 video: Path | None = None, video_s: float = 120.0) -> dict[str, Any]:
+                 video: Path | None = None, video_s: float = 120.0, log_polls: bool = False) -> dict[str, Any]:
     """Run `steps // max_episode_steps` test episodes with the run's newest checkpointed policy.
 
     In sim with the run's own seed this reproduces the run's final test episode for episode.
@@ -40,6 +40,7 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     elif "backend" in changes:
         changes["params"] = {}  # the run's overlay described its twin, not the other backend
     changes["randomize"] = {}  # a policy is tested on one twin (or rig), not on a randomised one
+    changes["log_polls"] = bool(log_polls)
     eval_cfg = dataclasses.replace(cfg, **changes)
     eval_cfg.validate()
     trainer = Trainer(eval_cfg, run_dir, resume=True, progress=False)
@@ -47,6 +48,7 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     trainer.env = default_env_factory(eval_cfg, None)
     n = max(1, steps // eval_cfg.max_episode_steps)
     name = f"evaluate-{eval_cfg.backend}" + (f"-{label}" if label else "")
+    trainer.poll_log_dir = run_dir / "polls" / name  # --log-polls
     recorder = frames = None
     if video is not None:
         from twin.recording import PollRecorder, VideoWriter

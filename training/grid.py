@@ -176,17 +176,22 @@ def collect(spec: GridSpec, out: Path) -> dict[tuple[str, str], list[tuple[int, 
 
 
 def write_report(spec: GridSpec, out: Path) -> None:
-    from training.plots import load_curves, plot_grid
+    """success_table.md/.csv (per cell: mean, IQM, 95 % bootstrap interval, seeds, the paper's
+    value; per algorithm over the tasks: IQM with a stratified-bootstrap interval; probability of
+    improvement between algorithms), learning curves and a performance profile (training.stats)."""
+    from training import stats
+    from training.plots import load_curves, plot_grid, plot_profiles
 
     results = collect(spec, out)
     algos = [a for a in ALGO_ORDER if a in spec.algos]
     tasks = [t for t in TASK_ORDER if t in spec.tasks]
-    rows = ["algo,task,n_seeds,seeds,mean,std,min,max,paper_real_rig"]
+    rows = ["algo,task,n_seeds,seeds,mean,iqm,ci95_low,ci95_high,std,min,max,paper_real_rig"]
     md = [
         "# Success rate of the final policies (final test: 20 episodes of 50 steps)",
         "",
-        "Twin (sim): mean ± standard deviation over seeds [min-max], n seeds (one seed: its value, "
-        "no spread); paper: the real rig (docs/sources.md). Empty: no finished run.",
+        "Per cell: mean over seeds, interquartile mean (IQM), 95 % percentile-bootstrap interval of the mean "
+        "(scipy.stats.bootstrap; n/a below two seeds, never a spread of zero), n seeds. The paper's value "
+        "(Cutler et al., one run per cell on the real rig) beside it. Empty: no finished run.",
         "",
         "| Algorithm | " + " | ".join(tasks) + " |",
         "|---|" + "---|" * len(tasks),
@@ -199,18 +204,40 @@ def write_report(spec: GridSpec, out: Path) -> None:
             ref = paper_success(a, t)
             ref_txt = "n/a" if ref is None else f"{ref:.2f}"
             if vals:
-                m = float(np.mean(vals))
-                # One seed has no spread to report: a standard deviation of 0 would claim one.
+                m, q = float(np.mean(vals)), stats.iqm(vals)
+                ci = stats.cell_interval(vals)
                 sd = float(np.std(vals, ddof=1)) if len(vals) > 1 else None
-                spread = "" if sd is None else f" ± {sd:.2f} [{min(vals):.2f}-{max(vals):.2f}]"
-                cells.append(f"{m:.2f}{spread}, n={len(vals)} (paper {ref_txt})")
-                rows.append(f"{a},{t},{len(vals)},{' '.join(map(str, seeds))},{m:.4f},"
+                cells.append(f"{m:.2f} (IQM {q:.2f}, 95 % {stats.format_interval(ci)}, n={len(vals)}; paper {ref_txt})")
+                rows.append(f"{a},{t},{len(vals)},{' '.join(map(str, seeds))},{m:.4f},{q:.4f},"
+                            f"{'' if ci is None else f'{ci[0]:.4f}'},{'' if ci is None else f'{ci[1]:.4f}'},"
                             f"{'' if sd is None else f'{sd:.4f}'},{min(vals):.4f},{max(vals):.4f},"
                             f"{'' if ref is None else ref}")
             else:
                 cells.append(f"- (paper {ref_txt})")
-                rows.append(f"{a},{t},0,,,,,,{'' if ref is None else ref}")
+                rows.append(f"{a},{t},0,,,,,,,,,{'' if ref is None else ref}")
         md.append(f"| {ALGO_LABELS[a]} | " + " | ".join(cells) + " |")
+    by_algo = {a: {t: [v for _, v in results.get((a, t), [])] for t in tasks} for a in algos}
+    present = [a for a in algos if any(by_algo[a].values())]
+    if present:
+        md += ["", "## Over the tasks", "",
+               "IQM of all runs of all tasks, 95 % stratified-bootstrap interval (each task's seeds resampled "
+               "on their own, as rliable does).", "", "| Algorithm | IQM | 95 % interval | runs |", "|---|---|---|---|"]
+        for a in present:
+            point, ci = stats.stratified_bootstrap(by_algo[a])
+            md.append(f"| {ALGO_LABELS[a]} | {point:.2f} | {stats.format_interval(ci)} | "
+                      f"{sum(len(v) for v in by_algo[a].values())} |")
+        pairs = [(x, y) for i, x in enumerate(present) for y in present[i + 1:]]
+        if pairs:
+            md += ["", "Probability of improvement, P(X > Y) on a task averaged over the tasks, 95 % "
+                   "stratified-bootstrap interval (0.5: no difference).", "", "| X | Y | P(X > Y) | 95 % interval |",
+                   "|---|---|---|---|"]
+            for x, y in pairs:
+                point, ci = stats.probability_of_improvement(by_algo[x], by_algo[y])
+                if np.isnan(point):
+                    md.append(f"| {ALGO_LABELS[x]} | {ALGO_LABELS[y]} | n/a (no task run by both) | |")
+                    continue
+                md.append(f"| {ALGO_LABELS[x]} | {ALGO_LABELS[y]} | {point:.2f} | {stats.format_interval(ci)} |")
+        plot_profiles(by_algo, out / "performance_profile.png")
     atomic_write_text(out / "success_table.md", "\n".join(md) + "\n")
     atomic_write_text(out / "success_table.csv", "\n".join(rows) + "\n")
     groups: dict[tuple[str, str], list] = {}

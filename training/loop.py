@@ -186,6 +186,7 @@ class Trainer:
         self.update_threads = self.cfg.num_threads
         self._commit = "unknown"
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
+        self.poll_log_dir = self.paths.root / "polls"  # --log-polls: one folder per episode
 
     # --- set-up -------------------------------------------------------------------------------
     def _prepare_dir(self) -> dict[str, Any] | None:
@@ -201,7 +202,7 @@ class Trainer:
             theirs = saved.to_dict()
             # total_steps may grow on resume (to extend a run); threads, the port and the overlap of env
             # and updates are machine settings (the overlap computes the same)
-            ignore = {"total_steps", "num_threads", "backend_options", "overlap_env"}
+            ignore = {"total_steps", "num_threads", "backend_options", "overlap_env", "log_polls"}
             diff = {k: (theirs[k], mine[k]) for k in mine if k not in ignore and mine[k] != theirs[k]}
             if diff:
                 detail = ", ".join(f"{k}: run has {a!r}, asked {b!r}" for k, (a, b) in diff.items())
@@ -249,7 +250,9 @@ class Trainer:
         backend whose steps cannot fault, since a faulted step is followed by no updates and that is
         only known once it has ended."""
         cfg = self.cfg
-        if cfg.overlap_env and self.env_factory is default_env_factory and available_cores() >= 2:
+        if cfg.overlap_env and cfg.log_polls:
+            log.info("env steps and updates run one after the other: --log-polls records the env in this process")
+        elif cfg.overlap_env and self.env_factory is default_env_factory and available_cores() >= 2:
             from twin.backend import load_backend_class
 
             if not load_backend_class(cfg.backend).steps_may_fault:
@@ -305,6 +308,7 @@ class Trainer:
         if learn:
             self._episode_steps_in_flight = self.counters.total_steps
         t0 = timer.now()
+        recorder = self._start_poll_log()
         td = self._reset(kind, index)
         timer.add("env", timer.now() - t0)
         obs = td["observation"]
@@ -376,8 +380,27 @@ class Trainer:
         if learn:
             buf.end_episode()
             self._episode_steps_in_flight = None
+        if recorder is not None:
+            self._save_poll_log(recorder, kind, index)
         return res
 
+    def _start_poll_log(self) -> Any:
+        """--log-polls: a PollRecorder on the env's backend for this episode (None otherwise)."""
+        backend = getattr(self.env, "backend", None)
+        if not self.cfg.log_polls or backend is None:
+            return None
+        from twin.recording import PollRecorder
+
+        return PollRecorder().attach(backend)
+
+    def _save_poll_log(self, recorder: Any, kind: int, index: int) -> None:
+        from twin.recording import recording_meta
+
+        recorder.detach()
+        backend = self.env.backend
+        name = f"{('train', 'eval', 'test')[kind]}-{index:06d}"
+        meta = recording_meta(backend, self.cfg.backend, "episode", self.cfg.params)
+        recorder.recording(meta).save(self.poll_log_dir / name)
     def _step_beside_updates(self, td: Any, rows: torch.Tensor) -> Any:
         """Step the env in its worker process while this one runs the G updates on `rows`.
 

@@ -148,7 +148,7 @@ def _on_grid(curves: Sequence[Curves], view: str, window: int, n: int = 200) -> 
 
 def plot_grid(groups: dict[tuple[str, str], list[Curves]], out: Path, window: int = 20) -> Path:
     """Panels: rows = the three views, columns = tasks; per algorithm the mean across seeds and
-    the spread (min to max) as a band."""
+    its 95 % bootstrap interval (over seeds, at each point) as a band."""
     from training.paper import ALGO_LABELS, ALGO_ORDER, TASK_ORDER
 
     tasks = [t for t in TASK_ORDER if any(k[1] == t for k in groups)]
@@ -167,8 +167,9 @@ def plot_grid(groups: dict[tuple[str, str], list[Curves]], out: Path, window: in
                     continue
                 mean = vals.mean(0)
                 ax.plot(grid / 1e3, mean, color=colors.get(algo), lw=2, label=f"{ALGO_LABELS[algo]} (n={len(vals)})")
-                if len(vals) > 1:
-                    ax.fill_between(grid / 1e3, vals.min(0), vals.max(0), color=colors.get(algo), alpha=0.2)
+                if len(vals) > 1:  # 95 % bootstrap interval of the mean over seeds, point by point
+                    lo, hi = _mean_band(vals)
+                    ax.fill_between(grid / 1e3, lo, hi, color=colors.get(algo), alpha=0.2)
             ax.set_title(f"task {task}: {title}", fontsize=10)
             ax.grid(alpha=0.3)
             if view == "success":
@@ -177,11 +178,48 @@ def plot_grid(groups: dict[tuple[str, str], list[Curves]], out: Path, window: in
                 ax.set_xlabel("environment steps (thousands)")
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=8)
-    fig.suptitle("Learning curves: mean across seeds, band = min..max", fontsize=12)
+    fig.suptitle("Learning curves: mean across seeds, band = 95 % bootstrap interval of the mean", fontsize=12)
     out = Path(out)
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
+
+
+def _mean_band(vals: np.ndarray, n_resamples: int = 1000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """95 % percentile-bootstrap band of the mean over the rows (seeds) of `vals`, per column."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(vals.shape[0], size=(n_resamples, vals.shape[0]))
+    means = vals[idx].mean(axis=1)
+    return np.quantile(means, 0.025, axis=0), np.quantile(means, 0.975, axis=0)
+
+
+def plot_profiles(scores: dict[str, dict[str, list[float]]], out: Path) -> Path:
+    """Performance profiles: per algorithm the fraction of runs (all tasks) whose final success
+    exceeds tau, with a 95 % stratified-bootstrap band (training.stats.performance_profile)."""
+    from training import stats
+    from training.paper import ALGO_LABELS
+
+    plt = _plt()
+    taus = np.linspace(0.0, 1.0, 101)
+    fig, ax = plt.subplots(figsize=(6.5, 4.2), constrained_layout=True)
+    colors = {"td3": "tab:blue", "ddpg": "tab:orange", "sac": "tab:green"}
+    for algo, by_task in scores.items():
+        if not any(by_task.values()):
+            continue
+        point, band = stats.performance_profile(by_task, taus)
+        n = sum(len(v) for v in by_task.values())
+        ax.plot(taus, point, color=colors.get(algo), lw=2, label=f"{ALGO_LABELS[algo]} ({n} runs)")
+        if band is not None:
+            ax.fill_between(taus, band[0], band[1], color=colors.get(algo), alpha=0.2)
+    ax.set_xlabel("final success rate tau")
+    ax.set_ylabel("fraction of runs with success > tau")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Performance profile over the tasks (band: 95 % stratified bootstrap)", fontsize=10)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return Path(out)
 
 
 def plot_compare(curves: Sequence[Curves], out: Path, window: int = 20) -> Path:

@@ -1,0 +1,82 @@
+"""The transfer gap: policies trained on four twins, each tested on its own twin and on a "rig".
+
+The rig is a virtual rig (the real backend over a pseudo-terminal) whose twin carries RIG, a
+parameter overlay: a build that is not the nominal twin. The four runs, all TD3 on task 90 at the
+paper's budget, are made beforehand (the README gives the commands):
+
+    a  the nominal twin                          gripper-twin train ... --run-dir DIR/a-nominal
+    b  the twin calibrated from a recording      ... --params DIR/calibrated.toml --run-dir DIR/b-calibrated
+    c  the nominal twin, randomised              ... --randomize default --run-dir DIR/c-nominal-dr
+    d  calibrated and randomised                 ... --params DIR/calibrated.toml --randomize default ...
+
+For each run this script runs 1000-step tests (20 episodes, the run's seed) with the last policy:
+on its own twin (`gripper-twin evaluate RUN`), on the rig's physics in sim (`evaluate RUN --params
+RIG`) and on the virtual rig (`evaluate RUN --backend real --port P`), and prints the success rates.
+
+    .venv/bin/python benchmarks/transfer_gap.py DIR [--rig DIR/rig.toml] [--steps 1000] [--no-virtual-rig]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+RUNS = (("a-nominal", "nominal twin"), ("b-calibrated", "calibrated twin"),
+        ("c-nominal-dr", "nominal + randomised"), ("d-calibrated-dr", "calibrated + randomised"))
+
+
+def gripper_twin(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "training.cli", *args], capture_output=True, text=True)
+
+
+def evaluate(run: Path, *extra: str) -> dict:
+    out = gripper_twin("evaluate", str(run), *extra)
+    if out.returncode != 0:
+        raise RuntimeError(f"evaluate {run} {' '.join(extra)} failed: {out.stderr[-2000:]}")
+    return json.loads(out.stdout)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("dir", type=Path)
+    ap.add_argument("--rig", type=Path, default=None, help="the rig's overlay (default DIR/rig.toml)")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--no-virtual-rig", action="store_true", help="skip the tests through the real backend")
+    args = ap.parse_args()
+    rig_toml = args.rig or args.dir / "rig.toml"
+    rows = []
+    for name, what in RUNS:
+        run = args.dir / name
+        if not (run / "summary.json").exists():
+            print(f"skipping {name}: no finished run in {run}", file=sys.stderr)
+            continue
+        t0 = time.perf_counter()
+        own = evaluate(run, "--steps", str(args.steps))
+        rig_sim = evaluate(run, "--steps", str(args.steps), "--params", str(rig_toml))
+        real = None
+        if not args.no_virtual_rig:
+            rig = subprocess.Popen([sys.executable, "-m", "training.cli", "virtual-rig", "--params", str(rig_toml)],
+                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            try:
+                port = rig.stdout.readline().strip()
+                real = evaluate(run, "--steps", str(args.steps), "--backend", "real", "--port", port)
+            finally:
+                rig.terminate()
+                rig.wait(timeout=30)
+        rows.append((name, what, own, rig_sim, real, time.perf_counter() - t0))
+        print(f"{name}: own twin {own['success_rate']}, rig physics in sim {rig_sim['success_rate']}, "
+              f"virtual rig {real['success_rate'] if real else '-'} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+    print(f"\n| TD3, task 90, trained on | its own twin | the rig's physics, in sim | the virtual rig (real backend) |")
+    print("| --- | --- | --- | --- |")
+    for name, what, own, rig_sim, real, _ in rows:
+        cell = lambda r: "-" if r is None else f"{r['success_rate']:.2f} ({r['successes']}/{r['episodes'] - r['fault_episodes']})"  # noqa: E731
+        print(f"| {what} (`{name}`) | {cell(own)} | {cell(rig_sim)} | {cell(real)} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,46 @@
+"""The statistics over seeds: IQM, bootstrap intervals, probability of improvement, profiles."""
+
+import numpy as np
+import pytest
+
+from training import stats
+
+
+def test_iqm_is_the_mean_of_the_middle_half():
+    assert stats.iqm([0, 1, 2, 3, 4, 5, 6, 7]) == pytest.approx(3.5)  # mean of 2..5
+    assert stats.iqm([0.0, 0.0, 0.0, 1.0]) == pytest.approx(0.0)  # one outlier does not move it
+    assert np.isnan(stats.iqm([]))
+
+
+def test_a_cell_of_one_seed_has_no_interval_and_more_seeds_an_honest_one():
+    assert stats.cell_interval([0.7]) is None
+    assert stats.cell_interval([0.6, 0.6, 0.6]) == (0.6, 0.6)
+    lo, hi = stats.cell_interval([0.2, 0.5, 0.9, 0.4, 0.7])
+    assert 0.2 <= lo < np.mean([0.2, 0.5, 0.9, 0.4, 0.7]) < hi <= 0.9
+    lo10, hi10 = stats.cell_interval(np.tile([0.2, 0.5, 0.9, 0.4, 0.7], 4))
+    assert hi10 - lo10 < hi - lo  # more seeds, a narrower interval
+
+
+def test_stratified_bootstrap_keeps_every_task_and_brackets_the_point():
+    scores = {"90": [0.9, 1.0, 0.8], "30-330": [0.1, 0.2, 0.3]}
+    point, (lo, hi) = stats.stratified_bootstrap(scores)
+    assert lo <= point <= hi and point == pytest.approx(stats.iqm([0.9, 1.0, 0.8, 0.1, 0.2, 0.3]))
+    point1, ci1 = stats.stratified_bootstrap({"90": [0.5], "30-330": [0.7]})
+    assert ci1 is None and point1 == pytest.approx(0.6)
+
+
+def test_probability_of_improvement():
+    same = {"90": [0.1, 0.5, 0.9]}
+    assert stats.probability_of_improvement(same, same)[0] == pytest.approx(0.5)
+    better, worse = {"90": [0.8, 0.9], "180": [0.6, 0.7]}, {"90": [0.1, 0.2], "180": [0.3, 0.5]}
+    point, (lo, hi) = stats.probability_of_improvement(better, worse)
+    assert point == 1.0 and lo == hi == 1.0
+    assert stats.probability_of_improvement(worse, better)[0] == 0.0
+    assert np.isnan(stats.probability_of_improvement({"90": [1.0]}, {"180": [0.0]})[0])  # no task in common
+
+
+def test_performance_profile_falls_from_one_to_zero():
+    taus = np.linspace(0, 1, 11)
+    point, band = stats.performance_profile({"90": [0.2, 0.6, 1.0], "180": [0.4, 0.8, 0.9]}, taus)
+    assert point[0] == 1.0 and point[-1] == 0.0 and np.all(np.diff(point) <= 0)
+    assert band.shape == (2, 11) and np.all(band[0] <= point + 1e-12) and np.all(point <= band[1] + 1e-12)
