@@ -60,6 +60,7 @@ from hardware.operator import NoOperator, Operator, TerminalOperator
 from twin.backend import BackendClosedError, BackendFault, RigUnavailableError, ServoBackend, StepReport
 from twin.rig import JOINT_NAMES, JOINTS_PER_FINGER, RigConfig
 from twin.units import (
+    xl320_load_to_signed,
     xl320_step_to_deg,
     xl330_deg_to_step,
     xl330_step_to_deg,
@@ -280,6 +281,11 @@ class DynamixelBackend(ServoBackend):
 
     def _read_valve_step(self) -> int:
         return self.bus.read(self.rig.valve_id, "present_position")
+
+    def _read_joint_loads(self) -> NDArray[np.int64]:
+        ids = tuple(self.rig.joint_ids)
+        raw = self.bus.sync_read("present_load", ids) if self.joint_read == "sync" else self.bus.read_many("present_load", ids)
+        return xl320_load_to_signed([raw[sid] for sid in ids])
 
     def _now_s(self) -> float:
         return time.monotonic()

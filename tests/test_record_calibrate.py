@@ -36,6 +36,8 @@ def test_a_recording_replays_in_the_twin_to_the_servos_resolution(tmp_path):
     assert again.joint_step.shape == (len(again.joint_t), 9) and len(again.goal_t) > 20
     assert len(again.valve_t) > len(again.joint_t)  # a reading at every poll, and the resets' and spin-downs' own
     assert len(again.torque_t) >= 2 and set(again.torque_on.tolist()) == {0, 1}
+    assert again.joint_load.shape == (len(again.joint_t), 9) and np.abs(again.joint_load).max() > 50  # loads, signed
+    assert np.abs(again.joint_load).max() <= 1023
     meta = json.loads((tmp_path / "rec" / "meta.json").read_text())
     assert meta["clock"] == "simulated time" and meta["polls"] == len(rec.joint_t) and meta["rig"]["joint_ids"]
     err = replay_error(again, replay(again))
@@ -110,6 +112,7 @@ def test_the_rig_recording_has_what_the_sim_recording_has(tmp_path):
         recording = rec.recording()
         be.close()
     assert len(recording.goal_t) == 2 and len(recording.joint_t) >= 2 and len(recording.valve_t) > len(recording.joint_t)
+    assert recording.joint_load.shape == (len(recording.joint_t), 9)  # Present Load by Sync Read at each poll
     assert np.all(np.diff(recording.joint_t) > 0)
     assert "_read_joint_steps" not in be.__dict__  # detach put the backend back as it was
     with pytest.raises(BackendClosedError):

@@ -391,7 +391,8 @@ class Trainer:
             return None
         from twin.recording import PollRecorder
 
-        return PollRecorder().attach(backend)
+        # only what the episode reads anyway: no extra valve or load reads on the rig's bus
+        return PollRecorder(read_valve_each_poll=False, read_loads=False).attach(backend)
 
     def _save_poll_log(self, recorder: Any, kind: int, index: int) -> None:
         from twin.recording import recording_meta

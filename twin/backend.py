@@ -149,6 +149,11 @@ class ServoBackend(Backend):
     def _wait_s(self, duration_s: float) -> None:
         """Let `duration_s` pass: sleep on the rig, integrate the physics in the twin."""
 
+    def _read_joint_loads(self) -> NDArray[np.int64] | None:
+        """The 9 joints' present load, signed XL-320 load units (twin.units.xl320_load_to_signed),
+        where the backend reads it (for recordings; not part of a step). None: not available."""
+        return None
+
     def _at_rest(self) -> bool:
         """True when waiting longer cannot change anything (the sim knows; the rig says False).
 

@@ -23,7 +23,8 @@ firmware settings, versions, what ended the recording).
 
     goal_t, goal_step (n, 9)      goal Sync Writes          joint_t, joint_step (n, 9)  position polls
     valve_t, valve_step (n,)      encoder readings          torque_t, torque_on (n,)   XL330 torque
-    vgoal_t, vgoal_deg (n,)       XL330 goals
+    vgoal_t, vgoal_deg (n,)       XL330 goals               load_t, joint_load (n, 9)  present load at
+                                                            each poll (signed, 1023 = max torque)
 """
 
 from __future__ import annotations
@@ -66,10 +67,12 @@ class Recording:
     torque_on: NDArray[np.int64]
     vgoal_t: NDArray[np.float64]
     vgoal_deg: NDArray[np.float64]
+    load_t: NDArray[np.float64]
+    joint_load: NDArray[np.int64]
     meta: dict[str, Any] = field(default_factory=dict)
 
     ARRAYS = ("goal_t", "goal_step", "joint_t", "joint_step", "valve_t", "valve_step", "torque_t", "torque_on",
-              "vgoal_t", "vgoal_deg")
+              "vgoal_t", "vgoal_deg", "load_t", "joint_load")
 
     @property
     def duration_s(self) -> float:
@@ -98,7 +101,9 @@ class Recording:
             raise FileNotFoundError(f"{folder} holds no recording ({POLLS_NAME}); make one with `gripper-twin record`")
         try:
             with np.load(polls) as data:
-                arrays = {name: data[name] for name in cls.ARRAYS}
+                arrays = {name: data[name] for name in cls.ARRAYS if name in data.files}
+            arrays.setdefault("load_t", np.zeros(0))  # loads are optional (a backend that cannot read them)
+            arrays.setdefault("joint_load", np.zeros((0, N_JOINTS), dtype=np.int64))
             meta = json.loads((folder / META_NAME).read_text()) if (folder / META_NAME).is_file() else {}
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"{polls} is not a readable gripper-twin recording ({exc}); record it again") from exc
@@ -108,8 +113,9 @@ class Recording:
 class PollRecorder:
     """Logs every raw call of a ServoBackend (see the module docstring). `attach` / `detach`."""
 
-    def __init__(self, read_valve_each_poll: bool = True) -> None:
+    def __init__(self, read_valve_each_poll: bool = True, read_loads: bool = True) -> None:
         self.read_valve_each_poll = read_valve_each_poll
+        self.read_loads = read_loads  # the joints' present load at every poll, where the backend reads it
         self.rows: dict[str, list] = {name: [] for name in Recording.ARRAYS}
         self._backend: ServoBackend | None = None
         self._saved: dict[str, Any] = {}
@@ -127,12 +133,18 @@ class PollRecorder:
             rows["goal_t"].append(now())
             rows["goal_step"].append(backend.rig.clamp_steps(goal))
 
+        read_loads = backend._read_joint_loads if self.read_loads else (lambda: None)
+
         def read_joints() -> NDArray[np.int64]:
             steps = raw["_read_joint_steps"]()
             rows["joint_t"].append(now())
             rows["joint_step"].append(np.asarray(steps, dtype=np.int64))
             if self.read_valve_each_poll:
                 read_valve()
+            loads = read_loads()
+            if loads is not None:
+                rows["load_t"].append(now())
+                rows["joint_load"].append(np.asarray(loads, dtype=np.int64))
             return steps
 
         def read_valve() -> int:
@@ -166,7 +178,7 @@ class PollRecorder:
                 setattr(backend, name, saved)
 
     def recording(self, meta: dict[str, Any] | None = None) -> Recording:
-        shapes = {"goal_step": (0, N_JOINTS), "joint_step": (0, N_JOINTS)}
+        shapes = {"goal_step": (0, N_JOINTS), "joint_step": (0, N_JOINTS), "joint_load": (0, N_JOINTS)}
         arrays: dict[str, NDArray] = {}
         for name in Recording.ARRAYS:
             dtype = np.float64 if name.endswith("_t") or name == "vgoal_deg" else np.int64

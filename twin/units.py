@@ -69,6 +69,13 @@ def xl320_torque_raw_to_fraction(torque_raw: int) -> float:
     return float(np.clip(torque_raw, 0, XL320_TORQUE_LIMIT_MAX)) / XL320_TORQUE_LIMIT_MAX
 
 
+def xl320_load_to_signed(raw: ArrayLike) -> NDArray[np.int64]:
+    """Present Load (register 41: 0..1023 of the maximum torque, bit 10 set when it acts CW) as a
+    signed number: negative for CW, -1023..1023."""
+    r = np.asarray(raw, dtype=np.int64)
+    return np.where(r & 1024, -(r & 1023), r & 1023)
+
+
 def wrap_deg(angle_deg: ArrayLike) -> NDArray[np.float64]:
     """Any angle to [0, 360)."""
     return np.mod(np.asarray(angle_deg, dtype=np.float64), 360.0)

@@ -17,7 +17,8 @@ time; the simulation's time is decoupled from it so that tests are fast:
 
 - default, "lockstep": the world advances by `sim_dt_per_poll_s` (0.1 s) of simulated time each
   time the host polls positions, i.e. at every SYNC_READ and every READ that covers a Present
-  Position register, and not at all in between. The host's `poll_interval_s` sleep (10 ms) thus
+  Position register (a Sync Read of another register, such as the loads, does not count), and not
+  at all in between. The host's `poll_interval_s` sleep (10 ms) thus
   stands for 100 ms of servo motion: a 2 s move converges in ~20 polls, ~0.3 s of wall time, and
   a 50-step episode takes seconds. The same packet sequence gives the same trajectory, so seeded
   fault runs reproduce. (Coarser polls only make a step end up to one poll later than on the
@@ -413,7 +414,10 @@ class VirtualRig:
                     servo.write(address, data)
         elif inst == Instruction.SYNC_READ and len(p) >= 4:
             address, length = p[0] | p[1] << 8, p[2] | p[3] << 8
-            self._on_poll()
+            first = self._find(p[4]) if len(p) > 4 else None
+            present = first.table["present_position"] if first is not None else None
+            if present is None or (address < present.end and address + length > present.address):
+                self._on_poll()  # a position poll (a Sync Read of loads alone does not move the clock)
             for sid in p[4:]:
                 servo = self._find(sid)
                 if servo is not None:

@@ -139,6 +139,12 @@ class SimBackend(ServoBackend):
     def _read_valve_step(self) -> int:
         return self.sim.valve_step()
 
+    def _read_joint_loads(self) -> NDArray[np.int64]:
+        """What the XL-320s' Present Load reports: the actuator torque over the stall torque x 1023."""
+        stall = self.sim._stall_nm[:9]
+        tau = self.sim.torques_nm()[:9]
+        return np.clip(np.rint(tau / stall * 1023), -1023, 1023).astype(np.int64)
+
     def _now_s(self) -> float:
         return self.sim.time_s
 
