@@ -46,6 +46,8 @@ def main() -> int:
     ap.add_argument("--rig", type=Path, default=None, help="the rig's overlay (default DIR/rig.toml)")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--no-virtual-rig", action="store_true", help="skip the tests through the real backend")
+    ap.add_argument("--report-only", action="store_true",
+                    help="only print the table from the evaluate-*.json files the tests left in each run")
     args = ap.parse_args()
     rig_toml = args.rig or args.dir / "rig.toml"
     rows = []
@@ -55,6 +57,11 @@ def main() -> int:
             print(f"skipping {name}: no finished run in {run}", file=sys.stderr)
             continue
         t0 = time.perf_counter()
+        if args.report_only:
+            found = [run / f"evaluate-{n}.json" for n in ("sim", f"sim-{rig_toml.stem}", "real")]
+            own, rig_sim, real = (json.loads(f.read_text()) if f.exists() else None for f in found)
+            rows.append((name, what, own, rig_sim, real, 0.0))
+            continue
         own = evaluate(run, "--steps", str(args.steps))
         rig_sim = evaluate(run, "--steps", str(args.steps), "--params", str(rig_toml))
         real = None

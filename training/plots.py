@@ -66,7 +66,9 @@ def load_curves(run_dir: Path, label: str | None = None) -> Curves:
     if cfg_path.exists():
         meta = json.loads(cfg_path.read_text()).get("config", {})
     if label is None:
-        label = f"{meta.get('backend', '?')} {meta.get('algo', '?').upper()} {meta.get('task', '?')} s{meta.get('seed', '?')}"
+        twin = (" +params" if meta.get("params") else "") + (" +randomized" if meta.get("randomize") else "")
+        label = (f"{run_dir.name}: {meta.get('backend', '?')}{twin} {meta.get('algo', '?').upper()} "
+                 f"{meta.get('task', '?')} s{meta.get('seed', '?')}")
     f = lambda rows, k: np.array([float(r[k]) for r in rows], dtype=float)  # noqa: E731
     return Curves(label, f(train, "total_steps"), f(train, "return"), f(train, "success"),
                   f(ev, "total_steps"), f(ev, "mean_reward"), f(ev, "success"), meta)
