@@ -366,7 +366,9 @@ class DynamixelBackend(ServoBackend):
         faults, recoveries = self.fault_count - faults0, self.recovery_count - recoveries0
         detail = (f"packets retried: {sum(retries.values())} ({_counts(retries)}); by servo: {_counts(by_servo)}; "
                   f"transactions: {sum(delta('transactions').values())}; faults: {faults}; recoveries: {recoveries}")
-        self._log(None, "packets", "episode-summary", self.episodes, "faulted" if faults else "ok", detail)
+        quiet = not (retries or faults)  # a clean episode is a row in faults.csv, not a line on the console
+        self._log(None, "packets", "episode-summary", self.episodes, "faulted" if faults else "ok", detail,
+                  level=logging.DEBUG if quiet else logging.INFO)
 
     def health(self) -> dict[str, Any]:
         stats = self.bus.stats
@@ -448,8 +450,9 @@ class DynamixelBackend(ServoBackend):
         return report
 
     # --- recovery -------------------------------------------------------------------------------
-    def _log(self, servo_id: int | None, kind: str, action: str, attempt: int | str = 0, outcome: str = "", detail: str = "") -> None:
-        log.info("rig %s: servo=%s kind=%s attempt=%s %s %s", action, servo_id, kind, attempt, outcome, detail)
+    def _log(self, servo_id: int | None, kind: str, action: str, attempt: int | str = 0, outcome: str = "",
+             detail: str = "", level: int = logging.INFO) -> None:
+        log.log(level, "rig %s: servo=%s kind=%s attempt=%s %s %s", action, servo_id, kind, attempt, outcome, detail)
         if self.fault_log is not None:
             self.fault_log.append(servo_id, kind, action, attempt, outcome, detail)
 
