@@ -77,7 +77,7 @@ def serve(fd: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it closes us
     torch.set_num_threads(1)
     from training.config import TrainConfig
-    from training.loop import default_env_factory
+    from training.env_factory import default_env_factory
 
     conn = _Channel(fd)
     try:
@@ -130,7 +130,7 @@ def serve(fd: int) -> None:
 
 
 class EnvProcess:
-    """The env of `cfg` (built by `training.loop.default_env_factory`) in a spawned process."""
+    """The env of `cfg` (built by `training.env_factory.default_env_factory`) in a spawned process."""
 
     def __init__(self, cfg: Any) -> None:
         # A fresh interpreter, not multiprocessing's spawn: spawn re-runs the parent's main script,

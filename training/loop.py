@@ -39,6 +39,7 @@ import torch
 from training import checkpoint as ckpt
 from training.agents import Agent, make_agent
 from training.config import TrainConfig, available_cores
+from training.env_factory import default_env_factory
 from training.io import (
     EVAL_COLUMNS,
     TEST_COLUMNS,
@@ -122,20 +123,6 @@ class RunPaths:
     @property
     def faults(self) -> Path:
         return self.root / "faults.csv"
-
-
-def default_env_factory(cfg: TrainConfig, fault_log: Path | None) -> Any:
-    import twin
-
-    options = dict(cfg.backend_options)
-    if fault_log is not None and cfg.backend != "sim":
-        options["fault_log"] = fault_log
-    if cfg.params:
-        options["params"] = cfg.params
-    if cfg.randomize:
-        options["randomize"] = cfg.randomize
-    return twin.make_env(cfg.task, backend=cfg.backend, seed=cfg.seed, eps_deg=cfg.eps_deg,
-                         max_episode_steps=cfg.max_episode_steps, **options)
 
 
 def package_versions() -> dict[str, str]:
