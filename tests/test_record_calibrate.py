@@ -155,3 +155,16 @@ def test_log_polls_writes_every_episodes_poll_log_for_calibrate(tmp_path):
     assert replay_error(rec, replay(rec))["joints_rms_step"] < 0.35  # the twin replays its own episode
     assert main(["evaluate", str(tmp_path / "run"), "--steps", "6", "--log-polls"]) == 0
     assert (tmp_path / "run" / "polls" / "evaluate-sim" / "test-000000" / POLLS_NAME).is_file()
+
+
+def test_log_polls_with_randomisation_records_the_episodes_own_twin(tmp_path):
+    from training.cli import main
+
+    cfg = tmp_path / "small.toml"
+    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 0\n"
+                   "hidden_sizes = [8, 8]\neval_every_episodes = 100\n")
+    assert main(["train", "--log-polls", "--randomize", "default", "--config", str(cfg),
+                 "--run-dir", str(tmp_path / "run"), "--no-progress"]) == 0
+    for name in ("train-000000", "train-000001"):
+        rec = Recording.load(tmp_path / "run" / "polls" / name)
+        assert len(rec.goal_t) >= 6 + 2  # the randomised episode's own commands were logged

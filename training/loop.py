@@ -284,9 +284,13 @@ class Trainer:
         self.timer.add("checkpoint", time.perf_counter() - t0)
 
     # --- episodes -----------------------------------------------------------------------------
-    def _reset(self, kind: int, index: int):
+    def _reset(self, kind: int, index: int) -> tuple[Any, Any]:
+        """Seed and reset the env for episode `index` of `kind`; with --log-polls, the poll log
+        starts between the two: the seed may rebuild the twin (a randomised episode), the homing
+        and valve reset of the reset belong to the episode."""
         self.env.set_seed(episode_seed(self.cfg.seed, kind, index))
-        return self.env.reset()
+        recorder = self._start_poll_log()
+        return self.env.reset(), recorder
 
     def run_episode(self, kind: int, index: int, explore: bool, learn: bool,
                     on_step: Callable[[], None] | None = None) -> EpisodeResult:
@@ -295,8 +299,7 @@ class Trainer:
         if learn:
             self._episode_steps_in_flight = self.counters.total_steps
         t0 = timer.now()
-        recorder = self._start_poll_log()
-        td = self._reset(kind, index)
+        td, recorder = self._reset(kind, index)
         timer.add("env", timer.now() - t0)
         obs = td["observation"]
         if learn:
