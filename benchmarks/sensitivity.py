@@ -83,17 +83,15 @@ def main() -> int:
 
 def push_deg(overlay: dict | None) -> float:
     """Degrees one scripted finger push turns the valve on the twin with `overlay`."""
-    import numpy as np
-
+    from twin.recording import lowered_pose
     from twin.sim.backend import SimBackend
     from twin.units import xl320_deg_to_step
 
     be = SimBackend(params=overlay)
     be.reset_valve(45.0)  # prongs at +-45 deg either side of finger 1
     rig = be.rig
-    lowered = np.asarray(rig.home_step).copy()
-    lowered[1:3] = xl320_deg_to_step([-18.0, 60.0])
-    be._move_to_steps(rig.clamp_steps(lowered))
+    lowered = lowered_pose(rig, 0)
+    be._move_to_steps(lowered)
     start = be.read_valve_deg()
     for base_deg in (10.0, 20.0, 30.0):
         goal = lowered.copy()

@@ -188,7 +188,7 @@ class PollRecorder:
 
 
 # --- the excitation script --------------------------------------------------------------------------
-def _lowered(rig: RigConfig, finger: int) -> NDArray[np.int64]:
+def lowered_pose(rig: RigConfig, finger: int) -> NDArray[np.int64]:
     """Home, with one finger's fingertip lowered between two prongs (middle -18 deg, tip 60 deg:
     twin's reachability check, tests/test_sim_physics.py)."""
     goal = np.asarray(rig.home_step, dtype=np.int64).copy()
@@ -219,7 +219,7 @@ def excitation_blocks(rig: RigConfig) -> list[tuple[str, Any]]:
         blocks.append(("probe", finger))
     for finger in range(N_FINGERS):  # each fingertip down between two prongs, then a push on one
         blocks.append(("valve", 45.0 + 120.0 * finger))
-        lowered = _lowered(rig, finger)
+        lowered = lowered_pose(rig, finger)
         blocks.append(("move", lowered))
         for base_deg in (10.0, 20.0):
             push = lowered.copy()
@@ -260,7 +260,7 @@ def probe(backend: ServoBackend, finger: int) -> None:
     the prong's top and lifted again: where it stops tells how high the prong is."""
     backend._set_valve_torque(True)
     try:
-        backend._move_to_steps(_lowered(backend.rig, finger))
+        backend._move_to_steps(lowered_pose(backend.rig, finger))
         backend.home()
     finally:
         backend._set_valve_torque(False)
