@@ -1,22 +1,22 @@
-"""How much could K seeds in lockstep (one process, stacked networks) gain over K separate runs?
+"""How much can K seeds in lockstep (one process, stacked networks) gain over K separate runs?
 
-Issue 11 asks for K seeds trained in lockstep, the K agents' networks stacked so that one batched
-kernel updates all of them. Before writing that loop, this script measures, in one run, the parts
-that bound its gain on this machine (one torch thread, the paper's batch 32, G = 7, 256x256):
+Issue 11 asks for K seeds trained in lockstep: the K agents' networks stacked so that one batched
+kernel updates all of them, and the K twins stepped together. This script measures, in one run,
+on one torch thread at the paper's batch 32, G = 7, 256x256:
 
-  1. one TD3 gradient update of the fused path (training.fused) at 256x256, and the same at 16x16:
-     the second is almost all per-op overhead (dispatch, small elementwise ops), the part that
-     stacking K seeds would share; the rest is arithmetic, which stacking cannot share;
-  2. a 256x256 layer's forward and backward matmuls for K seeds as one `torch.bmm` over stacked
-     weights against K separate matmuls (K = 1, 2, 5, 10): whether batching makes the arithmetic
-     itself faster here;
-  3. one env step of the twin under random actions;
+  1. per seed, G TD3 updates of K separate single-seed agents (training.fused.FusedTD3: today's
+     cost) against the same K seeds in one stacked update (training.stacked.StackedTD3), K = 1, 2,
+     5, 10; rounds alternate between the two and each figure is the best of its rounds, so a load
+     that comes and goes hits both alike;
+  2. one env step of the twin under random actions, and the raw MuJoCo physics it contains (the
+     same number of mj_step calls on the same model): the difference is the per-poll Python of the
+     firmware emulation and the step rule, the part that stepping K twins together could share;
 
-and prints the best case for a lockstep run of K seeds against K independent runs sharing the same
-cores (`gripper-twin benchmark --jobs`), from those figures: updates with the overhead paid once
-per K seeds and the arithmetic at the measured bmm/loop ratio, the env as it is.
+and prints the per-seed cost of one env step plus its G updates, today and in lockstep, between
+two bounds for the env: as today (nothing shared) and physics only (all of its Python shared).
+The lockstep loop itself is not built; these are the figures that decide whether it pays.
 
-    .venv/bin/python benchmarks/lockstep_bound.py [--repeats 200]
+    .venv/bin/python benchmarks/lockstep_bound.py [--rounds 5] [--repeats 20] [--env-steps 200]
 
 Figures depend on the machine and its load; the ratios are measured in one run.
 """
@@ -32,88 +32,108 @@ import torch
 from training.agents import make_agent
 from training.config import TrainConfig
 from training.replay import Layout
+from training.stacked import StackedTD3
 
 OBS_DIM, ACT_DIM, G, BATCH = 19, 9, 7, 32
 PAPER_STEPS = 60_000
 
 
-def _time(fn, repeats: int) -> float:
-    for _ in range(max(5, repeats // 10)):
-        fn()
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - t0) / repeats
+def _agents(seeds: list[int], hidden: int = 256) -> list:
+    out = []
+    for seed in seeds:
+        cfg = TrainConfig(algo="td3", hidden_sizes=(hidden, hidden), seed=seed).resolved()
+        torch.manual_seed(seed)
+        out.append(make_agent(cfg, OBS_DIM, ACT_DIM, torch.Generator().manual_seed(seed)))
+    return out
 
 
-def update_s(hidden: int, repeats: int) -> float:
-    """Seconds per gradient update (a G-update call, divided by G) of fused TD3 at hidden x hidden."""
-    cfg = TrainConfig(algo="td3", hidden_sizes=(hidden, hidden)).resolved()
-    agent = make_agent(cfg, OBS_DIM, ACT_DIM, torch.Generator().manual_seed(0))
-    rows = torch.randn(G, BATCH, Layout(OBS_DIM, ACT_DIM).width, generator=torch.Generator().manual_seed(1))
+def _rows(k: int) -> torch.Tensor:
+    rows = torch.randn(k, G, BATCH, Layout(OBS_DIM, ACT_DIM).width, generator=torch.Generator().manual_seed(1))
     rows[..., -1] = 0.0  # not terminated
-    return _time(lambda: agent.update(rows), repeats) / G
+    return rows
 
 
-def layer_s(k: int, hidden: int, repeats: int) -> tuple[float, float]:
-    """(stacked bmm, K separate matmuls) seconds for one layer's forward + two backward matmuls."""
-    g = torch.Generator().manual_seed(2)
-    x, w, dy = (torch.randn(k, BATCH, hidden, generator=g), torch.randn(k, hidden, hidden, generator=g),
-                torch.randn(k, BATCH, hidden, generator=g))
-    xs, ws, dys = [t.clone() for t in x], [t.clone() for t in w], [t.clone() for t in dy]
+def update_per_seed_s(k: int, rounds: int, repeats: int) -> tuple[float, float]:
+    """(K separate agents, one stack of K) seconds per seed for one call of G updates: best round."""
+    separate, stacked = _agents(list(range(k))), StackedTD3(_agents(list(range(k))))
+    rows = _rows(k)
+    best_sep = best_stk = float("inf")
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            for agent, r in zip(separate, rows):
+                agent.update(r)
+        best_sep = min(best_sep, (time.perf_counter() - t0) / repeats / k)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            stacked.update(rows)
+        best_stk = min(best_stk, (time.perf_counter() - t0) / repeats / k)
+    return best_sep, best_stk
 
-    def stacked() -> None:
-        torch.bmm(x, w), torch.bmm(x.transpose(1, 2), dy), torch.bmm(dy, w.transpose(1, 2))
 
-    def separate() -> None:
-        for a, b, c in zip(xs, ws, dys):
-            a @ b, a.T @ c, c @ b.T
+def env_step_s(steps: int) -> tuple[float, float]:
+    """(env step, the raw physics inside it) seconds per env step, random actions, task 90."""
+    import mujoco
 
-    return _time(stacked, repeats), _time(separate, repeats)
-
-
-def env_step_s(steps: int) -> float:
     import twin
 
     env = twin.make_env("90", backend="sim", seed=0)
     rng = np.random.default_rng(0)
+    calls = [0]
+    sim = env.backend.sim
+    advance = sim.advance
+
+    def counting(duration_s: float) -> None:  # every wait of the step rule: one control tick here
+        calls[0] += round(duration_s / sim.control_dt_s) or 1
+        advance(duration_s)
+
     try:
         td = env.reset()
+        env.backend._wait_s = counting  # the env's own hook, wrapped: a few % of overhead on top
+        sim.advance = counting
+        calls[0] = 0
         t0 = time.perf_counter()
         for _ in range(steps):
             td["action"] = torch.as_tensor(rng.uniform(-1, 1, 9), dtype=torch.float32)
             td = env.step(td)["next"]
             if bool(td["done"]):
                 td = env.reset()
-        return (time.perf_counter() - t0) / steps
+        env_s = (time.perf_counter() - t0) / steps
+        model, substeps = sim.model, sim._substeps
     finally:
         env.close()
+    data = mujoco.MjData(model)
+    ctrl = rng.uniform(model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1], size=(calls[0], model.nu))
+    t0 = time.perf_counter()
+    for c in ctrl:
+        data.ctrl[:] = c
+        mujoco.mj_step(model, data, nstep=substeps)
+    return env_s, (time.perf_counter() - t0) / steps
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=20, help="G-update calls per round")
     ap.add_argument("--env-steps", type=int, default=200)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    full, floor = update_s(256, args.repeats // 4), update_s(16, args.repeats // 4)
-    env = env_step_s(args.env_steps)
-    print(f"fused TD3 update, 1 thread: {full * 1e3:.3f} ms at 256x256, {floor * 1e3:.3f} ms at 16x16 "
-          f"(overhead that stacking could share: {floor / full:.0%} of an update)")
-    print(f"env step (twin, random actions): {env * 1e3:.2f} ms")
-    per_seed_step = G * full + env
-    print(f"today, per seed per env step: {per_seed_step * 1e3:.2f} ms of one core "
-          f"(a 60,000-step run: {PAPER_STEPS * per_seed_step / 60:.1f} core-minutes)")
-    print("\n  K | bmm / K matmuls (256x256 layer) | best-case lockstep per seed-step | gain over K separate runs")
-    for k in (1, 2, 5, 10):
-        stacked, separate = layer_s(k, 256, args.repeats)
-        ratio = separate / stacked  # > 1: stacking speeds up the arithmetic
-        arithmetic = (full - floor) / ratio
-        lockstep = G * (arithmetic + floor / k) + env
-        print(f"{k:3d} | {ratio:31.2f} | {lockstep * 1e3:29.2f} ms | {per_seed_step / lockstep:24.2f}x")
-    print("\nThe gain bounds what stacking K seeds can buy with the same cores: the 5-seed target of issue 11 "
-          "(5 x 60,000 steps in 30 min on 2 cores) needs "
-          f"{5 * PAPER_STEPS * per_seed_step / (2 * 1800):.2f}x over today's per-seed cost at full use of both cores.")
+    env, physics = env_step_s(args.env_steps)
+    print(f"env step (twin, random actions): {env * 1e3:.2f} ms, of which raw physics {physics * 1e3:.2f} ms "
+          f"({physics / env:.0%}); the rest is the firmware emulation's and the step rule's Python")
+    rows = [(k, *update_per_seed_s(k, args.rounds, args.repeats)) for k in (1, 2, 5, 10)]
+    today = rows[0][1] + env
+    print(f"today, per seed per env step: {today * 1e3:.2f} ms of one core (G = {G} updates "
+          f"{rows[0][1] * 1e3:.2f} ms + env); a 60,000-step run: {PAPER_STEPS * today / 60:.1f} core-minutes")
+    print("\n  K | G updates per seed: K agents | stacked | ratio | lockstep per seed-step, env as today .. physics only"
+          " | gain over today")
+    for k, sep, stk in rows:
+        hi, lo = stk + env, stk + physics
+        print(f"{k:3d} | {sep * 1e3:23.2f} ms | {stk * 1e3:4.2f} ms | {sep / stk:5.2f} | "
+              f"{hi * 1e3:26.2f} .. {lo * 1e3:5.2f} ms | {today / hi:.2f}x .. {today / lo:.2f}x")
+    need = 5 * PAPER_STEPS * today / (2 * 1800)
+    print(f"\nissue 11's 5-seed target (5 x 60,000 steps in 30 min on 2 cores) needs {need:.2f}x over today's "
+          "per-seed cost with both cores fully used.")
 
 
 if __name__ == "__main__":

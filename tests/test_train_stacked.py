@@ -1,0 +1,108 @@
+"""K seeds' stacked TD3/DDPG updates (training.stacked) against the same K seeds updated one by one.
+
+A seed's result must not depend on which seeds share its stack beyond float rounding: each seed,
+updated in a stack of K, ends where its own single-seed FusedTD3 ends after the same calls (same
+rows, its own generator for the noise), to float tolerance, and its generator has made exactly the
+same draws.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from training.agents import make_agent
+from training.config import TrainConfig
+from training.stacked import StackedTD3
+
+OBS, ACT, B, G = 19, 9, 32, 7
+HIDDEN = (64, 48)  # small and not square: a transposed or swapped layout shows
+
+
+def _agents(algo: str, seeds: list[int], **kw):
+    out = []
+    for s in seeds:
+        cfg = TrainConfig(algo=algo, hidden_sizes=HIDDEN, seed=s, **kw).resolved()
+        torch.manual_seed(s)  # the initial weights, as Trainer._build draws them
+        out.append(make_agent(cfg, OBS, ACT, torch.Generator().manual_seed(s)))
+    return out
+
+
+def _rows(seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    rows = torch.randn(G, B, 2 * OBS + ACT + 2, generator=g)
+    rows[..., OBS : OBS + ACT].clamp_(-1, 1)
+    rows[..., -1] = (torch.rand(G, B, generator=g) < 0.2).float()  # some terminal transitions
+    return rows
+
+
+def _state(agent) -> dict[str, torch.Tensor]:
+    s = agent.state_dict()
+    out = {k: s[k] for k in ("actor", "critic", "critic_target")}
+    if s["actor_target"] is not None:
+        out["actor_target"] = s["actor_target"]
+    for opt in ("actor_opt", "critic_opt"):
+        out[f"{opt}.exp_avg"] = s[opt]["exp_avg"]
+        out[f"{opt}.exp_avg_sq"] = s[opt]["exp_avg_sq"]
+        out[f"{opt}.step"] = s[opt]["step"]
+    return out
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg"])
+def test_stacked_updates_equal_each_seed_alone(algo: str) -> None:
+    seeds = [10, 11, 12]
+    alone = _agents(algo, seeds)
+    stacked = StackedTD3(_agents(algo, seeds))
+    for call in range(3):  # 21 updates: every phase of TD3's delayed actor and target groups
+        rows = [_rows(100 * call + s) for s in seeds]
+        for agent, r in zip(alone, rows):
+            agent.update(r)
+        stacked.update(torch.stack(rows))
+    for a, b in zip(alone, stacked.to_agents()):
+        assert b.n_updates == a.n_updates == 3 * G
+        ref, got = _state(a), _state(b)
+        for key in ref:
+            assert torch.allclose(got[key], ref[key], rtol=1e-4, atol=1e-6), (algo, key)
+        # the generator made the same draws (TD3's smoothing noise; DDPG draws none)
+        assert torch.equal(a.gen.get_state(), b.gen.get_state())
+    # the updates moved the parameters: the comparison is not between two untouched copies
+    fresh = _agents(algo, seeds)
+    assert not torch.allclose(stacked.agents[0].critic.data, fresh[0].critic.data)
+
+
+def test_seed_result_does_not_depend_on_its_stack_mates() -> None:
+    """Seed 10 in a stack with 11 and 12 equals seed 10 in a stack with 20 and 21."""
+    rows10 = [_rows(7), _rows(8)]
+    ends = []
+    for mates in ([11, 12], [20, 21]):
+        stack = StackedTD3(_agents("td3", [10, *mates]))
+        for r in rows10:
+            stack.update(torch.stack([r, _rows(50 + mates[0]), _rows(60 + mates[1])]))
+        ends.append(stack.to_agents()[0].actor.data.clone())
+    assert torch.allclose(ends[0], ends[1], rtol=1e-5, atol=1e-7)
+
+
+def test_stacked_acting_equals_each_seed_alone() -> None:
+    seeds = [3, 4]
+    alone, stacked = _agents("td3", seeds), StackedTD3(_agents("td3", seeds))
+    obs = torch.randn(2, OBS, generator=torch.Generator().manual_seed(5))
+    for explore in (False, True):
+        want = torch.stack([a.act(o, explore=explore) for a, o in zip(alone, obs)])
+        assert torch.allclose(stacked.act(obs, explore=explore), want, atol=1e-6)
+
+
+def test_stack_refuses_what_it_cannot_stack() -> None:
+    with pytest.raises(ValueError, match="at least one"):
+        StackedTD3([])
+    with pytest.raises(TypeError, match="FusedTD3 or FusedDDPG"):
+        StackedTD3(_agents("sac", [1]))
+    with pytest.raises(TypeError, match="one class"):
+        StackedTD3([*_agents("td3", [1]), *_agents("ddpg", [2])])
+    a = _agents("td3", [1])[0]
+    b = make_agent(TrainConfig(algo="td3", hidden_sizes=HIDDEN, seed=2, actor_lr=3e-4).resolved(), OBS, ACT,
+                   torch.Generator().manual_seed(2))
+    with pytest.raises(ValueError, match="actor_lr"):
+        StackedTD3([a, b])
+    stack = StackedTD3(_agents("td3", [1, 2]))
+    with pytest.raises(ValueError, match="2 seeds"):
+        stack.update(torch.zeros(3, G, B, 2 * OBS + ACT + 2))
