@@ -59,6 +59,19 @@ def _count(minimum: int) -> Any:
     return parse
 
 
+def _seed_list(text: str) -> tuple[int, ...]:
+    """An argparse type: comma-separated whole numbers >= 0, each once."""
+    try:
+        seeds = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers, got {text!r}") from None
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"expected one or more seeds >= 0, got {text!r}")
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"each seed once, got {text!r}")
+    return seeds
+
+
 def _add_backend_args(p: argparse.ArgumentParser, default: str | None = "sim") -> None:
     p.add_argument("--backend", default=default, help="sim or real (default: sim, or the run's own with --resume)")
     p.add_argument("--port", default=None, help="serial port of the rig, e.g. /dev/ttyUSB0 (backend real)")
@@ -74,8 +87,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--task", choices=tasks, default=None, help="90 (default), 90-180-270 or 30-330")
     _add_backend_args(p, default=None)
     p.add_argument("--steps", type=_count(1), default=None, help="training steps (default 60000, the paper's)")
-    p.add_argument("--seed", type=_count(0), default=None, help="seed (default 10, the paper's)")
-    p.add_argument("--run-dir", type=Path, default=None, help="output folder (default runs/<algo>-<task>-seed<seed>)")
+    seed = p.add_mutually_exclusive_group()
+    seed.add_argument("--seed", type=_count(0), default=None, help="seed (default 10, the paper's)")
+    seed.add_argument("--seeds", type=_seed_list, default=None, metavar="S1,S2,...",
+                      help="train these seeds together in lockstep, one process (sim): a run folder each, "
+                           "RUN_DIR/<algo>-<task>-seed<S> as `benchmark` names them (RUN_DIR default runs/)")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="output folder (default runs/<algo>-<task>-seed<seed>); with --seeds, the folder of "
+                        "the seeds' run folders")
     p.add_argument("--config", type=Path, default=None, help="a .json or .toml file of settings (see config.json of a run)")
     p.add_argument("--params", type=Path, default=None, metavar="FILE",
                    help="parameter overlay of the twin (TOML in the schema of models/gripper_params.toml, any "
@@ -179,6 +198,8 @@ def default_run_dir(cfg: TrainConfig) -> Path:
 def cmd_train(args: argparse.Namespace) -> int:
     from training.loop import Trainer
 
+    if args.seeds is not None:
+        return _train_seeds(args)
     run_dir = args.run_dir
     if args.resume and run_dir is not None and (run_dir / "config.json").exists():
         # a resumed run keeps its own settings; only what the command line names explicitly is checked
@@ -223,6 +244,33 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"outputs in {run_dir}/: config.json train.csv eval.csv final_test.csv summary.json "
               "learning_curves.png checkpoint.pt")
         print(FULL_BENCHMARK_HINT)
+    return code
+
+
+def _train_seeds(args: argparse.Namespace) -> int:
+    """`train --seeds`: the seeds in lockstep (training.lockstep), a run folder each."""
+    import dataclasses
+
+    from training.grid import run_name
+    from training.lockstep import run_seeds
+    from training.loop import Trainer
+
+    base = config_from_args(args)
+    root = args.run_dir or Path("runs")
+    trainers = []
+    for seed in args.seeds:
+        cfg = dataclasses.replace(base, seed=seed)
+        trainers.append(Trainer(cfg, root / run_name(cfg.algo, cfg.task, seed), resume=args.resume,
+                                progress=False))
+    print(f"training {base.algo.upper()} on task {base.task} ({base.backend}), {base.total_steps} steps, "
+          f"seeds {','.join(map(str, args.seeds))} in lockstep -> {root}/", file=sys.stderr)
+    code = run_seeds(trainers, progress=not args.no_progress)
+    if code == 0:
+        for tr in trainers:
+            if tr.final is not None:
+                rate = tr.final.get("success_rate")
+                print(f"seed {tr.cfg.seed}: final test success rate {rate if rate is None else f'{rate:.2f}'} "
+                      f"over {tr.final.get('episodes')} episodes -> {tr.paths.root}")
     return code
 
 

@@ -72,17 +72,20 @@ def _from_arrays(arrays: dict[str, Any]) -> TensorDictBase:
 
 
 def serve(fd: int) -> None:
-    """The child (`python -c "...serve(FD)"`): build the env from the config that arrives first on
-    the connection `fd`, then answer commands until told to stop or the parent is gone."""
+    """The child (`python -c "...serve(FD)"`): build the envs from the configs that arrive first on
+    the connection `fd` (one per lane: a seed of a lockstep group, or the one run), then answer
+    commands until told to stop or the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it closes us
     torch.set_num_threads(1)
     from training.config import TrainConfig
     from training.env_factory import default_env_factory
 
     conn = _Channel(fd)
+    envs: list[Any] = []
     try:
-        cfg_values = conn.recv()
-        env = default_env_factory(TrainConfig.from_dict(cfg_values).resolved(), None)
+        for values in conn.recv():
+            envs.append(default_env_factory(TrainConfig.from_dict(values).resolved(), None))
+        env = envs[0]
         conn.send(("ok", {"observation_spec": env.observation_spec, "action_spec": env.action_spec,
                           "steps_may_fault": bool(getattr(env, "steps_may_fault", True))}))
     except (EOFError, OSError):
@@ -90,7 +93,17 @@ def serve(fd: int) -> None:
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(("error", exc))
         return
-    state: TensorDictBase | None = None
+    states: list[TensorDictBase | None] = [None] * len(envs)
+
+    def step(lane: int, action: Any) -> tuple[dict[str, Any], float]:
+        state = states[lane]
+        if state is None:
+            raise RuntimeError(f"step before reset (lane {lane})")
+        t0 = time.perf_counter()
+        state["action"] = torch.from_numpy(action)
+        states[lane] = state = envs[lane].step(state)["next"]
+        return _as_arrays(state), time.perf_counter() - t0
+
     while True:
         try:
             command, arg = conn.recv()
@@ -98,16 +111,12 @@ def serve(fd: int) -> None:
             break
         try:
             if command == "reset":
-                env.set_seed(arg)
-                state = env.reset()
-                reply: Any = _as_arrays(state)
+                lane, seed = arg
+                envs[lane].set_seed(seed)
+                states[lane] = envs[lane].reset()
+                reply: Any = _as_arrays(states[lane])
             elif command == "step":
-                if state is None:
-                    raise RuntimeError("step before reset")
-                t0 = time.perf_counter()
-                state["action"] = torch.from_numpy(arg)
-                state = env.step(state)["next"]
-                reply = (_as_arrays(state), time.perf_counter() - t0)
+                reply = [step(lane, action) for lane, action in arg]  # the lanes one after the other
             elif command == "close":
                 break
             else:
@@ -119,7 +128,8 @@ def serve(fd: int) -> None:
             except Exception:  # noqa: BLE001 - an exception that does not pickle
                 conn.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
     try:
-        env.close()
+        for env in envs:
+            env.close()
     finally:
         conn.close()
         # Nothing is left to flush but the log streams; skipping the interpreter's teardown of
@@ -130,9 +140,16 @@ def serve(fd: int) -> None:
 
 
 class EnvProcess:
-    """The env of `cfg` (built by `training.env_factory.default_env_factory`) in a spawned process."""
+    """The envs of one or more configs (one per lane, each built by
+    `training.env_factory.default_env_factory`) in one spawned process.
+
+    With one config it stands in for that env (`set_seed`, `reset`, `step`, `step_send` /
+    `step_recv`); with several, `lane(k)` is the stand-in for lane k's env and `steps_send` /
+    `steps_recv` step several lanes with one message (in the worker, one after the other).
+    """
 
     def __init__(self, cfg: Any) -> None:
+        cfgs = list(cfg) if isinstance(cfg, (list, tuple)) else [cfg]
         # A fresh interpreter, not multiprocessing's spawn: spawn re-runs the parent's main script,
         # which breaks any script that builds a Trainer without an `if __name__ == "__main__"` guard.
         # The parent's end of the socket pair is not inherited, so the child sees EOF when the
@@ -147,11 +164,12 @@ class EnvProcess:
         finally:
             child_sock.close()
         self._conn = _Channel(parent_sock.detach())
-        self._in_flight: TensorDictBase | None = None
+        self._in_flight: list[tuple[int, TensorDictBase]] | None = None
+        self.n_lanes = len(cfgs)
         self.last_step_s = 0.0
         try:
-            self._send(cfg.to_dict())
-            info = self._reply(START_TIMEOUT_S)
+            self._send([c.to_dict() for c in cfgs])
+            info = self._reply(START_TIMEOUT_S * max(1, len(cfgs)) ** 0.5)
         except BaseException:
             self._proc.kill()
             self._proc.wait()
@@ -160,7 +178,7 @@ class EnvProcess:
         self.observation_spec = info["observation_spec"]
         self.action_spec = info["action_spec"]
         self.steps_may_fault: bool = info["steps_may_fault"]
-        self._seed: int | None = None
+        self._seeds: list[int | None] = [None] * len(cfgs)
 
     def _died(self, exc: BaseException) -> EnvWorkerError:
         try:
@@ -189,26 +207,48 @@ class EnvProcess:
             raise value
         return value
 
+    # --- several lanes ----------------------------------------------------------------------------
+    def lane(self, k: int) -> "LaneEnv":
+        return LaneEnv(self, k)
+
+    def reset_lane(self, k: int) -> TensorDictBase:
+        self._send(("reset", (k, self._seeds[k])))
+        return _from_arrays(self._reply())
+
+    def steps_send(self, tds: list[tuple[int, TensorDictBase]]) -> None:
+        """Start a step of each (lane, td) with td["action"]; `steps_recv` fills their "next" entries."""
+        if self._in_flight is not None:
+            raise RuntimeError("steps are in flight already: steps_recv() them first")
+        self._send(("step", [(k, td.get("action").detach().numpy()) for k, td in tds]))
+        self._in_flight = list(tds)
+
+    def steps_recv(self) -> list[float]:
+        """Finish the steps in flight; returns each one's seconds in the worker."""
+        tds, self._in_flight = self._in_flight, None
+        if tds is None:
+            raise RuntimeError("no steps in flight: steps_send() first")
+        replies = self._reply()
+        for (_, td), (arrays, _) in zip(tds, replies):
+            td.set("next", _from_arrays(arrays))
+        self.last_step_s = sum(seconds for _, seconds in replies)
+        return [seconds for _, seconds in replies]
+
+    # --- the one env of a single config ----------------------------------------------------------
     def set_seed(self, seed: int | None) -> None:
-        self._seed = seed
+        self._seeds[0] = seed
 
     def reset(self) -> TensorDictBase:
-        self._send(("reset", self._seed))
-        return _from_arrays(self._reply())
+        return self.reset_lane(0)
 
     def step_send(self, td: TensorDictBase) -> None:
         """Start the step with td["action"]; `step_recv` returns td with its "next" entry."""
-        if self._in_flight is not None:
-            raise RuntimeError("a step is in flight already: step_recv() it first")
-        self._send(("step", td.get("action").detach().numpy()))
-        self._in_flight = td
+        self.steps_send([(0, td)])
 
     def step_recv(self) -> TensorDictBase:
-        td, self._in_flight = self._in_flight, None
-        if td is None:
+        if self._in_flight is None:
             raise RuntimeError("no step in flight: step_send() first")
-        arrays, self.last_step_s = self._reply()
-        td.set("next", _from_arrays(arrays))
+        td = self._in_flight[0][1]
+        self.steps_recv()
         return td
 
     def step(self, td: TensorDictBase) -> TensorDictBase:
@@ -227,3 +267,28 @@ class EnvProcess:
                 self._proc.kill()
                 self._proc.wait(timeout=5)
         self._conn.close()
+
+
+class LaneEnv:
+    """Lane k's env in a shared `EnvProcess`, with the calls an episode makes one at a time
+    (`set_seed`, `reset`, `step`); closing it leaves the worker to the group, which closes it."""
+
+    def __init__(self, worker: EnvProcess, k: int) -> None:
+        self.worker, self.k = worker, k
+        self.observation_spec, self.action_spec = worker.observation_spec, worker.action_spec
+        self.steps_may_fault = worker.steps_may_fault
+        self.last_step_s = 0.0
+
+    def set_seed(self, seed: int | None) -> None:
+        self.worker._seeds[self.k] = seed
+
+    def reset(self) -> TensorDictBase:
+        return self.worker.reset_lane(self.k)
+
+    def step(self, td: TensorDictBase) -> TensorDictBase:
+        self.worker.steps_send([(self.k, td)])
+        (self.last_step_s,) = self.worker.steps_recv()
+        return td
+
+    def close(self, **_: Any) -> None:
+        pass

@@ -1,14 +1,12 @@
-"""The one training loop for TD3, DDPG and SAC, on any backend.
+"""One training run: its folder, config, agent, replay buffer, logs, checkpoints and summary.
 
-Per environment step (after the 1000 random exploration steps): act with exploration, step the
-env, store the transition, sample G = 7 batches in one call and run G gradient updates (the TD3
-reference's order: act, step, store, train). In sim the env steps in a worker process
-(training.env_worker) and, whenever none of the G x 32 rows drawn for the step's updates is the
-row the step will write, the updates run while it is simulated: the same computation, bit for
-bit (tests/test_train_smoke.py), in less time. The real rig steps in this process, one thing after
-the other, since its steps can fault and a faulted step is followed by no updates. Every 10 training episodes one 50-step evaluation
-episode with the frozen deterministic policy; a checkpoint every few episodes and at the end; a
-final test of 1000 steps (20 episodes) with the last policy.
+`Trainer` holds a run and everything around its training loop; the loop itself, for one seed or
+several in lockstep, is training.lockstep's (act, step, store, G updates per env step, after the
+1000 random exploration steps; the env beside the updates where that computes the same). Every
+10 training episodes one 50-step evaluation episode with the frozen deterministic policy
+(`evaluate_now`); a checkpoint every few episodes and at the end; a final test of 1000 steps
+(20 episodes) with the last policy (`final_test`). The real rig steps in this process, one thing
+after the other, since its steps can fault and a faulted step is followed by no updates.
 
 Reproducibility: every episode starts with `env.set_seed(seed for (run seed, kind, index))`; in
 sim that also restarts the physics from its connect state (SimBackend.seed), so episodes do not
@@ -158,6 +156,8 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
                  env_factory: Callable[[TrainConfig, Path | None], Any] | None = None) -> None:
+        """`env_factory`: builds the env in this process instead of the default (the run's own env,
+        in a worker process in sim). training.lockstep sets `lane_env` for a seed of a group."""
         self.cfg = cfg.resolved()
         self.paths = RunPaths(Path(run_dir))
         self.resume = resume
@@ -174,6 +174,8 @@ class Trainer:
         self._commit = "unknown"
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
         self.poll_log_dir = self.paths.root / "polls"  # --log-polls: one folder per episode
+        self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.lockstep)
+        self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin
 
     # --- set-up -------------------------------------------------------------------------------
     def _prepare_dir(self) -> dict[str, Any] | None:
@@ -237,6 +239,8 @@ class Trainer:
         backend whose steps cannot fault, since a faulted step is followed by no updates and that is
         only known once it has ended."""
         cfg = self.cfg
+        if self.lane_env is not None:
+            return self.lane_env, True
         if cfg.overlap_env and cfg.log_polls:
             log.info("env steps and updates run one after the other: --log-polls records the env in this process")
         elif cfg.overlap_env and self.env_factory is default_env_factory and available_cores() >= 2:
@@ -292,84 +296,34 @@ class Trainer:
         recorder = self._start_poll_log()
         return self.env.reset(), recorder
 
-    def run_episode(self, kind: int, index: int, explore: bool, learn: bool,
-                    on_step: Callable[[], None] | None = None) -> EpisodeResult:
-        cfg, agent, buf, timer = self.cfg, self.agent, getattr(self, "buffer", None), self.timer
+    def run_episode(self, kind: int, index: int, explore: bool = False) -> EpisodeResult:
+        """One episode without learning (an evaluation or a test): act, step, until it ends. The
+        training episodes are training.lockstep's, which steps every seed of a run together."""
+        cfg, agent, timer = self.cfg, self.agent, self.timer
         res = EpisodeResult()
-        if learn:
-            self._episode_steps_in_flight = self.counters.total_steps
         t0 = timer.now()
         td, recorder = self._reset(kind, index)
         timer.add("env", timer.now() - t0)
-        obs = td["observation"]
-        if learn:
-            buf.begin_episode()
         for _ in range(cfg.max_episode_steps):
             t0 = timer.now()
-            # G updates follow this step once the random exploration steps are done
-            updates_due = learn and self.counters.total_steps >= cfg.exploration_steps
-            if learn and not updates_due:
-                action = agent.random_action()
-            else:
-                action = agent.act(obs, explore=explore)
+            td["action"] = agent.act(td["observation"], explore=explore)
             t1 = timer.now()
             timer.add("acting", t1 - t0)
-            td["action"] = action
-            # Where the env steps beside the updates (see _make_env) their rows are drawn now, and
-            # they run during the step unless a drawn row is the one this step writes.
-            idx, updated = None, False
-            if updates_due and self._overlap:
-                idx = buf.draw(cfg.updates_per_step * cfg.batch_size, ahead=1)
-            if idx is not None and not bool((idx == buf.next_row).any()):
-                rows = buf.gather(idx, cfg.updates_per_step)
-                timer.add("sampling", timer.now() - t1)
-                td = self._step_beside_updates(td, rows)
-                updated = True
-            else:
-                td = self.env.step(td)
-                timer.add("env", timer.now() - t1)
+            td = self.env.step(td)
+            timer.add("env", timer.now() - t1)
             nxt = td["next"]
             if bool(nxt["fault"]):
-                # A fault interrupted this step: it is no transition (no reward, no count towards
-                # --steps, no updates after it). The steps before it were whole, verified steps, so
-                # their transitions stay in the buffer; the episode ends, flagged, as truncated.
-                if updated:
-                    raise RuntimeError("a step faulted on a backend that declares steps_may_fault = False; "
-                                       "its updates have run: set steps_may_fault = True on that backend")
-                res.fault = True
-                if learn:
-                    log.warning("hardware fault: episode %d ended after %d good steps (kept); the faulted "
-                                "step is dropped", self.counters.episodes + 1, res.length)
+                res.fault = True  # the step is no transition; the episode ends, flagged
                 break
             res.length += 1
-            if learn:
-                self.counters.total_steps += 1
-            reward = float(nxt["reward"])
-            res.ret += reward
+            res.ret += float(nxt["reward"])
             res.success = bool(nxt["success"])
             if "valve_angle_deg" in nxt.keys() and "goal_angle_deg" in nxt.keys():
                 d = abs(float(nxt["valve_angle_deg"]) - float(nxt["goal_angle_deg"])) % 360.0
                 res.final_error_deg = min(d, 360.0 - d)
-            if learn:
-                next_obs = nxt["observation"]
-                buf.add(obs, action, reward, next_obs, bool(nxt["terminated"]))
-                if updates_due and not updated:
-                    t3 = timer.now()
-                    rows = (buf.gather(idx, cfg.updates_per_step) if idx is not None
-                            else buf.sample(cfg.updates_per_step, cfg.batch_size))
-                    t4 = timer.now()
-                    agent.update(rows)
-                    timer.add("sampling", t4 - t3)
-                    timer.add("updates", timer.now() - t4)
-            if on_step is not None:
-                on_step()
-            if bool(nxt["done"]) or (learn and self.counters.total_steps >= cfg.total_steps):
+            if bool(nxt["done"]):
                 break
             td = nxt
-            obs = nxt["observation"]
-        if learn:
-            buf.end_episode()
-            self._episode_steps_in_flight = None
         if recorder is not None:
             self._save_poll_log(recorder, kind, index)
         return res
@@ -393,31 +347,11 @@ class Trainer:
         meta = recording_meta(backend, self.cfg.backend, "episode", self.cfg.params)
         recorder.recording(meta).save(self.poll_log_dir / name)
 
-    def _step_beside_updates(self, td: Any, rows: torch.Tensor) -> Any:
-        """Step the env in its worker process while this one runs the G updates on `rows`.
-
-        Exact: `rows` hold none of the transition being made (checked by the caller), so the
-        updates read the same data, in the same order, with the same generators, as when they
-        follow the step; the next action waits for both.
-        """
-        timer = self.timer
-        self.env.step_send(td)
-        t0 = timer.now()
-        self.agent.update(rows)
-        t1 = timer.now()
-        td = self.env.step_recv()  # raises what the step raised
-        timer.add("updates", t1 - t0)
-        timer.add("env", self.env.last_step_s)
-        timer.add("env_beside_updates", self.env.last_step_s)
-        timer.add("env_wait", timer.now() - t1)
-        self.steps_beside_updates += 1
-        return td
-
     def evaluate_now(self) -> None:
         """The paper's periodic evaluation: frozen deterministic policy, `eval_episodes` episodes."""
         t0 = time.perf_counter()
         for _ in range(self.cfg.eval_episodes):
-            res = self.run_episode(KIND_EVAL, self.counters.evals, explore=False, learn=False)
+            res = self.run_episode(KIND_EVAL, self.counters.evals)
             self.counters.evals += 1
             mean_r = res.ret / res.length if res.length else float("nan")
             self.eval_log.append((self.counters.episodes, self.counters.total_steps, f"{mean_r:.6g}",
@@ -431,66 +365,35 @@ class Trainer:
 
     # --- the run ------------------------------------------------------------------------------
     def run(self) -> int:
+        """Train (or resume) this run to its total steps, then its final test, summary and plot:
+        training.lockstep's loop with this run as its one seed. 0, or EXIT_RIG_UNAVAILABLE."""
+        from training.lockstep import run_seeds
+
+        return run_seeds([self], progress=self.progress)
+
+    def start(self) -> bool:
+        """Resume checks and set-up; False (and closed) when the run has finished already."""
         payload = self._prepare_dir()
         self._commit = git_commit(Path(__file__).resolve().parent.parent)  # the code that runs, not the code at the end
-        try:
-            self._build(payload)
-        except _rig_unavailable() as exc:
-            self.close()
-            print(f"gripper-twin train: cannot start on the {self.cfg.backend} backend: {exc}", file=sys.stderr)
-            return EXIT_RIG_UNAVAILABLE
+        self._build(payload)
         cfg, c = self.cfg, self.counters
         if c.training_done and c.total_steps >= cfg.total_steps and self.paths.summary.exists():
             log.info("%s has finished already (%d steps); nothing to do", self.paths.root, c.total_steps)
             self.close()
-            return 0
-        wall0 = time.perf_counter() - c.wall_s
-        steps0, updates0, t_start = c.total_steps, self.agent.n_updates, time.perf_counter()
-        bar = _progress(cfg, c, enabled=self.progress)
-        last_bar = [c.total_steps]
+            return False
+        return True
 
-        def tick() -> None:
-            if bar is not None:
-                bar.update(c.total_steps - last_bar[0])
-                last_bar[0] = c.total_steps
-
-        try:
-            while c.total_steps < cfg.total_steps:
-                res = self.run_episode(KIND_TRAIN, c.episodes, explore=True, learn=True, on_step=tick)
-                c.episodes += 1
-                c.wall_s = time.perf_counter() - wall0
-                c.fault_episodes += int(res.fault)
-                self.train_log.append((c.episodes, c.total_steps, f"{res.ret:.6g}", int(res.success),
-                                       res.length, f"{c.wall_s:.3f}", int(res.fault)))
-                c.train_rows += 1
-                if not res.fault:
-                    self.recent.append((res.ret, res.success))
-                if c.episodes % cfg.eval_every_episodes == 0:
-                    self.evaluate_now()
-                if bar is not None:
-                    bar.set_postfix(_postfix(c, self.recent, c.total_steps - steps0, time.perf_counter() - t_start),
-                                    refresh=False)
-                if c.episodes % cfg.checkpoint_every_episodes == 0 or c.total_steps >= cfg.total_steps:
-                    c.training_done = c.total_steps >= cfg.total_steps
-                    self.save_checkpoint()
-        except _rig_unavailable() as exc:
-            return self._stop_for_rig(exc, bar)
-        except KeyboardInterrupt:
-            print(f"\nstopped at episode {c.episodes}; `--resume` continues from the last checkpoint "
-                  f"(every {cfg.checkpoint_every_episodes} episodes)", file=sys.stderr)
-            raise
-        finally:
-            if bar is not None:
-                bar.close()
-        self.train_end_time = time.perf_counter()
-        train_wall = self.train_end_time - t_start
+    def finish(self, train_wall_s: float) -> int:
+        """After training: the final test, summary.json and the learning-curve plot; closes the run."""
+        steps0, updates0, wall0 = self._session
+        c = self.counters
         steps_done, updates_done = c.total_steps - steps0, self.agent.n_updates - updates0
         try:
             self.final = self.final_test()
         except _rig_unavailable() as exc:
             return self._stop_for_rig(exc, None)
         c.wall_s = time.perf_counter() - wall0
-        self._write_summary(train_wall, steps_done, updates_done)
+        self._write_summary(train_wall_s, steps_done, updates_done)
         from training.plots import plot_run
 
         plot_run(self.paths.root)
@@ -595,7 +498,7 @@ def run_test(trainer: Trainer, n_episodes: int, csv_path: Path) -> dict[str, Any
     results = []
     with CsvLog(csv_path, TEST_COLUMNS) as out:
         for k in range(n_episodes):
-            res = trainer.run_episode(KIND_TEST, k, explore=False, learn=False)
+            res = trainer.run_episode(KIND_TEST, k)
             results.append(res)
             out.append((k, f"{res.ret:.6g}", int(res.success), res.length, int(res.fault), f"{res.final_error_deg:.3f}"))
     valid = [r for r in results if not r.fault]
@@ -615,26 +518,6 @@ def _rig_unavailable() -> type[BaseException]:
     from twin.backend import RigUnavailableError
 
     return RigUnavailableError
-
-
-def _postfix(c: Counters, recent: deque, steps: int, seconds: float) -> dict[str, Any]:
-    n = len(recent)
-    return {
-        "ep": c.episodes,
-        "ret": f"{sum(r for r, _ in recent) / n:.2f}" if n else "-",
-        "succ": f"{sum(s for _, s in recent) / n:.2f}" if n else "-",
-        "sps": f"{steps / seconds:.1f}" if seconds > 0 else "-",
-    }
-
-
-def _progress(cfg: TrainConfig, c: Counters, enabled: bool):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=cfg.total_steps, initial=c.total_steps, unit="step", dynamic_ncols=True,
-                desc=f"{cfg.algo} {cfg.task} {cfg.backend} seed {cfg.seed}", mininterval=0.5,
-                smoothing=0.05)
 
 
 def load_agent_from_run(run_dir: Path) -> tuple[TrainConfig, Agent, dict[str, Any]]:

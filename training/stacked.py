@@ -27,7 +27,7 @@ from typing import Any
 
 import torch
 
-from training.fused import FlatAdam, FusedTD3, _loss_grad, flush_denormals
+from training.fused import FlatAdam, FusedTD3, _loss_grad, flush_denormals, mlp_forward
 
 
 class _StackedParams:
@@ -169,21 +169,24 @@ class StackedTD3:
         return self.agents
 
     # --- acting ---------------------------------------------------------------------------------
-    @torch.no_grad()
-    def policy(self, obs: torch.Tensor) -> torch.Tensor:
-        """Deterministic actions of the K seeds: obs (K, B, obs_dim) -> (K, B, act_dim)."""
-        out, _ = _forward(self.actor.p, len(self.actor_sizes) - 1, 1, obs)
-        return torch.tanh(out)
+    def _actor_of(self, k: int) -> dict[str, torch.Tensor]:
+        """Seed k's actor as plain-layout views (FusedAgent's), for acting with its own kernels."""
+        p = self.actor.p
+        return {name: (v[k] if name.startswith("W") else v[k, 0]) for name, v in p.items()}
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor:
-        """One action per seed, obs (K, obs_dim) -> (K, act_dim); exploration noise from each seed's
-        own generator, as FusedAgent.act draws it."""
-        a = self.policy(obs.reshape(self.k, 1, -1))[:, 0]
-        if explore:
-            noise = torch.stack([torch.randn(self.act_dim, generator=ag.gen) for ag in self.agents])
-            a = (a + noise * self.cfg.exploration_noise).clamp_(-1.0, 1.0)
-        return a
+        """One action per seed, obs (K, obs_dim) -> (K, act_dim), as each seed's FusedAgent.act
+        computes it (the same kernels, so bit for bit: a seed acts as it would alone), with
+        exploration noise from the seed's own generator. One small matmul per seed and layer."""
+        out = []
+        for k, agent in enumerate(self.agents):
+            a = torch.tanh(mlp_forward(agent.actor_spec, self._actor_of(k), obs[k].reshape(1, -1))[0])[0]
+            if explore:
+                noise = torch.randn(self.act_dim, generator=agent.gen) * self.cfg.exploration_noise
+                a = (a + noise).clamp_(-1.0, 1.0)
+            out.append(a)
+        return torch.stack(out)
 
     # --- updates --------------------------------------------------------------------------------
     @torch.no_grad()

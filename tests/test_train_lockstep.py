@@ -1,0 +1,134 @@
+"""K seeds in lockstep (`train --seeds`, training.lockstep) in the MuJoCo twin.
+
+A seed's results must not depend on which seeds share its process beyond float rounding. Checked
+here on whole runs: each seed of a lockstep group writes the same episodes (returns, successes,
+lengths, evaluations, final test) as the same seed trained alone, and its final networks are
+within 2 % (relative L2) of the lone run's (rounding that Adam amplifies; see `_same_run`); a
+killed group resumes to the same outputs. The
+physics of a lane is the lone run's env (the same code in the worker process, seeded per episode
+from the lane's own seed), and the stacked updates are compared with K = 1 in
+tests/test_train_stacked.py.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from training import checkpoint as ckpt
+from training.cli import main
+from training.config import TrainConfig
+from training.io import read_csv
+from training.lockstep import run_seeds
+from training.loop import Trainer
+
+
+def lane_cfg(seed: int, **kw) -> TrainConfig:
+    base = dict(algo="td3", total_steps=240, exploration_steps=60, eval_every_episodes=2,
+                checkpoint_every_episodes=2, final_test_steps=50, hidden_sizes=(64, 64), seed=seed)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def rows_without_wall(path: Path) -> list[dict[str, str]]:
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in read_csv(path)]
+
+
+def _same_run(a: Path, b: Path) -> None:
+    for name in ("train.csv", "eval.csv", "final_test.csv"):
+        assert rows_without_wall(a / name) == rows_without_wall(b / name), name
+    pa, _ = ckpt.load(a, {})
+    pb, _ = ckpt.load(b, {})
+    for key in ("actor", "critic", "actor_target", "critic_target"):
+        if pa["agent"][key] is None:  # SAC has no target actor
+            assert pb["agent"][key] is None
+            continue
+        # Stacked kernels round differently from one seed's (~1e-8 relative per update); Adam, whose
+        # step hardly depends on the gradient's size, turns a flipped sign of a near-zero gradient
+        # into a full step, so over a run the critics drift apart by a fraction of a per cent.
+        x, y = pa["agent"][key], pb["agent"][key]
+        assert float((x - y).norm() / x.norm()) < 0.02, key
+    assert torch.equal(pa["buffer"]["rows"][:, :19], pb["buffer"]["rows"][:, :19])  # the same observations
+    assert pa["counters"]["total_steps"] == pb["counters"]["total_steps"]
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_a_seed_in_a_group_trains_as_it_does_alone(tmp_path: Path, algo: str) -> None:
+    alone = tmp_path / "alone"
+    assert Trainer(lane_cfg(11, algo=algo), alone, progress=False).run() == 0
+    group = [Trainer(lane_cfg(s, algo=algo), tmp_path / f"seed{s}", progress=False) for s in (10, 11, 12)]
+    assert run_seeds(group, progress=False) == 0
+    _same_run(alone, tmp_path / "seed11")
+    s10 = json.loads((tmp_path / "seed10" / "summary.json").read_text())
+    assert s10["total_steps"] == 240 and s10["gradient_updates"] == 7 * 180 and s10["seed"] == 10
+    assert s10["this_session"]["steps_beside_updates"] > 0  # the group's envs stepped beside its updates
+    # different seeds did different things (the comparison above is not between identical lanes)
+    assert rows_without_wall(tmp_path / "seed10" / "train.csv") != rows_without_wall(tmp_path / "seed11" / "train.csv")
+
+
+class Killed(BaseException):
+    """Stands in for SIGKILL: nothing in the loop catches it."""
+
+
+def test_a_killed_group_resumes_to_the_uninterrupted_outputs(tmp_path: Path) -> None:
+    seeds = (10, 11)
+    ref = [Trainer(lane_cfg(s), tmp_path / "ref" / f"seed{s}", progress=False) for s in seeds]
+    assert run_seeds(ref, progress=False) == 0
+    victims = [Trainer(lane_cfg(s), tmp_path / "run" / f"seed{s}", progress=False) for s in seeds]
+    calls = [0]
+    start = victims[1].start
+
+    def start_and_arm() -> bool:
+        started = start()
+        reset = victims[1]._reset
+
+        def reset_then_die(kind: int, index: int):
+            calls[0] += 1
+            if calls[0] == 6:  # seed 11's 6th episode: after its checkpoint at episode 4, mid-run for both
+                raise Killed
+            return reset(kind, index)
+
+        victims[1]._reset = reset_then_die  # type: ignore[method-assign]
+        return started
+
+    victims[1].start = start_and_arm  # type: ignore[method-assign]
+    with pytest.raises(Killed):
+        run_seeds(victims, progress=False)
+    at_kill = [ckpt.load(tmp_path / "run" / f"seed{s}", {})[0]["counters"]["episodes"] for s in seeds]
+    assert min(at_kill) >= 2  # a real resume of both seeds, not a fresh start
+    resumed = [Trainer(lane_cfg(s), tmp_path / "run" / f"seed{s}", resume=True, progress=False) for s in seeds]
+    assert run_seeds(resumed, progress=False) == 0
+    for s in seeds:
+        _same_run(tmp_path / "ref" / f"seed{s}", tmp_path / "run" / f"seed{s}")
+
+
+def test_train_seeds_on_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    args = ["train", "--seeds", "3,4", "--steps", "120", "--run-dir", str(tmp_path), "--no-progress",
+            "--config", str(_small_config(tmp_path))]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    for s in (3, 4):
+        run = tmp_path / f"td3-90-seed{s}"
+        assert (run / "summary.json").is_file() and f"seed {s}: final test" in out
+        assert json.loads((run / "config.json").read_text())["config"]["seed"] == s
+    assert main(args + ["--resume"]) == 0  # finished: nothing to do, no error
+    assert main(args) == 2  # an existing run needs --resume
+    assert "--resume" in capsys.readouterr().err
+    for bad, says in ((["--seeds", "3,3"], "each seed once"), (["--seeds", "3,x"], "comma-separated"),
+                      (["--seeds", "3,4", "--seed", "5"], "not allowed with")):
+        with pytest.raises(SystemExit) as exit_:
+            main(["train", *bad, "--run-dir", str(tmp_path)])
+        assert exit_.value.code == 2 and says in capsys.readouterr().err
+    assert main(["train", "--seeds", "3,4", "--backend", "real", "--port", "/dev/null", "--run-dir",
+                 str(tmp_path / "real")]) == 2
+    assert "one rig" in capsys.readouterr().err
+
+
+def _small_config(tmp_path: Path) -> Path:
+    path = tmp_path / "small.toml"
+    path.write_text("exploration_steps = 40\nfinal_test_steps = 50\nhidden_sizes = [32, 32]\n"
+                    "eval_every_episodes = 2\ncheckpoint_every_episodes = 2\n")
+    return path
