@@ -132,3 +132,20 @@ def _small_config(tmp_path: Path) -> Path:
     path.write_text("exploration_steps = 40\nfinal_test_steps = 50\nhidden_sizes = [32, 32]\n"
                     "eval_every_episodes = 2\ncheckpoint_every_episodes = 2\n")
     return path
+
+
+def test_the_grid_runs_seed_groups_in_lockstep(tmp_path: Path) -> None:
+    from training.grid import GridSpec, run_grid
+
+    spec = GridSpec.parse("td3", "90", "10,11,12", steps=100, config=_small_config(tmp_path), seeds_per_job=2)
+    todo = spec.runs()
+    assert spec.jobs_of(todo) == [("td3", "90", (10, 11)), ("td3", "90", (12,))]
+    assert spec.jobs_of(todo[1:]) == [("td3", "90", (11, 12))]  # only what is unfinished is grouped
+    assert run_grid(spec, tmp_path / "g", jobs=1) == 0
+    for s in (10, 11, 12):
+        summary = json.loads((tmp_path / "g" / f"td3-90-seed{s}" / "summary.json").read_text())
+        assert summary["total_steps"] == 100 and summary["seed"] == s
+    assert len(read_csv(tmp_path / "g" / "success_table.csv")) == 1
+    assert run_grid(spec, tmp_path / "g", jobs=1) == 0  # all finished: nothing is started
+    with pytest.raises(ValueError, match="seeds-per-job"):
+        GridSpec.parse("td3", "90", "10", seeds_per_job=0)

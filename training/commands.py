@@ -137,6 +137,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", default="10,11,12")
     p.add_argument("--steps", type=_count(1), default=None, help="training steps per run (default 60000)")
     p.add_argument("--jobs", type=_count(1), default=None, help="runs at a time (default: the number of CPU cores)")
+    p.add_argument("--seeds-per-job", type=_count(1), default=1,
+                   help="with --executor local: each job trains up to this many seeds of a cell in lockstep "
+                        "(train --seeds); default 1")
     p.add_argument("--backend", default="sim")
     p.add_argument("--config", type=Path, default=None, help="settings file passed to every run")
     p.add_argument("--out", type=Path, required=True, help="grid folder (one subfolder per run)")
@@ -295,7 +298,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     from training.grid import GridSpec, run_grid
 
     spec = GridSpec.parse(args.algos, args.tasks, args.seeds, steps=args.steps, backend=args.backend,
-                          config=args.config)
+                          config=args.config, seeds_per_job=args.seeds_per_job)
     ray_options = None
     if args.executor == "ray":
         from training.ray_grid import RayOptions

@@ -39,10 +39,11 @@ class GridSpec:
     steps: int | None = None
     backend: str = "sim"
     config: Path | None = None
+    seeds_per_job: int = 1  # >1: a job trains up to this many seeds of a cell in lockstep (train --seeds)
 
     @classmethod
     def parse(cls, algos: str, tasks: str, seeds: str, steps: int | None = None, backend: str = "sim",
-              config: Path | None = None) -> "GridSpec":
+              config: Path | None = None, seeds_per_job: int = 1) -> "GridSpec":
         from training.config import ALGOS
         from twin.tasks import TASKS
 
@@ -62,13 +63,23 @@ class GridSpec:
             raise ValueError("--algos, --tasks and --seeds must each name at least one value")
         if steps is not None and steps < 1:
             raise ValueError(f"--steps must be >= 1, got {steps}")
+        if seeds_per_job < 1:
+            raise ValueError(f"--seeds-per-job must be >= 1, got {seeds_per_job}")
         if backend != "sim":
             raise ValueError("the grid runs in sim only (one rig cannot run parallel jobs); "
                              "train on the rig with `gripper-twin train --backend real`")
-        return cls(a, t, s, steps, backend, config)
+        return cls(a, t, s, steps, backend, config, seeds_per_job)
 
     def runs(self) -> list[tuple[str, str, int]]:
         return [(a, t, s) for a in self.algos for t in self.tasks for s in self.seeds]
+
+    def jobs_of(self, todo: list[tuple[str, str, int]]) -> list[tuple[str, str, tuple[int, ...]]]:
+        """The unfinished runs as jobs: per cell, its seeds in groups of up to `seeds_per_job`."""
+        cells: dict[tuple[str, str], list[int]] = {}
+        for a, t, s in todo:
+            cells.setdefault((a, t), []).append(s)
+        k = self.seeds_per_job
+        return [(a, t, tuple(seeds[i : i + k])) for (a, t), seeds in cells.items() for i in range(0, len(seeds), k)]
 
 
 def run_name(algo: str, task: str, seed: int) -> str:
@@ -95,9 +106,16 @@ def train_args(spec: GridSpec, algo: str, task: str, seed: int, threads: int) ->
     return args
 
 
-def _command(spec: GridSpec, algo: str, task: str, seed: int, run_dir: Path, threads: int) -> list[str]:
-    cmd = [sys.executable, "-m", "training.cli", "train", *train_args(spec, algo, task, seed, threads),
-           "--run-dir", str(run_dir)]
+def _command(spec: GridSpec, algo: str, task: str, seeds: tuple[int, ...], out: Path, threads: int) -> list[str]:
+    """One job: a single-seed run in out/<run>, or a lockstep group writing out/<run> per seed."""
+    if len(seeds) == 1:
+        cmd = [sys.executable, "-m", "training.cli", "train", *train_args(spec, algo, task, seeds[0], threads),
+               "--run-dir", str(out / run_name(algo, task, seeds[0]))]
+    else:
+        args = train_args(spec, algo, task, seeds[0], threads)
+        at = args.index("--seed")
+        args[at : at + 2] = ["--seeds", ",".join(map(str, seeds))]
+        cmd = [sys.executable, "-m", "training.cli", "train", *args, "--run-dir", str(out)]
     if spec.config is not None:
         cmd += ["--config", str(spec.config)]
     return cmd
@@ -113,6 +131,8 @@ def run_grid(spec: GridSpec, out: Path, jobs: int | None = None, report_only: bo
     out.mkdir(parents=True, exist_ok=True)
     todo = [(a, t, s) for a, t, s in spec.runs() if not is_finished(out / run_name(a, t, s), spec.steps)]
     if executor == "ray" and not report_only and todo:
+        if spec.seeds_per_job > 1:
+            raise ValueError("--seeds-per-job is for --executor local; a Ray task trains one seed")
         return _run_grid_ray(spec, out, todo, ray_options)
     from tqdm import tqdm
 
@@ -121,14 +141,15 @@ def run_grid(spec: GridSpec, out: Path, jobs: int | None = None, report_only: bo
     threads = max(1, cores // jobs)
     failed: list[str] = []
     if not report_only and todo:
+        queue = spec.jobs_of(todo)
+        grouped = f", in {len(queue)} jobs of up to {spec.seeds_per_job} seeds" if spec.seeds_per_job > 1 else ""
         print(f"benchmark: {len(spec.runs())} runs, {len(spec.runs()) - len(todo)} finished, {len(todo)} to run "
-              f"({jobs} at a time); logs in {out}/<run>/train.log", file=sys.stderr)
+              f"({jobs} at a time{grouped}); logs in {out}/<run>/train.log", file=sys.stderr)
         running: list[tuple[str, subprocess.Popen, object]] = []
-        queue = list(todo)
 
         with _sigterm_exits():
             try:
-                with tqdm(total=len(todo), unit="run", desc="benchmark") as bar:
+                with tqdm(total=len(queue), unit="job", desc="benchmark") as bar:
                     _drive(queue, running, failed, bar, spec, out, jobs, threads)
             finally:
                 # Stopped (Ctrl-C, SIGTERM): stop the runs too; each resumes from its last checkpoint.
@@ -195,13 +216,14 @@ def _drive(queue: list, running: list, failed: list[str], bar: Any, spec: "GridS
     """Keep `jobs` runs going until the queue is empty; `running` is updated in place."""
     while queue or running:
         while queue and len(running) < jobs:
-            a, t, s = queue.pop(0)
-            run_dir = out / run_name(a, t, s)
+            a, t, seeds = queue.pop(0)
+            run_dir = out / run_name(a, t, seeds[0])  # a group's log goes with its first seed's run
             run_dir.mkdir(parents=True, exist_ok=True)
             logf = open(run_dir / "train.log", "a")
-            proc = subprocess.Popen(_command(spec, a, t, s, run_dir, threads), stdout=logf,
+            proc = subprocess.Popen(_command(spec, a, t, seeds, out, threads), stdout=logf,
                                     stderr=subprocess.STDOUT, cwd=Path.cwd())
-            running.append((run_name(a, t, s), proc, logf))
+            name = run_name(a, t, seeds[0]) + (f" (+ seeds {','.join(map(str, seeds[1:]))})" if len(seeds) > 1 else "")
+            running.append((name, proc, logf))
         time.sleep(1.0)
         still = []
         for name, proc, logf in running:

@@ -437,6 +437,8 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
     from training.loop import EXIT_RIG_UNAVAILABLE
 
     worker = None
+    for tr in trainers:
+        tr.group_seeds = [t.cfg.seed for t in trainers]
     if len(trainers) > 1:
         _check_group(trainers)
         from training.env_worker import EnvProcess

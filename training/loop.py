@@ -175,6 +175,7 @@ class Trainer:
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
         self.poll_log_dir = self.paths.root / "polls"  # --log-polls: one folder per episode
         self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.lockstep)
+        self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.lockstep)
         self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin
 
     # --- set-up -------------------------------------------------------------------------------
@@ -439,6 +440,7 @@ class Trainer:
                 "update_threads": self.update_threads,
                 "env_beside_updates": self._overlap,
                 "steps_beside_updates": self.steps_beside_updates,
+                "seeds_in_lockstep": self.group_seeds or [self.cfg.seed],
             },
             "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
             "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
