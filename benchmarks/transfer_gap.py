@@ -77,7 +77,7 @@ def main() -> int:
         rows.append((name, what, own, rig_sim, real, time.perf_counter() - t0))
         print(f"{name}: own twin {own['success_rate']}, rig physics in sim {rig_sim['success_rate']}, "
               f"virtual rig {real['success_rate'] if real else '-'} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
-    print(f"\n| TD3, task 90, trained on | its own twin | the rig's physics, in sim | the virtual rig (real backend) |")
+    print("\n| TD3, task 90, trained on | its own twin | the rig's physics, in sim | the virtual rig (real backend) |")
     print("| --- | --- | --- | --- |")
     for name, what, own, rig_sim, real, _ in rows:
         cell = lambda r: "-" if r is None else f"{r['success_rate']:.2f} ({r['successes']}/{r['episodes'] - r['fault_episodes']})"  # noqa: E731

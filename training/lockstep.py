@@ -351,15 +351,10 @@ def _store(lane: _Lane) -> None:
         log.warning("hardware fault: episode %d ended after %d good steps (kept); the faulted step is dropped",
                     tr.counters.episodes + 1, res.length)
         return
-    res.length += 1
+    res.add_step(nxt)
     tr.counters.total_steps += 1
-    reward = float(nxt["reward"])
-    res.ret += reward
-    res.success = bool(nxt["success"])
-    if "valve_angle_deg" in nxt.keys() and "goal_angle_deg" in nxt.keys():
-        d = abs(float(nxt["valve_angle_deg"]) - float(nxt["goal_angle_deg"])) % 360.0
-        res.final_error_deg = min(d, 360.0 - d)
-    tr.buffer.add(lane.td["observation"], lane.action, reward, nxt["observation"], bool(nxt["terminated"]))
+    tr.buffer.add(lane.td["observation"], lane.action, float(nxt["reward"]), nxt["observation"],
+                  bool(nxt["terminated"]))
 
 
 def _episode_over(lane: _Lane) -> bool:

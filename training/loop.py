@@ -49,6 +49,7 @@ from training.io import (
 )
 from training.replay import ReplayBuffer
 from training.timing import Timer
+from twin.units import angular_distance_deg
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +74,16 @@ class EpisodeResult:
     success: bool = False
     fault: bool = False
     final_error_deg: float = float("nan")
+
+    def add_step(self, nxt: Any) -> None:
+        """Count one good step of the episode: its reward, success and the valve's distance from
+        the goal after it (twin.units.angular_distance_deg, where the env reports the angles)."""
+        self.length += 1
+        self.ret += float(nxt["reward"])
+        self.success = bool(nxt["success"])
+        if "valve_angle_deg" in nxt.keys() and "goal_angle_deg" in nxt.keys():
+            self.final_error_deg = float(angular_distance_deg(float(nxt["valve_angle_deg"]),
+                                                              float(nxt["goal_angle_deg"])))
 
 
 @dataclass
@@ -316,12 +327,7 @@ class Trainer:
             if bool(nxt["fault"]):
                 res.fault = True  # the step is no transition; the episode ends, flagged
                 break
-            res.length += 1
-            res.ret += float(nxt["reward"])
-            res.success = bool(nxt["success"])
-            if "valve_angle_deg" in nxt.keys() and "goal_angle_deg" in nxt.keys():
-                d = abs(float(nxt["valve_angle_deg"]) - float(nxt["goal_angle_deg"])) % 360.0
-                res.final_error_deg = min(d, 360.0 - d)
+            res.add_step(nxt)
             if bool(nxt["done"]):
                 break
             td = nxt
