@@ -7,6 +7,7 @@ extra; without it that test is skipped and says so.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -50,7 +51,8 @@ def test_ray_options_are_checked() -> None:
 
 
 def _training_pids(root: Path, name: str) -> list[int]:
-    """The training processes of run `name` whose --run-dir lies under `root` (exactly that run)."""
+    """The training processes of run `name` whose --run-dir lies under `root`: that run's own, or
+    the lockstep group's whose --run-dir holds it."""
     pids = []
     for proc in Path("/proc").iterdir():
         if proc.name.isdigit():
@@ -60,7 +62,7 @@ def _training_pids(root: Path, name: str) -> list[int]:
                 continue
             if "training.cli" in argv and "train" in argv and "--run-dir" in argv:
                 run_dir = Path(argv[argv.index("--run-dir") + 1])
-                if run_dir.name == name and run_dir.is_relative_to(root):
+                if (run_dir.name == name or (run_dir / name).is_dir()) and run_dir.is_relative_to(root):
                     pids.append(int(proc.name))
     return pids
 
@@ -75,6 +77,9 @@ def _ray_worker_parent(pid: int) -> int:
 
 
 def test_grid_on_a_two_node_ray_cluster_survives_a_killed_worker(tmp_path: Path, caplog) -> None:
+    """Three seeds as two Ray tasks (`--seeds-per-job 2`): seeds 1 and 2 in lockstep on one node,
+    seed 3 alone on the other. The group's worker is killed once seed 1 has shipped a checkpoint:
+    the group resumes elsewhere, and no run loses or repeats an episode."""
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
     from ray.cluster_utils import Cluster
 
@@ -85,14 +90,14 @@ def test_grid_on_a_two_node_ray_cluster_survives_a_killed_worker(tmp_path: Path,
     settings.write_text("exploration_steps = 50\nfinal_test_steps = 50\nhidden_sizes = [32, 32]\n"
                         "checkpoint_every_episodes = 1\neval_every_episodes = 4\n")
     steps = 1000  # 20 episodes: long enough to be killed mid-run
-    spec = GridSpec.parse("td3", "90", "1,2", steps=steps, config=settings)
+    spec = GridSpec.parse("td3", "90", "1,2,3", steps=steps, config=settings, seeds_per_job=2)
     out = tmp_path / "grid"
     opts = RayOptions(address=cluster.address, cpus_per_run=1, memory_per_run_gb=0.5, sync_every_s=0.0)
     seen: dict[str, int] = {}
     caplog.set_level(logging.WARNING, logger="training.ray_grid")
 
     def kill_seed_1_mid_run() -> None:
-        """Once seed 1 has shipped a checkpoint back, kill the Ray worker that runs it."""
+        """Once seed 1 has shipped a checkpoint back, kill the Ray worker that runs it (and seed 2)."""
         victim = out / "td3-90-seed1"
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline:
@@ -117,9 +122,9 @@ def test_grid_on_a_two_node_ray_cluster_survives_a_killed_worker(tmp_path: Path,
     assert "episodes_before" in seen, "seed 1 was never seen running with a checkpoint shipped back"
     episodes_before = seen["episodes_before"]
     assert rc == 0
-    assert any("td3-90-seed1: its worker died" in r.getMessage() for r in caplog.records)
+    assert any("td3-90-seeds1-2: its worker died" in r.getMessage() for r in caplog.records)
     assert 0 < episodes_before < steps // 50
-    for seed in (1, 2):
+    for seed in (1, 2, 3):
         run = out / f"td3-90-seed{seed}"
         summary = (run / "summary.json").read_text()
         assert f'"total_steps": {steps}' in summary
@@ -128,7 +133,10 @@ def test_grid_on_a_two_node_ray_cluster_survives_a_killed_worker(tmp_path: Path,
         assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
         assert sum(int(r["length"]) for r in rows) == steps
         assert (run / "final_test.csv").exists() and (run / "learning_curves.png").exists()
-    assert [p for run in ("td3-90-seed1", "td3-90-seed2")
+    for seed, group in ((1, [1, 2]), (2, [1, 2]), (3, [3])):  # trained together as the jobs say
+        assert json.loads((out / f"td3-90-seed{seed}" / "summary.json").read_text())["this_session"][
+            "seeds_in_lockstep"] == group
+    assert [p for run in ("td3-90-seed1", "td3-90-seed2", "td3-90-seed3")
             for p in _training_pids(Path(tempfile.gettempdir()), run)] == []  # nothing left running
     assert (out / "success_table.md").exists()
     # every run finished: a second call submits nothing (it would need the cluster, which is gone)

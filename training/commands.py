@@ -138,21 +138,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=_count(1), default=None, help="training steps per run (default 60000)")
     p.add_argument("--jobs", type=_count(1), default=None, help="runs at a time (default: the number of CPU cores)")
     p.add_argument("--seeds-per-job", type=_count(1), default=1,
-                   help="with --executor local: each job trains up to this many seeds of a cell in lockstep "
-                        "(train --seeds); default 1")
+                   help="each job (a local process or a Ray task) trains up to this many seeds of a cell in "
+                        "lockstep (train --seeds); default 1")
     p.add_argument("--backend", default="sim")
     p.add_argument("--config", type=Path, default=None, help="settings file passed to every run")
     p.add_argument("--out", type=Path, required=True, help="grid folder (one subfolder per run)")
     p.add_argument("--report-only", action="store_true", help="only rebuild the table and figures")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
-                   help="local: --jobs processes on this machine (default); ray: one Ray task per run")
+                   help="local: --jobs processes on this machine (default); ray: one Ray task per job")
     p.add_argument("--address", default=None,
                    help="with --executor ray: a running cluster (auto, or HOST:PORT of `ray start --head`); "
                         "default: start a local Ray instance")
     p.add_argument("--cpus-per-run", type=_count(1), default=2,
-                   help="with --executor ray: CPUs each run asks for (default 2: the env worker and the updates)")
+                   help="with --executor ray: CPUs each job asks for (default 2: the env worker and the updates)")
     p.add_argument("--memory-per-run-gb", type=float, default=2.0,
-                   help="with --executor ray: memory each run asks for (default 2 GB)")
+                   help="with --executor ray: memory each job asks for per seed (default 2 GB)")
     p.add_argument("--sync-every-s", type=float, default=60.0,
                    help="with --executor ray: ship a run's newest checkpoint back to --out at most this often")
     p.set_defaults(handler=cmd_benchmark)

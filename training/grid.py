@@ -106,16 +106,21 @@ def train_args(spec: GridSpec, algo: str, task: str, seed: int, threads: int) ->
     return args
 
 
-def _command(spec: GridSpec, algo: str, task: str, seeds: tuple[int, ...], out: Path, threads: int) -> list[str]:
-    """One job: a single-seed run in out/<run>, or a lockstep group writing out/<run> per seed."""
-    if len(seeds) == 1:
-        cmd = [sys.executable, "-m", "training.cli", "train", *train_args(spec, algo, task, seeds[0], threads),
-               "--run-dir", str(out / run_name(algo, task, seeds[0]))]
-    else:
-        args = train_args(spec, algo, task, seeds[0], threads)
+def job_args(spec: GridSpec, algo: str, task: str, seeds: tuple[int, ...], threads: int) -> list[str]:
+    """`gripper-twin train` arguments of one job (less --run-dir and --config): one seed's run, or
+    a lockstep group (`--seeds`) writing <run-dir>/<run> per seed. Both executors."""
+    args = train_args(spec, algo, task, seeds[0], threads)
+    if len(seeds) > 1:
         at = args.index("--seed")
         args[at : at + 2] = ["--seeds", ",".join(map(str, seeds))]
-        cmd = [sys.executable, "-m", "training.cli", "train", *args, "--run-dir", str(out)]
+    return args
+
+
+def _command(spec: GridSpec, algo: str, task: str, seeds: tuple[int, ...], out: Path, threads: int) -> list[str]:
+    """One job: a single-seed run in out/<run>, or a lockstep group writing out/<run> per seed."""
+    run_dir = out / run_name(algo, task, seeds[0]) if len(seeds) == 1 else out
+    cmd = [sys.executable, "-m", "training.cli", "train", *job_args(spec, algo, task, seeds, threads),
+           "--run-dir", str(run_dir)]
     if spec.config is not None:
         cmd += ["--config", str(spec.config)]
     return cmd
@@ -131,8 +136,6 @@ def run_grid(spec: GridSpec, out: Path, jobs: int | None = None, report_only: bo
     out.mkdir(parents=True, exist_ok=True)
     todo = [(a, t, s) for a, t, s in spec.runs() if not is_finished(out / run_name(a, t, s), spec.steps)]
     if executor == "ray" and not report_only and todo:
-        if spec.seeds_per_job > 1:
-            raise ValueError("--seeds-per-job is for --executor local; a Ray task trains one seed")
         return _run_grid_ray(spec, out, todo, ray_options)
     from tqdm import tqdm
 
@@ -194,17 +197,24 @@ def _report_and_exit_code(spec: GridSpec, out: Path, failed: list[str]) -> int:
 def _run_grid_ray(spec: GridSpec, out: Path, todo: list[tuple[str, str, int]], opts: Any) -> int:
     from tqdm import tqdm
 
-    from training.ray_grid import RayOptions, run_on_ray
+    from training.ray_grid import RayJob, RayOptions, run_on_ray
 
     opts = opts or RayOptions()
     config_file = (spec.config.name, Path(spec.config).read_text()) if spec.config is not None else None
-    runs = [(run_name(a, t, s), train_args(spec, a, t, s, max(1, opts.cpus_per_run - 1)), out / run_name(a, t, s))
-            for a, t, s in todo]
+    threads = max(1, opts.cpus_per_run - 1)
+    jobs = []
+    for a, t, seeds in spec.jobs_of(todo):
+        names = [run_name(a, t, s) for s in seeds]
+        name = names[0] if len(seeds) == 1 else f"{a}-{t}-seeds{'-'.join(map(str, seeds))}"
+        jobs.append(RayJob(name, job_args(spec, a, t, seeds, threads), {n: out / n for n in names},
+                           group=len(seeds) > 1))
+    grouped = f", {len(jobs)} jobs of up to {spec.seeds_per_job} seeds" if spec.seeds_per_job > 1 else ""
     print(f"benchmark: {len(spec.runs())} runs, {len(spec.runs()) - len(todo)} finished, {len(todo)} to run as "
-          f"Ray tasks ({opts.cpus_per_run} CPUs each) on {opts.address or 'a local Ray instance'}", file=sys.stderr)
+          f"Ray tasks ({opts.cpus_per_run} CPUs each{grouped}) on {opts.address or 'a local Ray instance'}",
+          file=sys.stderr)
 
-    with _sigterm_exits(), tqdm(total=len(todo), unit="run", desc="benchmark (ray)") as bar:
-        stats = run_on_ray(runs, config_file, opts, bar)
+    with _sigterm_exits(), tqdm(total=len(jobs), unit="job", desc="benchmark (ray)") as bar:
+        stats = run_on_ray(jobs, config_file, opts, bar)
     if stats.restarts:
         print("benchmark: resumed after a dead worker: "
               + ", ".join(f"{k} ({v}x)" for k, v in sorted(stats.restarts.items())), file=sys.stderr)

@@ -1,20 +1,23 @@
 """`gripper-twin benchmark --executor ray`: the grid's runs as Ray tasks on a cluster.
 
-Each run (algorithm, task, seed) is one Ray task that asks for `cpus_per_run` CPUs and
-`memory_per_run_gb` of memory. The task is a streaming generator (Ray's remote generators): it
-unpacks what the driver holds of the run into a folder of its own on whatever node Ray picked,
-starts the same `gripper-twin train --resume` process the local executor starts, and yields a
-snapshot of the run's files whenever a new checkpoint has been written (at most every
-`sync_every_s`) and once at the end. The driver writes each snapshot into `--out/<run>/`, so the
-outputs land on the driver whether or not the nodes share a filesystem: the checkpoints are
-shipped back through Ray's object store, no shared disk is needed.
+Each job is one Ray task: one run (algorithm, task, seed), or with `--seeds-per-job K` up to K
+seeds of one cell trained in lockstep by one `train --seeds` process (training.lockstep). It asks
+for `cpus_per_run` CPUs (a group needs no more: one update thread and one env worker whatever
+K) and `memory_per_run_gb` of memory per seed. The task is a streaming generator (Ray's remote
+generators): it unpacks what the driver holds of its runs into a folder of its own on whatever
+node Ray picked, starts the same `gripper-twin train --resume` process the local executor starts,
+and yields a snapshot of a run's files whenever it has written a new checkpoint (at most every
+`sync_every_s`) and of every run once at the end. The driver writes each snapshot into
+`--out/<run>/`, so the outputs land on the driver whether or not the nodes share a filesystem: the
+checkpoints are shipped back through Ray's object store, no shared disk is needed.
 
 - A finished run (summary.json in `--out`) is not submitted at all.
 - A worker that dies (killed, out of memory, its node lost) fails its task; the driver submits
-  the run again with the last snapshot it holds, and Ray places it on any worker with room: the
-  run resumes from that checkpoint. The training loop truncates the logs to the checkpoint's rows
+  the job again with the last snapshots it holds, and Ray places it on any worker with room: each
+  run resumes from its checkpoint (a group's seeds may then stand at different steps; the lockstep
+  loop resumes them so). The training loop truncates the logs to the checkpoint's rows
   on resume, so the episodes after the checkpoint are re-run, never logged twice. At most
-  `max_restarts` such restarts per run; a run that exits with an error is not retried (it would
+  `max_restarts` such restarts per job; a job that exits with an error is not retried (it would
   fail again) and is reported as failed.
 - A stopped driver (Ctrl-C, SIGTERM) cancels its tasks (`ray.cancel(force=True)`); the training
   process dies with its Ray worker. Ray does both by itself as well (a dead driver's tasks are
@@ -61,8 +64,8 @@ class RayOptions:
     HOST:PORT joins a running cluster (`ray start --head` on the head node)."""
 
     address: str | None = None
-    cpus_per_run: int = 2  # the env worker and the updates (training.loop: the env beside the updates)
-    memory_per_run_gb: float = 2.0  # a 60,000-step run peaks near 1 GiB (buffer, torch, MuJoCo)
+    cpus_per_run: int = 2  # the env worker and the updates (training.loop: the env beside the updates); per job
+    memory_per_run_gb: float = 2.0  # per seed: a 60,000-step run peaks near 1 GiB (buffer, torch, MuJoCo)
     sync_every_s: float = 60.0  # ship a new checkpoint back at most this often (14-15 MB at the end of a 60,000-step run)
     max_restarts: int = 3  # per run, after a worker died
 
@@ -77,13 +80,14 @@ class RayOptions:
 
 @dataclass
 class RayGridStats:
-    """What the driver did: the runs it submitted, the restarts after dead workers, the failures."""
+    """What the driver did, by job (a run, or a group of seeds): submitted, restarts after dead
+    workers, finished, failed, and the hosts each ran on."""
 
     submitted: list[str] = field(default_factory=list)
     restarts: dict[str, int] = field(default_factory=dict)
     finished: list[str] = field(default_factory=list)
     failed: list[str] = field(default_factory=list)
-    hosts: dict[str, list[str]] = field(default_factory=dict)  # run -> the hosts it ran on, in order
+    hosts: dict[str, list[str]] = field(default_factory=dict)  # job -> the hosts it ran on, in order
 
 
 def import_ray() -> Any:
@@ -144,33 +148,43 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
         pass
 
 
-def remote_run(name: str, argv: list[str], files: dict[str, bytes], config_file: tuple[str, str] | None,
-               sync_every_s: float) -> Iterator[dict[str, Any]]:
-    """The body of a run's Ray task (a generator): train in a private folder, yield snapshots.
+def remote_run(job: str, argv: list[str], files: dict[str, dict[str, bytes]], config_file: tuple[str, str] | None,
+               sync_every_s: float, group: bool = False) -> Iterator[dict[str, Any]]:
+    """The body of a job's Ray task (a generator): train in a private folder, yield snapshots.
 
-    Yields {"kind": "started", "host", "pid", "version"}, then {"kind": "progress", "files"} per
-    shipped checkpoint, then {"kind": "done", "files", "returncode"}."""
+    `files` maps each run's name to what the driver holds of it. One run (`group` False) trains in
+    `<work>/<run>` (`--run-dir` the run); a group's `train --seeds` writes `<work>/<run>` per seed
+    (`--run-dir` the work folder), its log going with the first seed's run, as with the local
+    executor. Yields {"kind": "started", "host", "pid", "version"}, then {"kind": "progress",
+    "files": {run: snapshot}} per shipped checkpoint, then {"kind": "done", "files", "returncode"}."""
     mine = _project_version()
-    work = Path(tempfile.mkdtemp(prefix=f"gripper-twin-{name}-"))
-    run_dir = work / name
-    write_snapshot(run_dir, files)
-    cmd = [sys.executable, "-m", "training.cli", "train", *argv, "--run-dir", str(run_dir)]
+    work = Path(tempfile.mkdtemp(prefix=f"gripper-twin-{job}-"))
+    run_dirs = {name: work / name for name in files}
+    for name, snap in files.items():
+        write_snapshot(run_dirs[name], snap)
+    first = run_dirs[next(iter(files))]
+    cmd = [sys.executable, "-m", "training.cli", "train", *argv, "--run-dir", str(work if group else first)]
     if config_file is not None:  # the driver's --config, by name (its suffix picks the format) and text
         cfg_path = work / Path(config_file[0]).name
         cfg_path.write_text(config_file[1])
         cmd += ["--config", str(cfg_path)]
     yield {"kind": "started", "host": socket.gethostname(), "pid": os.getpid(), "version": mine}
-    with open(run_dir / "train.log", "ab") as logf:
+    with open(first / "train.log", "ab") as logf:
         proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
                                 preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
         try:
-            shipped, last_ship = _mtime(run_dir / CHECKPOINT_FILE), 0.0
+            shipped = {name: _mtime(d / CHECKPOINT_FILE) for name, d in run_dirs.items()}
+            last_ship = 0.0
             while proc.poll() is None:
                 time.sleep(POLL_S)
-                stamp = _mtime(run_dir / CHECKPOINT_FILE)
-                if stamp != shipped and time.monotonic() - last_ship >= sync_every_s:
-                    shipped, last_ship = stamp, time.monotonic()
-                    yield {"kind": "progress", "files": read_snapshot(run_dir)}
+                if time.monotonic() - last_ship < sync_every_s:
+                    continue
+                new = {name: stamp for name, d in run_dirs.items()
+                       if (stamp := _mtime(d / CHECKPOINT_FILE)) != shipped[name]}
+                if new:
+                    shipped.update(new)
+                    last_ship = time.monotonic()
+                    yield {"kind": "progress", "files": {name: read_snapshot(run_dirs[name]) for name in new}}
         finally:
             if proc.poll() is None:  # the task was cancelled: stop the run (it resumes from a checkpoint)
                 proc.terminate()
@@ -178,7 +192,8 @@ def remote_run(name: str, argv: list[str], files: dict[str, bytes], config_file:
                     proc.wait(timeout=30)
                 except subprocess.TimeoutExpired:
                     proc.kill()
-    yield {"kind": "done", "files": read_snapshot(run_dir, final=True), "returncode": proc.returncode}
+    yield {"kind": "done", "files": {name: read_snapshot(d, final=True) for name, d in run_dirs.items()},
+           "returncode": proc.returncode}
     import shutil
 
     shutil.rmtree(work, ignore_errors=True)
@@ -232,32 +247,45 @@ def connect(ray: Any, opts: RayOptions) -> bool:
     return True
 
 
-def run_on_ray(runs: list[tuple[str, list[str], Path]], config_file: tuple[str, str] | None, opts: RayOptions,
+@dataclass(frozen=True)
+class RayJob:
+    """One Ray task: `train` arguments (less --run-dir and --config) and the driver-side folder of
+    each run it trains, by run name; `group`: a `train --seeds` job (see `remote_run`)."""
+
+    name: str
+    argv: list[str]
+    run_dirs: dict[str, Path]
+    group: bool = False
+
+
+def run_on_ray(jobs: list[RayJob], config_file: tuple[str, str] | None, opts: RayOptions,
                bar: Any = None) -> RayGridStats:
-    """Run `runs` (name, train arguments, driver-side run folder) as Ray tasks until each has
-    finished, failed, or used up its restarts. Blocks; Ctrl-C / SIGTERM cancel the tasks."""
+    """Run `jobs` as Ray tasks until each has finished, failed, or used up its restarts. Blocks;
+    Ctrl-C / SIGTERM cancel the tasks. Stats count jobs (a group's runs finish or fail together)."""
     opts.check()
     ray = import_ray()
     started_here = connect(ray, opts)
     stats = RayGridStats()
-    task = ray.remote(remote_run).options(
-        num_cpus=opts.cpus_per_run, memory=int(opts.memory_per_run_gb * 2**30), max_retries=0,
-    )
     driver_version = _project_version()
-    active: dict[Any, tuple[str, list[str], Path]] = {}
+    active: dict[Any, RayJob] = {}
+    task = ray.remote(remote_run)
 
-    def submit(name: str, argv: list[str], run_dir: Path) -> None:
-        gen = task.remote(name, argv, read_snapshot(run_dir), config_file, opts.sync_every_s)
-        active[gen] = (name, argv, run_dir)
-        stats.submitted.append(name)
+    def submit(job: RayJob) -> None:
+        files = {name: read_snapshot(d) for name, d in job.run_dirs.items()}
+        gen = task.options(
+            num_cpus=opts.cpus_per_run, memory=int(opts.memory_per_run_gb * len(job.run_dirs) * 2**30), max_retries=0,
+        ).remote(job.name, job.argv, files, config_file, opts.sync_every_s, job.group)
+        active[gen] = job
+        stats.submitted.append(job.name)
 
     try:
-        for name, argv, run_dir in runs:
-            submit(name, argv, run_dir)
+        for job in jobs:
+            submit(job)
         while active:
             ready, _ = ray.wait(list(active), num_returns=1, timeout=POLL_S)
             for gen in ready:
-                name, argv, run_dir = active[gen]
+                job = active[gen]
+                name = job.name
                 try:
                     item = ray.get(next(gen))
                 except StopIteration:
@@ -265,7 +293,7 @@ def run_on_ray(runs: list[tuple[str, list[str], Path]], config_file: tuple[str, 
                     continue
                 except ray.exceptions.RayTaskError as exc:  # raised inside the task: it would again
                     del active[gen]
-                    log.error("run %s failed inside its Ray task (%s); is gripper-twin installed on every node, "
+                    log.error("job %s failed inside its Ray task (%s); is gripper-twin installed on every node, "
                               "at the driver's version?", name, str(exc).strip().splitlines()[-1][:300])
                     stats.failed.append(name)
                     _tick(bar, stats)
@@ -274,29 +302,30 @@ def run_on_ray(runs: list[tuple[str, list[str], Path]], config_file: tuple[str, 
                     del active[gen]
                     n = stats.restarts.get(name, 0) + 1
                     if n > opts.max_restarts:
-                        log.error("run %s: its worker died %d times (%s); giving up, rerun to resume", name, n,
+                        log.error("job %s: its worker died %d times (%s); giving up, rerun to resume", name, n,
                                   type(exc).__name__)
                         stats.failed.append(name)
                         _tick(bar, stats)
                         continue
                     stats.restarts[name] = n
-                    log.warning("run %s: its worker died (%s); resuming from its last checkpoint on another "
+                    log.warning("job %s: its worker died (%s); resuming from its last checkpoint on another "
                                 "worker (restart %d of at most %d)", name, type(exc).__name__, n, opts.max_restarts)
-                    submit(name, argv, run_dir)
+                    submit(job)
                     continue
                 kind = item["kind"]
                 if kind == "started":
                     stats.hosts.setdefault(name, []).append(item["host"])
                     if item["version"] != driver_version:
-                        log.warning("run %s on %s: gripper-twin %s there, %s on the driver", name, item["host"],
+                        log.warning("job %s on %s: gripper-twin %s there, %s on the driver", name, item["host"],
                                     item["version"], driver_version)
                 elif kind in ("progress", "done"):
-                    write_snapshot(run_dir, item["files"])
+                    for run, files in item["files"].items():
+                        write_snapshot(job.run_dirs[run], files)
                 if kind == "done":
                     (stats.finished if item["returncode"] == 0 else stats.failed).append(name)
                     if item["returncode"] != 0:
-                        log.error("run %s failed (exit %d) on %s; see %s", name, item["returncode"],
-                                  stats.hosts.get(name, ["?"])[-1], run_dir / "train.log")
+                        log.error("job %s failed (exit %d) on %s; see %s", name, item["returncode"],
+                                  stats.hosts.get(name, ["?"])[-1], next(iter(job.run_dirs.values())) / "train.log")
                     _tick(bar, stats)
     finally:
         for gen in list(active):  # a stopped driver stops its tasks; each run resumes on the next call
@@ -315,4 +344,4 @@ def _tick(bar: Any, stats: RayGridStats) -> None:
         bar.set_postfix(failed=len(stats.failed), restarts=sum(stats.restarts.values()))
 
 
-__all__ = ["RayOptions", "RayGridStats", "run_on_ray", "read_snapshot", "write_snapshot"]
+__all__ = ["RayOptions", "RayGridStats", "RayJob", "run_on_ray", "read_snapshot", "write_snapshot"]
