@@ -17,6 +17,15 @@ not depend on its companions beyond float rounding: its episodes are seeded from
 alone, its draws come from its own generators, and stacked updates equal single-seed ones to float
 rounding (tests/test_train_stacked.py, tests/test_train_lockstep.py). One seed is the K = 1 case:
 its one lane updates with its own agent, as before.
+
+Why the K twins are K `twin.make_env` envs stepped one after the other in the worker, and not one
+`mujoco.batch.Batch`: the firmware emulation and the step rule run in Python between every 10 ms
+control tick, and the step rule is the rig's own code (`twin/backend.py`, shared line for line
+with the real backend), so a batch would step one tick of K simulations at a time. Measured on
+that pattern (`benchmarks/batch_physics.py`): on one thread the batch steps as fast as the loop
+(1.01-1.03x), its gain comes from a second thread (1.3-2.0x), and on two cores the second core is
+the updates'. Vectorising the step rule over K lanes would be a second, sim-only implementation of
+the rig's step semantics; the env is not the bottleneck here anyway (the updates are).
 """
 
 from __future__ import annotations
