@@ -21,6 +21,7 @@ from training.cli import main
 from training.config import TrainConfig, available_cores
 from training.grid import GridSpec, find_runs, run_grid, write_report
 from training.io import read_csv
+from training import loop as loop_module
 from training.loop import EVAL_COLUMNS, TEST_COLUMNS, TRAIN_COLUMNS, Trainer
 from training.replay import ReplayBuffer
 
@@ -107,9 +108,10 @@ class Killed(BaseException):
     pass
 
 
-def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path) -> None:
+def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkeypatch) -> None:
     cfg = sim_cfg(total_steps=260, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50)
     assert Trainer(cfg, tmp_path / "ref", progress=False).run() == 0
+    monkeypatch.setattr(loop_module, "git_commit", lambda path: "aaaa")  # the first session's code
     victim = Trainer(cfg, tmp_path / "run", progress=False)
     calls = [0]
     real_build = victim._build
@@ -132,7 +134,10 @@ def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path) -> Non
     with pytest.raises(Killed):
         victim.run()
     victim.close()
+    monkeypatch.setattr(loop_module, "git_commit", lambda path: "bbbb")  # resumed on newer code
     assert Trainer(cfg, tmp_path / "run", resume=True, progress=False).run() == 0
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["git_commit"] == "bbbb" and summary["git_commits"] == ["aaaa", "bbbb"]  # both sessions named
     for name in ("train.csv", "eval.csv", "final_test.csv"):
         assert rows_without_wall(tmp_path / "run" / name) == rows_without_wall(tmp_path / "ref" / name), name
     a, _ = ckpt.load(tmp_path / "ref", {})

@@ -183,6 +183,7 @@ class Trainer:
         self._overlap = False  # env steps beside the updates (set in _build, see _make_env)
         self.update_threads = self.cfg.num_threads
         self._commit = "unknown"
+        self._commits: list[str] = []  # the commit of every session that trained this run, in order
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
         self.poll_log_dir = self.paths.root / "polls"  # --log-polls: one folder per episode
         self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.lockstep)
@@ -277,6 +278,8 @@ class Trainer:
         self.buffer.load_state_dict(payload["buffer"])
         torch.set_rng_state(payload["rng"]["torch"])
         self.counters = Counters(**payload["counters"])
+        # checkpoints from before the list was kept: the sessions before this one are unknown
+        self._commits = list(payload.get("git_commits", ["unknown (before git_commits were kept)"]))
         # rows written after this checkpoint belong to episodes that are re-run now
         self.train_log.truncate_to(self.counters.train_rows)
         self.eval_log.truncate_to(self.counters.eval_rows)
@@ -292,6 +295,7 @@ class Trainer:
             "buffer": self.buffer.state_dict(),
             "rng": {"torch": torch.get_rng_state()},
             "counters": self.counters.as_dict(),
+            "git_commits": list(self._commits),
         }
 
     def save_checkpoint(self) -> None:
@@ -383,6 +387,8 @@ class Trainer:
         payload = self._prepare_dir()
         self._commit = git_commit(Path(__file__).resolve().parent.parent)  # the code that runs, not the code at the end
         self._build(payload)
+        if not self._commits or self._commits[-1] != self._commit:
+            self._commits.append(self._commit)
         cfg, c = self.cfg, self.counters
         if c.training_done and c.total_steps >= cfg.total_steps and self.paths.summary.exists():
             log.info("%s has finished already (%d steps); nothing to do", self.paths.root, c.total_steps)
@@ -453,7 +459,8 @@ class Trainer:
             "critic": self._critic_check(),
             "rig_health": self._rig_health(),
             "versions": package_versions(),
-            "git_commit": self._commit,
+            "git_commit": self._commit,  # this session's code
+            "git_commits": list(self._commits),  # every session's, in order: a resumed run may span several
             "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
         }
         atomic_write_text(self.paths.summary, json.dumps(summary, indent=2) + "\n")
