@@ -27,6 +27,7 @@ import torch
 from training.env_factory import default_env_factory
 from training.grid import find_runs
 from training.loop import KIND_TEST, episode_seed, load_agent_from_run
+from twin.units import angular_distance_deg
 
 
 def noisy_test(run_dir: Path, sigmas: list[float], episodes: int) -> dict:
@@ -35,7 +36,7 @@ def noisy_test(run_dir: Path, sigmas: list[float], episodes: int) -> dict:
     out: dict = {"run": run_dir.name, "algo": cfg.algo, "task": cfg.task, "seed": cfg.seed, "by_sigma": {}}
     try:
         for sigma in sigmas:
-            successes, lengths = 0, []
+            successes, lengths, errors = 0, [], []
             for k in range(episodes):
                 gen = torch.Generator().manual_seed(hash((cfg.seed, round(sigma * 1e6), k)) % 2**63)
                 env.set_seed(episode_seed(cfg.seed, KIND_TEST, k))
@@ -52,7 +53,9 @@ def noisy_test(run_dir: Path, sigmas: list[float], episodes: int) -> dict:
                     td = nxt
                 successes += int(bool(nxt["success"]))
                 lengths.append(t + 1)
-            out["by_sigma"][sigma] = {"success_rate": successes / episodes, "mean_length": float(np.mean(lengths))}
+                errors.append(float(angular_distance_deg(float(nxt["valve_angle_deg"]), float(nxt["goal_angle_deg"]))))
+            out["by_sigma"][sigma] = {"success_rate": successes / episodes, "mean_length": float(np.mean(lengths)),
+                                      "final_error_deg": errors}
     finally:
         env.close()
     return out
