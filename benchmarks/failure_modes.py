@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from training.env_factory import default_env_factory
-from training.grid import find_runs
+from training.grid import finished_policies
 from training.loop import KIND_TEST, episode_seed, load_agent_from_run
 from twin.units import angular_distance_deg
 
@@ -122,9 +122,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args()
-    found = [r for p in args.paths for r in find_runs(p)]
-    runs = [r for r in found if (r / "summary.json").exists() and (r / "checkpoint.pt").exists()]
-    for r in sorted(set(found) - set(runs)):
+    runs, skipped = finished_policies(args.paths)
+    for r in skipped:
         print(f"skipped {r}: not finished (no summary.json), its checkpoint is not the final policy")
     if not runs:
         raise SystemExit("no finished run under " + ", ".join(map(str, args.paths)))

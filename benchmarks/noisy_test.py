@@ -25,39 +25,46 @@ import numpy as np
 import torch
 
 from training.env_factory import default_env_factory
-from training.grid import find_runs
-from training.loop import KIND_TEST, episode_seed, load_agent_from_run
-from twin.units import angular_distance_deg
+from training.grid import finished_policies
+from training.loop import KIND_TEST, Trainer, load_agent_from_run
+
+
+class NoisyPolicy:
+    """An agent's deterministic action plus Gaussian noise of std `sigma`, clipped to [-1, 1]:
+    what `Trainer.run_episode` acts with here. `reseed` before each episode makes a rerun repeat."""
+
+    def __init__(self, agent, sigma: float) -> None:
+        self.agent, self.sigma, self.gen = agent, sigma, torch.Generator()
+
+    def reseed(self, seed: int) -> None:
+        self.gen.manual_seed(seed)
+
+    def act(self, obs: torch.Tensor, explore: bool = False) -> torch.Tensor:
+        a = self.agent.act(obs, explore=False)
+        if self.sigma > 0:
+            a = (a + self.sigma * torch.randn(a.shape, generator=self.gen)).clamp_(-1.0, 1.0)
+        return a
 
 
 def noisy_test(run_dir: Path, sigmas: list[float], episodes: int) -> dict:
+    """The run's final test episodes (`Trainer.run_episode`, as `gripper-twin evaluate` runs them,
+    in the run's own env) for each noise level."""
     cfg, agent, _ = load_agent_from_run(run_dir)
-    env = default_env_factory(cfg, None)
+    trainer = Trainer(cfg, run_dir, resume=True, progress=False)
+    trainer.env = default_env_factory(trainer.cfg, None)
     out: dict = {"run": run_dir.name, "algo": cfg.algo, "task": cfg.task, "seed": cfg.seed, "by_sigma": {}}
     try:
         for sigma in sigmas:
-            successes, lengths, errors = 0, [], []
+            policy = trainer.agent = NoisyPolicy(agent, sigma)
+            results = []
             for k in range(episodes):
-                gen = torch.Generator().manual_seed(hash((cfg.seed, round(sigma * 1e6), k)) % 2**63)
-                env.set_seed(episode_seed(cfg.seed, KIND_TEST, k))
-                td = env.reset()
-                for t in range(cfg.max_episode_steps):
-                    a = agent.act(td["observation"], explore=False)
-                    if sigma > 0:
-                        a = (a + sigma * torch.randn(a.shape, generator=gen)).clamp_(-1.0, 1.0)
-                    td["action"] = a
-                    td = env.step(td)
-                    nxt = td["next"]
-                    if bool(nxt["done"]):
-                        break
-                    td = nxt
-                successes += int(bool(nxt["success"]))
-                lengths.append(t + 1)
-                errors.append(float(angular_distance_deg(float(nxt["valve_angle_deg"]), float(nxt["goal_angle_deg"]))))
-            out["by_sigma"][sigma] = {"success_rate": successes / episodes, "mean_length": float(np.mean(lengths)),
-                                      "final_error_deg": errors}
+                policy.reseed(hash((cfg.seed, round(sigma * 1e6), k)) % 2**63)
+                results.append(trainer.run_episode(KIND_TEST, k))
+            out["by_sigma"][sigma] = {"success_rate": sum(r.success for r in results) / episodes,
+                                      "mean_length": float(np.mean([r.length for r in results])),
+                                      "final_error_deg": [r.final_error_deg for r in results]}
     finally:
-        env.close()
+        trainer.close()
     return out
 
 
@@ -71,9 +78,8 @@ def main() -> None:
     sigmas = [float(x) for x in args.sigmas.split(",")]
     if any(s < 0 for s in sigmas):
         raise SystemExit(f"--sigmas must be >= 0, got {args.sigmas}")
-    found = [r for p in args.paths for r in find_runs(p)]
-    runs = [r for r in found if (r / "summary.json").exists() and (r / "checkpoint.pt").exists()]
-    for r in sorted(set(found) - set(runs)):
+    runs, skipped = finished_policies(args.paths)
+    for r in skipped:
         print(f"skipped {r}: not finished (no summary.json), its checkpoint is not the final policy")
     if not runs:
         raise SystemExit("no finished run under " + ", ".join(map(str, args.paths)))

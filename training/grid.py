@@ -86,6 +86,11 @@ def run_name(algo: str, task: str, seed: int) -> str:
     return f"{algo}-{task}-seed{seed}"
 
 
+def job_name(algo: str, task: str, seeds: tuple[int, ...]) -> str:
+    """A job's name in logs and failure lists (both executors): its run's, or its group's."""
+    return run_name(algo, task, seeds[0]) if len(seeds) == 1 else f"{algo}-{task}-seeds{'-'.join(map(str, seeds))}"
+
+
 def is_finished(run_dir: Path, steps: int | None) -> bool:
     summary = run_dir / "summary.json"
     if not summary.exists():
@@ -205,9 +210,7 @@ def _run_grid_ray(spec: GridSpec, out: Path, todo: list[tuple[str, str, int]], o
     jobs = []
     for a, t, seeds in spec.jobs_of(todo):
         names = [run_name(a, t, s) for s in seeds]
-        name = names[0] if len(seeds) == 1 else f"{a}-{t}-seeds{'-'.join(map(str, seeds))}"
-        jobs.append(RayJob(name, job_args(spec, a, t, seeds, threads), {n: out / n for n in names},
-                           group=len(seeds) > 1))
+        jobs.append(RayJob(job_name(a, t, seeds), job_args(spec, a, t, seeds, threads), {n: out / n for n in names}))
     grouped = f", {len(jobs)} jobs of up to {spec.seeds_per_job} seeds" if spec.seeds_per_job > 1 else ""
     print(f"benchmark: {len(spec.runs())} runs, {len(spec.runs()) - len(todo)} finished, {len(todo)} to run as "
           f"Ray tasks ({opts.cpus_per_run} CPUs each{grouped}) on {opts.address or 'a local Ray instance'}",
@@ -232,8 +235,7 @@ def _drive(queue: list, running: list, failed: list[str], bar: Any, spec: "GridS
             logf = open(run_dir / "train.log", "a")
             proc = subprocess.Popen(_command(spec, a, t, seeds, out, threads), stdout=logf,
                                     stderr=subprocess.STDOUT, cwd=Path.cwd())
-            name = run_name(a, t, seeds[0]) + (f" (+ seeds {','.join(map(str, seeds[1:]))})" if len(seeds) > 1 else "")
-            running.append((name, proc, logf))
+            running.append((job_name(a, t, seeds), proc, logf))
         time.sleep(1.0)
         still = []
         for name, proc, logf in running:
@@ -243,7 +245,7 @@ def _drive(queue: list, running: list, failed: list[str], bar: Any, spec: "GridS
             logf.close()
             if proc.returncode != 0:
                 failed.append(name)
-                log.error("run %s failed (exit %d); see %s", name, proc.returncode, out / name / "train.log")
+                log.error("job %s failed (exit %d); see %s", name, proc.returncode, logf.name)
             bar.update(1)
             bar.set_postfix(failed=len(failed))
         running[:] = still
@@ -347,4 +349,12 @@ def find_runs(path: Path) -> list[Path]:
     return sorted(p.parent for p in path.glob("*/train.csv"))
 
 
-__all__ = ["GridSpec", "run_grid", "write_report", "find_runs"]
+def finished_policies(paths: list[Path]) -> tuple[list[Path], list[Path]]:
+    """The finished runs under `paths` (each a run or a grid folder) whose checkpoint is the final
+    policy (summary.json and checkpoint.pt present), and the runs skipped for want of either."""
+    found = [r for p in paths for r in find_runs(p)]
+    runs = [r for r in found if (r / "summary.json").exists() and (r / "checkpoint.pt").exists()]
+    return runs, sorted(set(found) - set(runs))
+
+
+__all__ = ["GridSpec", "run_grid", "write_report", "find_runs", "finished_policies"]

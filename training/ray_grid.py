@@ -149,10 +149,10 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
 
 
 def remote_run(job: str, argv: list[str], files: dict[str, dict[str, bytes]], config_file: tuple[str, str] | None,
-               sync_every_s: float, group: bool = False) -> Iterator[dict[str, Any]]:
+               sync_every_s: float) -> Iterator[dict[str, Any]]:
     """The body of a job's Ray task (a generator): train in a private folder, yield snapshots.
 
-    `files` maps each run's name to what the driver holds of it. One run (`group` False) trains in
+    `files` maps each run's name to what the driver holds of it. One run trains in
     `<work>/<run>` (`--run-dir` the run); a group's `train --seeds` writes `<work>/<run>` per seed
     (`--run-dir` the work folder), its log going with the first seed's run, as with the local
     executor. Yields {"kind": "started", "host", "pid", "version"}, then {"kind": "progress",
@@ -163,6 +163,7 @@ def remote_run(job: str, argv: list[str], files: dict[str, dict[str, bytes]], co
     for name, snap in files.items():
         write_snapshot(run_dirs[name], snap)
     first = run_dirs[next(iter(files))]
+    group = len(files) > 1  # a `train --seeds` job (training.grid.job_args)
     cmd = [sys.executable, "-m", "training.cli", "train", *argv, "--run-dir", str(work if group else first)]
     if config_file is not None:  # the driver's --config, by name (its suffix picks the format) and text
         cfg_path = work / Path(config_file[0]).name
@@ -250,12 +251,11 @@ def connect(ray: Any, opts: RayOptions) -> bool:
 @dataclass(frozen=True)
 class RayJob:
     """One Ray task: `train` arguments (less --run-dir and --config) and the driver-side folder of
-    each run it trains, by run name; `group`: a `train --seeds` job (see `remote_run`)."""
+    each run it trains, by run name (more than one: a `train --seeds` group, see `remote_run`)."""
 
     name: str
     argv: list[str]
     run_dirs: dict[str, Path]
-    group: bool = False
 
 
 def run_on_ray(jobs: list[RayJob], config_file: tuple[str, str] | None, opts: RayOptions,
@@ -274,7 +274,7 @@ def run_on_ray(jobs: list[RayJob], config_file: tuple[str, str] | None, opts: Ra
         files = {name: read_snapshot(d) for name, d in job.run_dirs.items()}
         gen = task.options(
             num_cpus=opts.cpus_per_run, memory=int(opts.memory_per_run_gb * len(job.run_dirs) * 2**30), max_retries=0,
-        ).remote(job.name, job.argv, files, config_file, opts.sync_every_s, job.group)
+        ).remote(job.name, job.argv, files, config_file, opts.sync_every_s)
         active[gen] = job
         stats.submitted.append(job.name)
 
