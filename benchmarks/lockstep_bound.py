@@ -2,11 +2,12 @@
 
 Issue 11 asks for K seeds trained in lockstep: the K agents' networks stacked so that one batched
 kernel updates all of them, and the K twins stepped together. This script measures, in one run,
-on one torch thread at the paper's batch 32, G = 7, 256x256:
+on one torch thread at the paper's batch 32, G = 7, 256x256, for one algorithm (`--algo`, TD3 by
+default):
 
-  1. per seed, G TD3 updates of K separate single-seed agents (training.fused.FusedTD3: today's
-     cost) against the same K seeds in one stacked update (training.stacked.StackedTD3), K = 1, 2,
-     5, 10; rounds alternate between the two and each figure is the best of its rounds, so a load
+  1. per seed, G updates of K separate single-seed agents (training.fused: one seed's cost)
+     against the same K seeds in one stacked update (training.stacked.StackedTD3 / StackedSAC),
+     K = 1, 2, 5, 10; rounds alternate between the two and each figure is the best of its rounds, so a load
      that comes and goes hits both alike;
   2. one env step of the twin under random actions, and the raw MuJoCo physics it contains (the
      same number of mj_step calls on the same model): the difference is the per-poll Python of the
@@ -14,9 +15,9 @@ on one torch thread at the paper's batch 32, G = 7, 256x256:
 
 and prints the per-seed cost of one env step plus its G updates, today and in lockstep, between
 two bounds for the env: as today (nothing shared) and physics only (all of its Python shared).
-The lockstep loop itself is not built; these are the figures that decide whether it pays.
+These are the bounds; benchmarks/seeds_speed.py measures the lockstep loop itself.
 
-    .venv/bin/python benchmarks/lockstep_bound.py [--rounds 5] [--repeats 20] [--env-steps 200]
+    .venv/bin/python benchmarks/lockstep_bound.py [--algo td3|ddpg|sac] [--rounds 5] [--repeats 20] [--env-steps 200]
 
 Figures depend on the machine and its load; the ratios are measured in one run.
 """
@@ -32,16 +33,16 @@ import torch
 from training.agents import make_agent
 from training.config import TrainConfig
 from training.replay import Layout
-from training.stacked import StackedTD3
+from training.stacked import stack_class
 
 OBS_DIM, ACT_DIM, G, BATCH = 19, 9, 7, 32
 PAPER_STEPS = 60_000
 
 
-def _agents(seeds: list[int], hidden: int = 256) -> list:
+def _agents(algo: str, seeds: list[int], hidden: int = 256) -> list:
     out = []
     for seed in seeds:
-        cfg = TrainConfig(algo="td3", hidden_sizes=(hidden, hidden), seed=seed).resolved()
+        cfg = TrainConfig(algo=algo, hidden_sizes=(hidden, hidden), seed=seed).resolved()
         torch.manual_seed(seed)
         out.append(make_agent(cfg, OBS_DIM, ACT_DIM, torch.Generator().manual_seed(seed)))
     return out
@@ -53,9 +54,11 @@ def _rows(k: int) -> torch.Tensor:
     return rows
 
 
-def update_per_seed_s(k: int, rounds: int, repeats: int) -> tuple[float, float]:
+def update_per_seed_s(algo: str, k: int, rounds: int, repeats: int) -> tuple[float, float]:
     """(K separate agents, one stack of K) seconds per seed for one call of G updates: best round."""
-    separate, stacked = _agents(list(range(k))), StackedTD3(_agents(list(range(k))))
+    separate = _agents(algo, list(range(k)))
+    stacked_agents = _agents(algo, list(range(k)))
+    stacked = stack_class(stacked_agents[0])(stacked_agents)
     rows = _rows(k)
     best_sep = best_stk = float("inf")
     for _ in range(rounds):
@@ -113,6 +116,7 @@ def env_step_s(steps: int) -> tuple[float, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--algo", choices=("td3", "ddpg", "sac"), default="td3")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=20, help="G-update calls per round")
     ap.add_argument("--env-steps", type=int, default=200)
@@ -121,9 +125,9 @@ def main() -> None:
     env, physics = env_step_s(args.env_steps)
     print(f"env step (twin, random actions): {env * 1e3:.2f} ms, of which raw physics {physics * 1e3:.2f} ms "
           f"({physics / env:.0%}); the rest is the firmware emulation's and the step rule's Python")
-    rows = [(k, *update_per_seed_s(k, args.rounds, args.repeats)) for k in (1, 2, 5, 10)]
+    rows = [(k, *update_per_seed_s(args.algo, k, args.rounds, args.repeats)) for k in (1, 2, 5, 10)]
     today = rows[0][1] + env
-    print(f"today, per seed per env step: {today * 1e3:.2f} ms of one core (G = {G} updates "
+    print(f"{args.algo}, one seed alone, per env step: {today * 1e3:.2f} ms of one core (G = {G} updates "
           f"{rows[0][1] * 1e3:.2f} ms + env); a 60,000-step run: {PAPER_STEPS * today / 60:.1f} core-minutes")
     print("\n  K | G updates per seed: K agents | stacked | ratio | lockstep per seed-step, env as today .. physics only"
           " | gain over today")

@@ -65,6 +65,8 @@ def test_a_seed_in_a_group_trains_as_it_does_alone(tmp_path: Path, algo: str) ->
     s10 = json.loads((tmp_path / "seed10" / "summary.json").read_text())
     assert s10["total_steps"] == 240 and s10["gradient_updates"] == 7 * 180 and s10["seed"] == 10
     assert s10["this_session"]["steps_beside_updates"] > 0  # the group's envs stepped beside its updates
+    assert s10["this_session"]["updates_stacked"] == 7 * 180  # every update in the stack of three
+    assert json.loads((alone / "summary.json").read_text())["this_session"]["updates_stacked"] == 0
     # different seeds did different things (the comparison above is not between identical lanes)
     assert rows_without_wall(tmp_path / "seed10" / "train.csv") != rows_without_wall(tmp_path / "seed11" / "train.csv")
 

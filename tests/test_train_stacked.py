@@ -1,4 +1,4 @@
-"""K seeds' stacked TD3/DDPG updates (training.stacked) against the same K seeds updated one by one.
+"""K seeds' stacked TD3/DDPG/SAC updates (training.stacked) against the same K seeds updated one by one.
 
 A seed's result must not depend on which seeds share its stack beyond float rounding: each seed,
 updated in a stack of K, ends where its own single-seed FusedTD3 ends after the same calls (same
@@ -13,7 +13,7 @@ import torch
 
 from training.agents import make_agent
 from training.config import TrainConfig
-from training.stacked import StackedTD3
+from training.stacked import StackedSAC, StackedTD3, stack_class
 
 OBS, ACT, B, G = 19, 9, 32, 7
 HIDDEN = (64, 48)  # small and not square: a transposed or swapped layout shows
@@ -24,7 +24,10 @@ def _agents(algo: str, seeds: list[int], **kw):
     for s in seeds:
         cfg = TrainConfig(algo=algo, hidden_sizes=HIDDEN, seed=s, **kw).resolved()
         torch.manual_seed(s)  # the initial weights, as Trainer._build draws them
-        out.append(make_agent(cfg, OBS, ACT, torch.Generator().manual_seed(s)))
+        agent = make_agent(cfg, OBS, ACT, torch.Generator().manual_seed(s))
+        if algo == "sac":  # temperatures apart, as seeds are after some training (all start at 1)
+            agent.log_alpha.fill_(-0.5 * (s % 7))
+        out.append(agent)
     return out
 
 
@@ -41,18 +44,26 @@ def _state(agent) -> dict[str, torch.Tensor]:
     out = {k: s[k] for k in ("actor", "critic", "critic_target")}
     if s["actor_target"] is not None:
         out["actor_target"] = s["actor_target"]
-    for opt in ("actor_opt", "critic_opt"):
+    opts = ["actor_opt", "critic_opt"]
+    if "log_alpha" in s:  # SAC's temperature and its optimiser
+        out["log_alpha"] = s["log_alpha"]
+        opts.append("alpha_opt")
+    for opt in opts:
         out[f"{opt}.exp_avg"] = s[opt]["exp_avg"]
         out[f"{opt}.exp_avg_sq"] = s[opt]["exp_avg_sq"]
         out[f"{opt}.step"] = s[opt]["step"]
     return out
 
 
-@pytest.mark.parametrize("algo", ["td3", "ddpg"])
+def _stack(agents):
+    return stack_class(agents[0])(agents)
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
 def test_stacked_updates_equal_each_seed_alone(algo: str) -> None:
     seeds = [10, 11, 12]
     alone = _agents(algo, seeds)
-    stacked = StackedTD3(_agents(algo, seeds))
+    stacked = _stack(_agents(algo, seeds))
     for call in range(3):  # 21 updates: every phase of TD3's delayed actor and target groups
         rows = [_rows(100 * call + s) for s in seeds]
         for agent, r in zip(alone, rows):
@@ -63,11 +74,28 @@ def test_stacked_updates_equal_each_seed_alone(algo: str) -> None:
         ref, got = _state(a), _state(b)
         for key in ref:
             assert torch.allclose(got[key], ref[key], rtol=1e-4, atol=1e-6), (algo, key)
-        # the generator made the same draws (TD3's smoothing noise; DDPG draws none)
+        # the generator made the same draws (TD3's smoothing noise, SAC's actions; DDPG draws none)
         assert torch.equal(a.gen.get_state(), b.gen.get_state())
     # the updates moved the parameters: the comparison is not between two untouched copies
     fresh = _agents(algo, seeds)
     assert not torch.allclose(stacked.agents[0].critic.data, fresh[0].critic.data)
+    assert not torch.allclose(stacked.agents[0].actor.data, fresh[0].actor.data)
+    if algo == "sac":
+        assert not torch.allclose(stacked.agents[0].log_alpha, fresh[0].log_alpha)
+
+
+def test_sac_seeds_stay_apart_in_a_stack() -> None:
+    """Seed 10 in a SAC stack with 11 and 12 equals seed 10 in a stack with 20 and 21: its
+    temperature and networks see only its own rows."""
+    rows10 = [_rows(7), _rows(8)]
+    ends = []
+    for mates in ([11, 12], [20, 21]):
+        stack = StackedSAC(_agents("sac", [10, *mates]))
+        for r in rows10:
+            stack.update(torch.stack([r, _rows(50 + mates[0]), _rows(60 + mates[1])]))
+        agent = stack.to_agents()[0]
+        ends.append(torch.cat((agent.actor.data, agent.critic.data, agent.log_alpha.view(1))))
+    assert torch.allclose(ends[0], ends[1], rtol=1e-5, atol=1e-7)
 
 
 def test_seed_result_does_not_depend_on_its_stack_mates() -> None:
@@ -82,13 +110,15 @@ def test_seed_result_does_not_depend_on_its_stack_mates() -> None:
     assert torch.allclose(ends[0], ends[1], rtol=1e-5, atol=1e-7)
 
 
-def test_stacked_acting_equals_each_seed_alone() -> None:
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_stacked_acting_equals_each_seed_alone(algo: str) -> None:
     seeds = [3, 4]
-    alone, stacked = _agents("td3", seeds), StackedTD3(_agents("td3", seeds))
+    alone, stacked = _agents(algo, seeds), _stack(_agents(algo, seeds))
     obs = torch.randn(2, OBS, generator=torch.Generator().manual_seed(5))
     for explore in (False, True):
         want = torch.stack([a.act(o, explore=explore) for a, o in zip(alone, obs)])
-        assert torch.allclose(stacked.act(obs, explore=explore), want, atol=1e-6)
+        assert torch.equal(stacked.act(obs, explore=explore), want)
+    assert not torch.equal(alone[0].act(obs[0], explore=True), alone[0].act(obs[0], explore=False))
 
 
 def test_stack_refuses_what_it_cannot_stack() -> None:
@@ -96,6 +126,12 @@ def test_stack_refuses_what_it_cannot_stack() -> None:
         StackedTD3([])
     with pytest.raises(TypeError, match="FusedTD3 or FusedDDPG"):
         StackedTD3(_agents("sac", [1]))
+    with pytest.raises(TypeError, match="FusedSAC"):
+        StackedSAC(_agents("td3", [1]))
+    other_mapping = _agents("sac", [1], sac_scale_mapping="exp")
+    with pytest.raises(TypeError, match="seed by seed"):
+        StackedSAC(other_mapping)
+    assert stack_class(other_mapping[0]) is None  # the lockstep loop updates such lanes one by one
     with pytest.raises(TypeError, match="one class"):
         StackedTD3([*_agents("td3", [1]), *_agents("ddpg", [2])])
     a = _agents("td3", [1])[0]

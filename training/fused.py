@@ -301,7 +301,12 @@ class FusedAgent:
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor:
-        a = self.policy(obs.reshape(1, -1))[0]
+        return self.act_with(self.actor.p, obs, explore)
+
+    def act_with(self, actor_p: dict[str, torch.Tensor], obs: torch.Tensor, explore: bool) -> torch.Tensor:
+        """`act` with the actor parameters `actor_p` (plain layout) and this agent's generator:
+        a stack of seeds acts through it with each seed's slice (training.stacked)."""
+        a = torch.tanh(mlp_forward(self.actor_spec, actor_p, obs.reshape(1, -1))[0])[0]
         if explore:
             noise = torch.randn(self.act_dim, generator=self.gen) * self.cfg.exploration_noise
             a = (a + noise).clamp_(-1.0, 1.0)
@@ -534,11 +539,10 @@ class FusedSAC(FusedAgent):
         out, _ = mlp_forward(self.actor_spec, self.actor.p, obs)
         return torch.tanh(out[..., : self.act_dim])
 
-    @torch.no_grad()
-    def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor:
+    def act_with(self, actor_p: dict[str, torch.Tensor], obs: torch.Tensor, explore: bool) -> torch.Tensor:
+        out, _ = mlp_forward(self.actor_spec, actor_p, obs.reshape(1, -1))
         if not explore:
-            return self.policy(obs.reshape(1, -1))[0]
-        out, _ = mlp_forward(self.actor_spec, self.actor.p, obs.reshape(1, -1))
+            return torch.tanh(out[..., : self.act_dim])[0]
         a, _ = self._head(out, torch.randn(1, self.act_dim, generator=self.gen))
         return a[0]
 

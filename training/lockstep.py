@@ -10,7 +10,7 @@ Lanes start, end, evaluate and checkpoint their episodes on their own: a lane wh
 logs it, runs its evaluation episode when one is due (the other lanes wait; no updates run
 meanwhile) and starts its next episode in the next tick. What the lanes share is the work of a
 tick: their updates run as one stacked computation where the agents allow it
-(training.stacked: fused TD3 / DDPG lanes whose delayed-actor schedules are in phase; any other
+(training.stacked: fused TD3 / DDPG / SAC lanes whose update counts are in phase; any other
 agent updates lane by lane), and their envs step in one worker process, beside the updates, while
 the rows those updates read are none that this tick writes (see `_Overlap`). A lane's results do
 not depend on its companions beyond float rounding: its episodes are seeded from its own seed
@@ -65,7 +65,7 @@ class _Lane:
 
 # --- the updates of a tick: lanes grouped so that one computation serves a group ----------------------
 class _Separate:
-    """Lanes whose agents update one after the other (one lane; SAC; impl torchrl)."""
+    """Lanes whose agents update one after the other (one lane; impl torchrl; out of phase)."""
 
     def __init__(self, lanes: list[_Lane]) -> None:
         self.lanes = lanes
@@ -82,19 +82,22 @@ class _Separate:
 
 
 class _Stacked:
-    """Fused TD3 / DDPG lanes in phase: one stacked update and one stacked policy evaluation."""
+    """Fused lanes of one algorithm in phase: one stacked update and one stacked policy evaluation."""
 
     def __init__(self, lanes: list[_Lane]) -> None:
-        from training.stacked import StackedTD3
+        from training.stacked import stack_class
 
         self.lanes = lanes
-        self.stack = StackedTD3([lane.tr.agent for lane in lanes])
+        agents = [lane.tr.agent for lane in lanes]
+        self.stack = stack_class(agents[0])(agents)
 
     def act(self, obs: list[torch.Tensor]) -> list[torch.Tensor]:
         return list(self.stack.act(torch.stack(obs), explore=True).unbind(0))
 
     def update(self, rows: list[torch.Tensor]) -> None:
         self.stack.update(torch.stack(rows))
+        for lane, r in zip(self.lanes, rows):
+            lane.tr.updates_stacked += r.shape[0]
 
     def sync(self) -> None:
         """Write the stack's state back into each lane's agent (for checkpoints and evaluations)."""
@@ -102,15 +105,15 @@ class _Stacked:
 
 
 def _stack_key(lane: _Lane) -> tuple | None:
-    """Lanes with equal keys (not None) can share a stacked update: fused TD3 / DDPG with the same
-    number of updates done, so that their delayed-actor schedules and Adam step counts agree
-    (seeds started together keep equal counts; seeds resumed from checkpoints made at different
-    steps update one by one)."""
-    from training.fused import FusedTD3
+    """Lanes with equal keys (not None) can share a stacked update: fused agents of one class with
+    the same number of updates done, so that their delayed-actor schedules and Adam step counts
+    agree (seeds started together keep equal counts; seeds resumed from checkpoints made at
+    different steps update one by one)."""
+    from training.stacked import stack_class
 
     agent = lane.tr.agent
-    if not isinstance(agent, FusedTD3) or type(agent).update is not FusedTD3.update:
-        return None  # SAC, impl torchrl, or an update wrapped by a test: lane by lane
+    if stack_class(agent) is None:
+        return None  # impl torchrl, or an update wrapped by a test: lane by lane
     return (type(agent).__name__, agent.n_updates)
 
 

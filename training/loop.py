@@ -185,6 +185,7 @@ class Trainer:
         self._commit = "unknown"
         self._commits: list[str] = []  # the commit of every session that trained this run, in order
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
+        self.updates_stacked = 0  # this session's gradient updates run in a stack of seeds (training.stacked)
         self.poll_log_dir = self.paths.root / "polls"  # --log-polls: one folder per episode
         self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.lockstep)
         self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.lockstep)
@@ -452,6 +453,7 @@ class Trainer:
                 "update_threads": self.update_threads,
                 "env_beside_updates": self._overlap,
                 "steps_beside_updates": self.steps_beside_updates,
+                "updates_stacked": self.updates_stacked,
                 "seeds_in_lockstep": self.group_seeds or [self.cfg.seed],
             },
             "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,

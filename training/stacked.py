@@ -1,13 +1,15 @@
-"""K seeds' TD3 or DDPG updates as one batched computation (issue 11, part 1: the update half).
+"""K seeds' TD3, DDPG or SAC updates as one batched computation (issue 11, part 1: the update half).
 
-`StackedTD3` takes K `training.fused.FusedTD3` (or `FusedDDPG`) agents of one config, each built
-with its own seed as a single-seed run builds it, and runs their updates together: every layer of
-the K actors is one `baddbmm` over (K, in, out) weights, the K x 2 critics (K x 1 for DDPG) one
-more, and each optimiser is one fused Adam call over the K seeds' parameters side by side. The
-math is `FusedTD3._update`'s, term for term and in its order (target groups, delayed actor, soft
-updates); what differs is only that batched kernels replace the per-seed ones, so a seed's update
-equals its single-seed update to float rounding (tests/test_train_stacked.py compares them). Each
-seed's noise comes from its own agent's generator, drawn as the single-seed agent draws it.
+`StackedTD3` takes K `training.fused.FusedTD3` (or `FusedDDPG`) agents of one config, `StackedSAC`
+K `FusedSAC` agents, each built with its own seed as a single-seed run builds it, and runs their
+updates together: every layer of the K actors is one `baddbmm` over (K, in, out) weights, the
+K x 2 critics (K x 1 for DDPG) one more, and each optimiser is one fused Adam call over the K
+seeds' parameters side by side (SAC's K temperatures too). The math is the single-seed agent's
+`_update`, term for term and in its order (TD3: target groups, delayed actor, soft updates; SAC:
+the three losses at the pre-update parameters, then the three Adam steps and the soft update);
+what differs is only that batched kernels replace the per-seed ones, so a seed's update equals its
+single-seed update to float rounding (tests/test_train_stacked.py compares them). Each seed's
+noise comes from its own agent's generator, drawn as the single-seed agent draws it.
 
 Layouts (K seeds, n critics per seed, H hidden units):
   actor      W{i} (K, in_i, out_i), b{i} (K, 1, out_i)
@@ -16,8 +18,7 @@ Layouts (K seeds, n critics per seed, H hidden units):
 Seed k's slices are exactly the single-seed agent's tensors (`to_agents` writes them back), so a
 checkpoint stays one file per seed in today's format.
 
-Not here yet: SAC, and a loop that steps K envs in lockstep around these updates
-(benchmarks/lockstep_bound.py measures what this part buys).
+training.lockstep steps the K envs around these updates; benchmarks/seeds_speed.py measures them.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from typing import Any
 
 import torch
 
-from training.fused import FlatAdam, FusedTD3, _loss_grad, flush_denormals, mlp_forward
+from training.fused import FlatAdam, FusedAgent, FusedSAC, FusedTD3, _loss_grad, flush_denormals
 
 
 class _StackedParams:
@@ -93,15 +94,20 @@ def _backward(p: dict[str, torch.Tensor], g: dict[str, torch.Tensor] | None, n_l
     return torch.bmm(d, p["W0"][:, input_cols].transpose(1, 2))
 
 
-class StackedTD3:
-    """The updates of K FusedTD3 / FusedDDPG agents (same config, own seeds) in one computation."""
+class _Stack:
+    """K fused agents of one class and config, own seeds: stacked parameters, targets, optimisers,
+    and the copies between the stack and each seed's single-seed agent. Subclasses add the update."""
 
-    def __init__(self, agents: list[FusedTD3]) -> None:
+    stacks: tuple[type[FusedAgent], ...] = ()
+    what = ""
+
+    def __init__(self, agents: list[FusedAgent]) -> None:
+        name = type(self).__name__
         if not agents:
-            raise ValueError("StackedTD3 needs at least one agent")
+            raise ValueError(f"{name} needs at least one agent")
         first = agents[0]
-        if not isinstance(first, FusedTD3) or any(type(a) is not type(first) for a in agents):
-            raise TypeError("StackedTD3 stacks FusedTD3 or FusedDDPG agents, all of one class")
+        if not isinstance(first, self.stacks) or any(type(a) is not type(first) for a in agents):
+            raise TypeError(f"{name} stacks {self.what} agents, all of one class")
         mine = _settings(first.cfg)
         differ = sorted({key for a in agents[1:] for key, v in _settings(a.cfg).items() if mine.get(key) != v})
         if differ:
@@ -153,7 +159,7 @@ class StackedTD3:
         self.actor_opt.step_t.copy_(self.agents[0].actor_opt.step_t)
         self.critic_opt.step_t.copy_(self.agents[0].critic_opt.step_t)
 
-    def to_agents(self) -> list[FusedTD3]:
+    def to_agents(self) -> list[FusedAgent]:
         """Write every seed's parameters, targets, optimiser state and update count back into its
         single-seed agent (for its checkpoint, acting, or a K = 1 comparison); returns them."""
         for flat, shapes, n, get, get_shapes in self._pairs():
@@ -176,17 +182,10 @@ class StackedTD3:
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor:
-        """One action per seed, obs (K, obs_dim) -> (K, act_dim), as each seed's FusedAgent.act
-        computes it (the same kernels, so bit for bit: a seed acts as it would alone), with
-        exploration noise from the seed's own generator. One small matmul per seed and layer."""
-        out = []
-        for k, agent in enumerate(self.agents):
-            a = torch.tanh(mlp_forward(agent.actor_spec, self._actor_of(k), obs[k].reshape(1, -1))[0])[0]
-            if explore:
-                noise = torch.randn(self.act_dim, generator=agent.gen) * self.cfg.exploration_noise
-                a = (a + noise).clamp_(-1.0, 1.0)
-            out.append(a)
-        return torch.stack(out)
+        """One action per seed, obs (K, obs_dim) -> (K, act_dim): each seed's own `act_with` on its
+        slice of the stack (the same kernels, so bit for bit: a seed acts as it would alone), its
+        exploration drawn from its own generator. One small matmul per seed and layer."""
+        return torch.stack([agent.act_with(self._actor_of(k), obs[k], explore) for k, agent in enumerate(self.agents)])
 
     # --- updates --------------------------------------------------------------------------------
     @torch.no_grad()
@@ -196,6 +195,16 @@ class StackedTD3:
             raise ValueError(f"rows must hold {self.k} seeds' batches (K, G, B, W), got shape {tuple(rows.shape)}")
         with flush_denormals():
             self._update(rows)
+
+    def _update(self, rows: torch.Tensor) -> None:
+        raise NotImplementedError
+
+
+class StackedTD3(_Stack):
+    """The updates of K FusedTD3 / FusedDDPG agents (same config, own seeds) in one computation."""
+
+    stacks = (FusedTD3,)
+    what = "FusedTD3 or FusedDDPG"
 
     def _target(self, r, s2, notdone, noise) -> torch.Tensor:
         """Target values for (K, M) transitions: r, notdone (K, M, 1), s2 (K, M, obs)."""
@@ -266,6 +275,96 @@ class StackedTD3:
                 self._soft_update()
 
 
+class StackedSAC(_Stack):
+    """The updates of K FusedSAC agents (same config, own seeds) in one computation, with the K
+    temperatures as one (K,) tensor under one fused Adam call (Adam is elementwise: the same
+    steps as K scalar optimisers)."""
+
+    stacks = (FusedSAC,)
+    what = "FusedSAC"
+
+    def __init__(self, agents: list[FusedSAC]) -> None:
+        super().__init__(agents)
+        if self.agents[0]._softplus is None:
+            raise TypeError("StackedSAC differentiates the biased-softplus scale mapping by hand; "
+                            f"sac_scale_mapping {self.cfg.sac_scale_mapping!r} updates seed by seed")
+        self.log_alpha = torch.stack([a.log_alpha for a in self.agents])
+        self.log_alpha_grad = torch.zeros(self.k)
+        self.alpha_opt = FlatAdam(self.log_alpha, self.log_alpha_grad, self.cfg.alpha_lr)
+        self._load_alpha()
+
+    def _load_alpha(self) -> None:
+        for k, agent in enumerate(self.agents):
+            self.log_alpha[k] = agent.log_alpha
+            self.alpha_opt.exp_avg[k] = agent.alpha_opt.exp_avg
+            self.alpha_opt.exp_avg_sq[k] = agent.alpha_opt.exp_avg_sq
+        self.alpha_opt.step_t.copy_(self.agents[0].alpha_opt.step_t)
+
+    def to_agents(self) -> list[FusedAgent]:
+        super().to_agents()
+        for k, agent in enumerate(self.agents):
+            agent.log_alpha.copy_(self.log_alpha[k])
+            agent.alpha_opt.exp_avg.copy_(self.alpha_opt.exp_avg[k])
+            agent.alpha_opt.exp_avg_sq.copy_(self.alpha_opt.exp_avg_sq[k])
+            agent.alpha_opt.step_t.copy_(self.alpha_opt.step_t)
+        return self.agents
+
+    def _losses_grads(self, s, a, r, s2, term, eps_next, eps_actor) -> None:
+        """FusedSAC.grads for the K seeds at once: every tensor gains a leading seed axis."""
+        head = self.agents[0]  # `_head` and its backward are elementwise in the config's constants
+        k, b = s.shape[0], s.shape[1]
+        n, a_layers, c_layers = self.n, len(self.actor_sizes) - 1, len(self.critic_sizes) - 1
+        alpha = self.log_alpha.exp().view(k, 1, 1)
+        # critic target: next action from the current actor, target critics, soft value
+        z2, _ = _forward(self.actor.p, a_layers, 1, s2)
+        a2, logp2 = head._head(z2, eps_next)
+        qt, _ = _forward(self.critic.views(self.critic_target), c_layers, n, torch.cat((s2, a2), 2))
+        next_v = (qt.view(k, n, b, 1) - alpha.unsqueeze(1) * logp2.view(k, 1, b, 1)).amin(1)
+        y = torch.addcmul(r, 1.0 - term, next_v, value=self.cfg.gamma)
+        q, c_acts = _forward(self.critic.p, c_layers, n, torch.cat((s, a), 2))
+        diff = q.view(k, n, b, 1) - y.unsqueeze(1)
+        # actor: reparameterised action, both critics at their current (pre-update) values
+        z, a_acts = _forward(self.actor.p, a_layers, 1, s)
+        a_rep, logp, cache = head._head(z, eps_actor, keep=True)
+        qa, qa_acts = _forward(self.critic.p, c_layers, n, torch.cat((s, a_rep), 2))
+        qa = qa.view(k, n, b, 1)
+        _, idx = qa.min(1)
+        dqa = torch.zeros_like(qa).scatter_(1, idx.unsqueeze(1), -1.0 / b).view(k * n, b, 1)
+        da = _backward(self.critic.p, None, c_layers, n, qa_acts, dqa, input_cols=slice(self.obs_dim, None))
+        # critic gradients last: the actor's pass above reads the same (pre-update) critic weights
+        _backward(self.critic.p, self.critic.g, c_layers, n, c_acts,
+                  _loss_grad(diff, self.cfg.critic_loss, b).reshape(k * n, b, 1))
+        dz = head._head_backward(cache, da, alpha / b)
+        _backward(self.actor.p, self.actor.g, a_layers, 1, a_acts, dz)
+        # temperature: loss = mean(-log_alpha * (log_prob + target_entropy)), per seed
+        self.log_alpha_grad.copy_(-(logp + self.cfg.target_entropy).mean(1))
+
+    def _update(self, rows: torch.Tensor) -> None:
+        from training.replay import split_rows
+
+        s, a, r, s2, term = split_rows(rows, self.obs_dim, self.act_dim)  # each (K, G, B, .)
+        n_batches, b = rows.shape[1], rows.shape[2]
+        eps = torch.stack([agent._eps(n_batches, b) for agent in self.agents])  # (K, 2, G, B, A)
+        for i in range(n_batches):
+            self._losses_grads(s[:, i], a[:, i], r[:, i], s2[:, i], term[:, i], eps[:, 0, i], eps[:, 1, i])
+            self.critic_opt.step()
+            self.actor_opt.step()
+            self.alpha_opt.step()
+            self.critic_target.lerp_(self.critic.data, self.cfg.tau)
+            self.n_updates += 1
+
+
+def stack_class(agent: Any) -> type[_Stack] | None:
+    """The stack that can update `agent` with others of its kind, or None (it updates alone):
+    a fused agent whose update is its class's own (not one wrapped by a test)."""
+    for cls in (StackedTD3, StackedSAC):
+        if isinstance(agent, cls.stacks) and type(agent).update is FusedAgent.update:
+            if cls is StackedSAC and agent._softplus is None:
+                return None
+            return cls
+    return None
+
+
 def _views(flat: torch.Tensor, shapes: dict[str, tuple[int, ...]]) -> dict[str, torch.Tensor]:
     out, offset = {}, 0
     for name, shape in shapes.items():
@@ -282,4 +381,4 @@ def _settings(cfg: Any) -> dict[str, Any]:
     return values
 
 
-__all__ = ["StackedTD3"]
+__all__ = ["StackedSAC", "StackedTD3", "stack_class"]
