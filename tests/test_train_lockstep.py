@@ -99,12 +99,17 @@ def test_a_killed_group_resumes_to_the_uninterrupted_outputs(tmp_path: Path) -> 
     victims[1].start = start_and_arm  # type: ignore[method-assign]
     with pytest.raises(Killed):
         run_seeds(victims, progress=False)
-    at_kill = [ckpt.load(tmp_path / "run" / f"seed{s}", {})[0]["counters"]["episodes"] for s in seeds]
-    assert min(at_kill) >= 2  # a real resume of both seeds, not a fresh start
+    at_kill = [ckpt.load(tmp_path / "run" / f"seed{s}", {})[0]["counters"] for s in seeds]
+    assert min(c["episodes"] for c in at_kill) >= 2  # a real resume of both seeds, not a fresh start
+    # their checkpoints end episodes of other lengths: the seeds resume at different steps ...
+    assert at_kill[0]["total_steps"] != at_kill[1]["total_steps"]
     resumed = [Trainer(lane_cfg(s), tmp_path / "run" / f"seed{s}", resume=True, progress=False) for s in seeds]
     assert run_seeds(resumed, progress=False) == 0
     for s in seeds:
         _same_run(tmp_path / "ref" / f"seed{s}", tmp_path / "run" / f"seed{s}")
+        # ... and the one behind caught up, so that they updated as one stack again
+        session = json.loads((tmp_path / "run" / f"seed{s}" / "summary.json").read_text())["this_session"]
+        assert session["updates_stacked"] > 0
 
 
 def test_train_seeds_on_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

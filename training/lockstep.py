@@ -108,7 +108,7 @@ def _stack_key(lane: _Lane) -> tuple | None:
     """Lanes with equal keys (not None) can share a stacked update: fused agents of one class with
     the same number of updates done, so that their delayed-actor schedules and Adam step counts
     agree (seeds started together keep equal counts; seeds resumed from checkpoints made at
-    different steps update one by one)."""
+    different steps update one by one until `_level` has brought them level)."""
     from training.stacked import stack_class
 
     agent = lane.tr.agent
@@ -257,7 +257,7 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
     code = 0
     try:
         while True:
-            active = [lane for lane in lanes if not lane.done]
+            active = _level([lane for lane in lanes if not lane.done])
             if not active:
                 break
             for lane in active:
@@ -294,6 +294,17 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
     for tr in trainers:
         code = max(code, tr.finish(train_wall))
     return code
+
+
+def _level(lanes: list[_Lane]) -> list[_Lane]:
+    """The lanes that step this tick: those with the fewest steps. Lanes started together stay
+    level (one step each per tick). Lanes resumed from checkpoints made at different steps do not:
+    the ones ahead wait until the others have caught up, and from then on the group updates as one
+    stack (`_stack_key`) instead of lane by lane. A lane's run does not depend on when it steps."""
+    if not lanes:
+        return lanes
+    fewest = min(lane.tr.counters.total_steps for lane in lanes)
+    return [lane for lane in lanes if lane.tr.counters.total_steps == fewest]
 
 
 def _start_episode(lane: _Lane) -> None:
