@@ -1,6 +1,6 @@
 """The fused path's Adam step: the three ways torch 2.13 offers to run its fused CPU Adam kernel.
 
-training.fused.FlatAdam calls the functional `torch.optim.adam.adam(fused=True)` on one flat
+training.algorithms.fused.FlatAdam calls the functional `torch.optim.adam.adam(fused=True)` on one flat
 parameter tensor. The optimiser class `torch.optim.Adam(fused=True)` runs the same function with
 more Python around it, the private `torch._fused_adam_` is the kernel with less (all three
 bit-identical: tests/test_train_agents.py).
@@ -18,10 +18,10 @@ import time
 
 import torch
 
-import training.fused as fused
-from training.agents import make_agent
+import training.algorithms.fused as fused
+from training.algorithms.agents import make_agent
+from training.algorithms.replay import Layout
 from training.config import TrainConfig
-from training.replay import Layout
 
 
 class PublicAdam(fused.FlatAdam):

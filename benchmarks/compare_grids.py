@@ -1,7 +1,7 @@
 """Two grids (or variants of one setting) side by side, cell by cell, with how sure the difference is.
 
 For every (algorithm, task) cell present in both grid folders: the seeds, the mean and IQM of the
-final success rate with 95 % bootstrap intervals (training.stats), and the probability that a run
+final success rate with 95 % bootstrap intervals (training.reports.stats), and the probability that a run
 of grid A beats a run of grid B, P(A > B), with its 95 % stratified-bootstrap interval (0.5: no
 difference; Agarwal et al. 2021). Prints a Markdown table.
 
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from training import stats
-from training.grid import find_runs
+from training.reports import stats
+from training.reports.grid import find_runs
 
 
 def success_by_cell(grid: Path) -> dict[tuple[str, str], list[tuple[int, float]]]:

@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.env_factory import default_env_factory
-from training.grid import finished_policies
-from training.loop import KIND_TEST, episode_seed, load_agent_from_run
+from training.reports.grid import finished_policies
+from training.run.env_factory import default_env_factory
+from training.run.loop import KIND_TEST, episode_seed, load_agent_from_run
 from twin.units import angular_distance_deg
 
 

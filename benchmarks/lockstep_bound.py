@@ -5,8 +5,8 @@ kernel updates all of them, and the K twins stepped together. This script measur
 on one torch thread at the paper's batch 32, G = 7, 256x256, for one algorithm (`--algo`, TD3 by
 default):
 
-  1. per seed, G updates of K separate single-seed agents (training.fused: one seed's cost)
-     against the same K seeds in one stacked update (training.stacked.StackedTD3 / StackedSAC),
+  1. per seed, G updates of K separate single-seed agents (training.algorithms.fused: one seed's cost)
+     against the same K seeds in one stacked update (training.algorithms.stacked.StackedTD3 / StackedSAC),
      K = 1, 2, 5, 10; rounds alternate between the two and each figure is the best of its rounds, so a load
      that comes and goes hits both alike;
   2. one env step of the twin under random actions, and the raw MuJoCo physics it contains (the
@@ -30,10 +30,10 @@ import time
 import numpy as np
 import torch
 
-from training.agents import make_agent
+from training.algorithms.agents import make_agent
+from training.algorithms.replay import Layout
+from training.algorithms.stacked import stack_class
 from training.config import TrainConfig
-from training.replay import Layout
-from training.stacked import stack_class
 
 OBS_DIM, ACT_DIM, G, BATCH = 19, 9, 7, 32
 PAPER_STEPS = 60_000

@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.env_factory import default_env_factory
-from training.grid import finished_policies
-from training.loop import KIND_TEST, Trainer, load_agent_from_run
+from training.reports.grid import finished_policies
+from training.run.env_factory import default_env_factory
+from training.run.loop import KIND_TEST, Trainer, load_agent_from_run
 
 
 class NoisyPolicy:

@@ -1,6 +1,6 @@
 """Seeds x env steps per second: K seeds in lockstep against single-seed runs, on this machine.
 
-Issue 11 asks how fast K seeds train in one process (`gripper-twin train --seeds`, training.lockstep)
+Issue 11 asks how fast K seeds train in one process (`gripper-twin train --seeds`, training.run.lockstep)
 against today's way of running several seeds (`gripper-twin benchmark --jobs J`: one single-seed
 run per process, J at a time). Each configuration below trains TD3 on task 90 in the twin for
 `--steps` env steps per seed (`--exploration` of them random, no evaluations, no final test), as

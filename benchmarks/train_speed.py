@@ -1,7 +1,7 @@
 """Training speed at the paper's settings (batch 32, G = 7, 256x256 networks), per algorithm.
 
 For each algorithm, in one run of this script:
-  1. the project's loop (training.loop.Trainer, fused update path) on the MuJoCo twin: a short
+  1. the project's loop (training.run.loop.Trainer, fused update path) on the MuJoCo twin: a short
      exploration phase, then N training steps; prints gradient updates/s, env steps/s and where
      the time goes (env waited for, acting, sampling, losses, optimiser, evaluation, checkpoints,
      other); once with the env stepping beside the updates (the default) and once without, both
@@ -29,9 +29,10 @@ from pathlib import Path
 
 import torch
 
-from training.agents import make_agent
+from training.algorithms.agents import make_agent
 from training.config import TrainConfig
-from training.loop import Trainer
+from training.run.lockstep import train
+from training.run.loop import Trainer
 from training.timing import Timer
 
 PAPER_STEPS, PAPER_EXPLORATION = 60_000, 1_000
@@ -72,7 +73,7 @@ def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str,
             tr.agent.update = update  # type: ignore[method-assign]
 
         tr._build = build  # type: ignore[method-assign]
-        tr.run()
+        train(tr)
         wall = tr.train_end_time - marks["t0"]  # the training loop only, not the plots and summary after it
         n_steps = tr.counters.total_steps - marks["steps0"]
         t = tr.timer.as_dict()
@@ -103,9 +104,10 @@ def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str,
 
 def plain_torchrl_loop(algo: str, steps: int, exploration: int, threads: int, task: str) -> dict:
     """The straightforward TorchRL loop the fused path is compared with."""
-    import twin
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    import twin
 
     torch.set_num_threads(threads)
     cfg = TrainConfig(algo=algo, task=task, impl="torchrl").resolved()

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from training.config import TrainConfig
 from training.io import read_csv
-from training.loop import Trainer
+from training.run.lockstep import train
+from training.run.loop import Trainer
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -24,7 +25,7 @@ def test_noisy_test_at_sigma_zero_is_the_final_test(tmp_path: Path) -> None:
     run = tmp_path / "run"
     cfg = TrainConfig(algo="td3", total_steps=150, exploration_steps=100, hidden_sizes=(32, 32),
                       eval_every_episodes=10, checkpoint_every_episodes=1, final_test_steps=150)
-    assert Trainer(cfg, run, progress=False).run() == 0
+    assert train(Trainer(cfg, run, progress=False)) == 0
     final = read_csv(run / "final_test.csv")
     noisy = _script("noisy_test").noisy_test(run, [0.0, 0.5], episodes=len(final))
     at_zero = noisy["by_sigma"][0.0]

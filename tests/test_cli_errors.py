@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from training import checkpoint as ckpt
 from training.cli import main
 from training.config import TrainConfig
-from training.loop import identity_of
+from training.run import checkpoint as ckpt
+from training.run.loop import identity_of
 
 
 def run_cli(argv, capsys):

@@ -12,9 +12,9 @@ import pytest
 
 from hardware.backend import DynamixelBackend
 from hardware.commands import main as hw_main
+from hardware.config import BusConfig
 from hardware.operator import NoOperator
 from hardware.rigcheck import check_rig, format_rows
-from hardware.config import BusConfig
 from hardware.virtual.rig import VirtualRig
 from twin.rig import RigConfig
 

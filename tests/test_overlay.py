@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import twin
+from models import SCENE_XML
 from twin.modelgen import generate
 from twin.modelgen.params import GripperParams, ParamError
 from twin.sim.overlay import RUNTIME_KEYS, ParamOverlay
-from models import SCENE_XML
 from twin.sim.physics import VALVE_INDEX, ServoSim
 from twin.units import xl320_torque_raw_to_fraction
 

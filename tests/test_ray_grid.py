@@ -1,4 +1,4 @@
-"""The grid on Ray (training.ray_grid): snapshots shipped back, a dead worker's run resumed.
+"""The grid on Ray (training.reports.ray_grid): snapshots shipped back, a dead worker's run resumed.
 
 The cluster test starts a real two-node Ray cluster on this machine (a head and one more node,
 one CPU each: ray.cluster_utils.Cluster, Ray's own multi-node test harness) and needs the `ray`
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from training.grid import GridSpec, run_grid
 from training.io import read_csv
-from training.ray_grid import RayOptions, read_snapshot, write_snapshot
+from training.reports.grid import GridSpec, run_grid
+from training.reports.ray_grid import RayOptions, read_snapshot, write_snapshot
 
 
 def test_snapshot_round_trip_keeps_the_previous_checkpoint(tmp_path: Path) -> None:
@@ -94,7 +94,7 @@ def test_grid_on_a_two_node_ray_cluster_survives_a_killed_worker(tmp_path: Path,
     out = tmp_path / "grid"
     opts = RayOptions(address=cluster.address, cpus_per_run=1, memory_per_run_gb=0.5, sync_every_s=0.0)
     seen: dict[str, int] = {}
-    caplog.set_level(logging.WARNING, logger="training.ray_grid")
+    caplog.set_level(logging.WARNING, logger="training.reports.ray_grid")
 
     def kill_seed_1_mid_run() -> None:
         """Once seed 1 has shipped a checkpoint back, kill the Ray worker that runs it (and seed 2)."""

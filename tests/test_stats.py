@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from training import stats
+from training.reports import stats
 
 
 def test_iqm_is_the_mean_of_the_middle_half():

@@ -10,11 +10,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from training.agents import make_agent
+from training.algorithms.agents import make_agent
+from training.algorithms.fused import FusedAgent, FusedSAC, FusedTD3, flush_denormals
+from training.algorithms.replay import split_rows
+from training.algorithms.torchrl_agents import TorchRLAgent, linears
 from training.config import TrainConfig
-from training.fused import FusedAgent, FusedSAC, FusedTD3, flush_denormals
-from training.replay import split_rows
-from training.torchrl_agents import TorchRLAgent, linears
 
 OBS, ACT, B, G = 19, 9, 32, 7
 HIDDEN = (64, 48)  # small but not square: catches transposed layouts
@@ -323,7 +323,7 @@ def test_denormal_optimiser_state_leaves_parameters_unchanged(algo: str) -> None
 def test_flat_adam_is_torch_adam_fused_bit_for_bit() -> None:
     """FlatAdam calls torch's private fused kernel for speed (benchmarks/adam_speed.py); this pins
     it to the public optimiser, so a torch upgrade that changes either fails here."""
-    from training.fused import FlatAdam
+    from training.algorithms.fused import FlatAdam
 
     gen = torch.Generator().manual_seed(3)
     mine, theirs = torch.randn(5000, generator=gen), None

@@ -1,4 +1,4 @@
-"""K seeds in lockstep (`train --seeds`, training.lockstep) in the MuJoCo twin.
+"""K seeds in lockstep (`train --seeds`, training.run.lockstep) in the MuJoCo twin.
 
 A seed's results must not depend on which seeds share its process beyond float rounding. Checked
 here on whole runs: each seed of a lockstep group writes the same episodes (returns, successes,
@@ -18,12 +18,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from training import checkpoint as ckpt
 from training.cli import main
 from training.config import TrainConfig
 from training.io import read_csv
-from training.lockstep import run_seeds
-from training.loop import Trainer
+from training.run import checkpoint as ckpt
+from training.run.lockstep import run_seeds, train
+from training.run.loop import Trainer
 
 
 def lane_cfg(seed: int, **kw) -> TrainConfig:
@@ -58,7 +58,7 @@ def _same_run(a: Path, b: Path) -> None:
 @pytest.mark.parametrize("algo", ["td3", "sac"])
 def test_a_seed_in_a_group_trains_as_it_does_alone(tmp_path: Path, algo: str) -> None:
     alone = tmp_path / "alone"
-    assert Trainer(lane_cfg(11, algo=algo), alone, progress=False).run() == 0
+    assert train(Trainer(lane_cfg(11, algo=algo), alone, progress=False)) == 0
     group = [Trainer(lane_cfg(s, algo=algo), tmp_path / f"seed{s}", progress=False) for s in (10, 11, 12)]
     assert run_seeds(group, progress=False) == 0
     _same_run(alone, tmp_path / "seed11")
@@ -142,7 +142,7 @@ def _small_config(tmp_path: Path) -> Path:
 
 
 def test_the_grid_runs_seed_groups_in_lockstep(tmp_path: Path) -> None:
-    from training.grid import GridSpec, run_grid
+    from training.reports.grid import GridSpec, run_grid
 
     spec = GridSpec.parse("td3", "90", "10,11,12", steps=100, config=_small_config(tmp_path), seeds_per_job=2)
     todo = spec.runs()

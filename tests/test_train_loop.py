@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from training import checkpoint as ckpt
+from training.algorithms.replay import ReplayBuffer
 from training.config import TrainConfig
 from training.io import CsvLog, read_csv
-from training.loop import EVAL_COLUMNS, TRAIN_COLUMNS, Trainer, episode_seed
-from training.replay import ReplayBuffer
+from training.run import checkpoint as ckpt
+from training.run.lockstep import train
+from training.run.loop import EVAL_COLUMNS, TRAIN_COLUMNS, Trainer, episode_seed
 from twin.backend import Backend, RigUnavailableError, StepReport
 from twin.env import ValveRotationEnv
 from twin.episode import EpisodeConfig
@@ -212,7 +213,7 @@ def test_config_files_and_unknown_settings(tmp_path: Path) -> None:
 def test_bookkeeping_of_a_short_run(tmp_path: Path) -> None:
     cfg = small_cfg()
     tr = Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory())
-    assert tr.run() == 0
+    assert train(tr) == 0
     rows = read_csv(tmp_path / "run" / "train.csv")
     assert list(rows[0]) == list(TRAIN_COLUMNS)
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
@@ -228,15 +229,15 @@ def test_bookkeeping_of_a_short_run(tmp_path: Path) -> None:
     assert 0.0 <= summary["final_success_rate"] <= 1.0
     assert (tmp_path / "run" / "learning_curves.png").stat().st_size > 10_000
     # a finished run is not run again; an existing run needs --resume
-    assert Trainer(cfg, tmp_path / "run", resume=True, progress=False, env_factory=toy_factory()).run() == 0
+    assert train(Trainer(cfg, tmp_path / "run", resume=True, progress=False, env_factory=toy_factory())) == 0
     with pytest.raises(ValueError, match="--resume"):
-        Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory()).run()
+        train(Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory()))
 
 
 def test_a_faulted_step_is_dropped_and_the_steps_before_it_are_kept(tmp_path: Path) -> None:
     cfg = small_cfg(total_steps=100, exploration_steps=100, final_test_steps=0)
     tr = Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory(fault_steps=(25, 67)))
-    assert tr.run() == 0
+    assert train(tr) == 0
     rows = read_csv(tmp_path / "run" / "train.csv")
     faulted = [r for r in rows if r["fault"] == "1"]
     assert len(faulted) == 2 and all(r["success"] == "0" for r in faulted)
@@ -253,13 +254,13 @@ def test_rig_unavailable_saves_a_checkpoint_and_resume_continues(tmp_path: Path)
     cfg = small_cfg(total_steps=120, exploration_steps=40, final_test_steps=0)
     factory = toy_factory(unavailable_step=75)
     tr = Trainer(cfg, tmp_path / "run", progress=False, env_factory=factory)
-    assert tr.run() == 3
+    assert train(tr) == 3
     payload, _ = ckpt.load(tmp_path / "run", {})
     assert payload["counters"]["total_steps"] == 60 and payload["counters"]["episodes"] == 3
     assert payload["buffer"]["rows"].shape[0] == 60  # the episode in flight left nothing behind
     assert len(read_csv(tmp_path / "run" / "train.csv")) == 3
     tr = Trainer(cfg, tmp_path / "run", resume=True, progress=False, env_factory=toy_factory())
-    assert tr.run() == 0
+    assert train(tr) == 0
     rows = read_csv(tmp_path / "run" / "train.csv")
     assert [int(r["episode"]) for r in rows] == list(range(1, 7))
     assert int(rows[-1]["total_steps"]) == 120
@@ -268,7 +269,7 @@ def test_rig_unavailable_saves_a_checkpoint_and_resume_continues(tmp_path: Path)
 def test_evaluation_does_not_change_the_policy_or_the_training_stream(tmp_path: Path) -> None:
     cfg = small_cfg(total_steps=100, exploration_steps=40, final_test_steps=0, eval_every_episodes=100)
     tr = Trainer(cfg, tmp_path / "a", progress=False, env_factory=toy_factory())
-    tr.run()
+    train(tr)
     before = (tr.agent.policy_fingerprint(), tr.agent.gen.get_state(), tr.buffer.gen.get_state(), len(tr.buffer),
               tr.agent.n_updates, torch.get_rng_state())
     tr.env = toy_factory()(tr.cfg, None)  # run() closed its env and logs
@@ -283,7 +284,7 @@ def test_evaluation_does_not_change_the_policy_or_the_training_stream(tmp_path: 
     # and a run with evaluations trains exactly as one without them
     with_eval = Trainer(small_cfg(total_steps=100, exploration_steps=40, final_test_steps=0, eval_every_episodes=1),
                         tmp_path / "b", progress=False, env_factory=toy_factory())
-    with_eval.run()
+    train(with_eval)
     assert rows_without_wall(tmp_path / "a" / "train.csv") == rows_without_wall(tmp_path / "b" / "train.csv")
     assert torch.equal(with_eval.agent.policy_fingerprint(), tr.agent.policy_fingerprint())
     assert len(read_csv(tmp_path / "b" / "eval.csv")) == 5
@@ -297,7 +298,7 @@ class Killed(BaseException):
 def test_killed_then_resumed_equals_uninterrupted(tmp_path: Path, kill_at_update_call: int) -> None:
     cfg = small_cfg()
     ref = Trainer(cfg, tmp_path / "ref", progress=False, env_factory=toy_factory())
-    assert ref.run() == 0
+    assert train(ref) == 0
 
     victim = Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory())
     original = None
@@ -318,13 +319,13 @@ def test_killed_then_resumed_equals_uninterrupted(tmp_path: Path, kill_at_update
 
     victim._build = build_and_arm  # type: ignore[method-assign]
     with pytest.raises(Killed):
-        victim.run()
+        train(victim)
     victim.close()
     at_kill, _ = ckpt.load(tmp_path / "run", {})
     assert at_kill["counters"]["episodes"] >= 2  # a real resume, not a fresh start
     assert len(read_csv(tmp_path / "run" / "train.csv")) >= at_kill["counters"]["train_rows"]
     resumed = Trainer(cfg, tmp_path / "run", resume=True, progress=False, env_factory=toy_factory())
-    assert resumed.run() == 0
+    assert train(resumed) == 0
     for name in ("train.csv", "eval.csv", "final_test.csv"):
         assert rows_without_wall(tmp_path / "run" / name) == rows_without_wall(tmp_path / "ref" / name), name
     a, _ = ckpt.load(tmp_path / "ref", {})

@@ -16,14 +16,15 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from training import checkpoint as ckpt
+from training.algorithms.replay import ReplayBuffer
 from training.cli import main
 from training.config import TrainConfig, available_cores
-from training.grid import GridSpec, find_runs, run_grid, write_report
 from training.io import read_csv
-from training import loop as loop_module
-from training.loop import EVAL_COLUMNS, TEST_COLUMNS, TRAIN_COLUMNS, Trainer
-from training.replay import ReplayBuffer
+from training.reports.grid import GridSpec, find_runs, run_grid, write_report
+from training.run import checkpoint as ckpt
+from training.run import loop as loop_module
+from training.run.lockstep import train
+from training.run.loop import EVAL_COLUMNS, TEST_COLUMNS, TRAIN_COLUMNS, Trainer
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -42,14 +43,14 @@ def rows_without_wall(path: Path) -> list[dict[str, str]]:
 @pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
 def test_each_algorithm_trains_in_sim_and_writes_every_output(tmp_path: Path, algo: str) -> None:
     run = tmp_path / algo
-    assert Trainer(sim_cfg(algo), run, progress=False).run() == 0
+    assert train(Trainer(sim_cfg(algo), run, progress=False)) == 0
     for name in ("config.json", "train.csv", "eval.csv", "final_test.csv", "summary.json", "learning_curves.png",
                  ckpt.CHECKPOINT_NAME, ckpt.PREVIOUS_NAME):
         assert (run / name).is_file(), name
-    train, evals, test = read_csv(run / "train.csv"), read_csv(run / "eval.csv"), read_csv(run / "final_test.csv")
-    assert list(train[0]) == list(TRAIN_COLUMNS) and list(evals[0]) == list(EVAL_COLUMNS)
+    trains, evals, test = read_csv(run / "train.csv"), read_csv(run / "eval.csv"), read_csv(run / "final_test.csv")
+    assert list(trains[0]) == list(TRAIN_COLUMNS) and list(evals[0]) == list(EVAL_COLUMNS)
     assert list(test[0]) == list(TEST_COLUMNS) and len(test) == 1
-    assert int(train[-1]["total_steps"]) == 200 and len(evals) == len(train) // 2
+    assert int(trains[-1]["total_steps"]) == 200 and len(evals) == len(trains) // 2
     for r in evals:
         assert abs(float(r["mean_reward"]) * int(r["length"]) - float(r["return"])) < 1e-3
     cfg = json.loads((run / "config.json").read_text())["config"]
@@ -110,7 +111,7 @@ class Killed(BaseException):
 
 def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkeypatch) -> None:
     cfg = sim_cfg(total_steps=260, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50)
-    assert Trainer(cfg, tmp_path / "ref", progress=False).run() == 0
+    assert train(Trainer(cfg, tmp_path / "ref", progress=False)) == 0
     monkeypatch.setattr(loop_module, "git_commit", lambda path: "aaaa")  # the first session's code
     victim = Trainer(cfg, tmp_path / "run", progress=False)
     calls = [0]
@@ -132,10 +133,10 @@ def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkey
 
     victim._build = build
     with pytest.raises(Killed):
-        victim.run()
+        train(victim)
     victim.close()
     monkeypatch.setattr(loop_module, "git_commit", lambda path: "bbbb")  # resumed on newer code
-    assert Trainer(cfg, tmp_path / "run", resume=True, progress=False).run() == 0
+    assert train(Trainer(cfg, tmp_path / "run", resume=True, progress=False)) == 0
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["git_commit"] == "bbbb" and summary["git_commits"] == ["aaaa", "bbbb"]  # both sessions named
     for name in ("train.csv", "eval.csv", "final_test.csv"):
@@ -174,7 +175,7 @@ def test_env_beside_the_updates_computes_what_the_serial_loop_does(tmp_path: Pat
     runs = {}
     for name, overlap in (("serial", False), ("beside", True)):
         tr = Trainer(dataclasses.replace(cfg, overlap_env=overlap), tmp_path / name, progress=False)
-        assert tr.run() == 0
+        assert train(tr) == 0
         runs[name] = tmp_path / name
     for name in ("train.csv", "eval.csv", "final_test.csv"):
         assert rows_without_wall(runs["beside"] / name) == rows_without_wall(runs["serial"] / name), name
@@ -196,7 +197,7 @@ def test_env_beside_the_updates_computes_what_the_serial_loop_does(tmp_path: Pat
 
 
 def test_env_worker_reports_errors_and_its_death_clearly(tmp_path: Path) -> None:
-    from training.env_worker import EnvProcess, EnvWorkerError
+    from training.run.env_worker import EnvProcess, EnvWorkerError
 
     env = EnvProcess(TrainConfig(task="90").resolved())
     try:
@@ -219,7 +220,7 @@ def test_env_worker_exits_when_its_trainer_is_killed() -> None:
     """SIGKILL leaves no orphan: the worker sees its socket close and exits."""
     code = ("import sys, time\n"
             "from training.config import TrainConfig\n"
-            "from training.env_worker import EnvProcess\n"
+            "from training.run.env_worker import EnvProcess\n"
             "env = EnvProcess(TrainConfig().resolved())\n"
             "print(env._proc.pid, flush=True)\n"
             "time.sleep(600)\n")

@@ -1,4 +1,4 @@
-"""K seeds' stacked TD3/DDPG/SAC updates (training.stacked) against the same K seeds updated one by one.
+"""K seeds' stacked TD3/DDPG/SAC updates (training.algorithms.stacked) against the same K seeds updated one by one.
 
 A seed's result must not depend on which seeds share its stack beyond float rounding: each seed,
 updated in a stack of K, ends where its own single-seed FusedTD3 ends after the same calls (same
@@ -11,9 +11,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from training.agents import make_agent
+from training.algorithms.agents import make_agent
+from training.algorithms.stacked import StackedSAC, StackedTD3, stack_class
 from training.config import TrainConfig
-from training.stacked import StackedSAC, StackedTD3, stack_class
 
 OBS, ACT, B, G = 19, 9, 32, 7
 HIDDEN = (64, 48)  # small and not square: a transposed or swapped layout shows
@@ -84,29 +84,19 @@ def test_stacked_updates_equal_each_seed_alone(algo: str) -> None:
         assert not torch.allclose(stacked.agents[0].log_alpha, fresh[0].log_alpha)
 
 
-def test_sac_seeds_stay_apart_in_a_stack() -> None:
-    """Seed 10 in a SAC stack with 11 and 12 equals seed 10 in a stack with 20 and 21: its
-    temperature and networks see only its own rows."""
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_seed_result_does_not_depend_on_its_stack_mates(algo: str) -> None:
+    """Seed 10 in a stack with 11 and 12 equals seed 10 in a stack with 20 and 21: its networks
+    (and SAC's temperature) see only its own rows."""
     rows10 = [_rows(7), _rows(8)]
     ends = []
     for mates in ([11, 12], [20, 21]):
-        stack = StackedSAC(_agents("sac", [10, *mates]))
+        stack = _stack(_agents(algo, [10, *mates]))
         for r in rows10:
             stack.update(torch.stack([r, _rows(50 + mates[0]), _rows(60 + mates[1])]))
         agent = stack.to_agents()[0]
-        ends.append(torch.cat((agent.actor.data, agent.critic.data, agent.log_alpha.view(1))))
-    assert torch.allclose(ends[0], ends[1], rtol=1e-5, atol=1e-7)
-
-
-def test_seed_result_does_not_depend_on_its_stack_mates() -> None:
-    """Seed 10 in a stack with 11 and 12 equals seed 10 in a stack with 20 and 21."""
-    rows10 = [_rows(7), _rows(8)]
-    ends = []
-    for mates in ([11, 12], [20, 21]):
-        stack = StackedTD3(_agents("td3", [10, *mates]))
-        for r in rows10:
-            stack.update(torch.stack([r, _rows(50 + mates[0]), _rows(60 + mates[1])]))
-        ends.append(stack.to_agents()[0].actor.data.clone())
+        alpha = [agent.log_alpha.view(1)] if algo == "sac" else []
+        ends.append(torch.cat((agent.actor.data, agent.critic.data, *alpha)))
     assert torch.allclose(ends[0], ends[1], rtol=1e-5, atol=1e-7)
 
 

@@ -199,7 +199,8 @@ def default_run_dir(cfg: TrainConfig) -> Path:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from training.loop import Trainer
+    from training.run.lockstep import train
+    from training.run.loop import Trainer
 
     if args.seeds is not None:
         return _train_seeds(args)
@@ -236,7 +237,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"training {cfg.algo.upper()} on task {cfg.task} ({cfg.backend}), {cfg.total_steps} steps, "
           f"seed {cfg.seed} -> {run_dir}", file=sys.stderr)
     trainer = Trainer(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
-    code = trainer.run()
+    code = train(trainer)
     if code == 0 and trainer.final is not None:
         rate = trainer.final.get("success_rate")
         from training.paper import paper_success
@@ -251,12 +252,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _train_seeds(args: argparse.Namespace) -> int:
-    """`train --seeds`: the seeds in lockstep (training.lockstep), a run folder each."""
+    """`train --seeds`: the seeds in lockstep (training.run.lockstep), a run folder each."""
     import dataclasses
 
-    from training.grid import run_name
-    from training.lockstep import run_seeds
-    from training.loop import Trainer
+    from training.reports.grid import run_name
+    from training.run.lockstep import run_seeds
+    from training.run.loop import Trainer
 
     base = config_from_args(args)
     root = args.run_dir or Path("runs")
@@ -278,7 +279,7 @@ def _train_seeds(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from training.evaluate import evaluate_run
+    from training.run.evaluate import evaluate_run
     from twin.backend import RigUnavailableError
 
     try:
@@ -295,19 +296,19 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
-    from training.grid import GridSpec, run_grid
+    from training.reports.grid import GridSpec, run_grid
 
     spec = GridSpec.parse(args.algos, args.tasks, args.seeds, steps=args.steps, backend=args.backend,
                           config=args.config, seeds_per_job=args.seeds_per_job)
     ray_options = None
     if args.executor == "ray":
-        from training.ray_grid import RayOptions
+        from training.reports.ray_grid import RayOptions
 
         ray_options = RayOptions(address=args.address, cpus_per_run=args.cpus_per_run,
                                  memory_per_run_gb=args.memory_per_run_gb, sync_every_s=args.sync_every_s)
         ray_options.check()
         if args.address not in (None, "auto") and not args.report_only:
-            from training.ray_grid import check_reachable
+            from training.reports.ray_grid import check_reachable
 
             check_reachable(args.address)  # before any run is listed as started
     elif args.address is not None:
@@ -317,8 +318,9 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from training.grid import find_runs
-    from training.plots import load_curves, plot_compare
+    from training.reports.grid import find_runs
+    from training.reports.plots import plot_compare
+    from training.run.curves import load_curves
 
     curves = []
     for path in args.runs:

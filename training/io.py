@@ -10,8 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-
-# The columns of a run's logs (training.loop writes them; plots, grid and compare read them).
+# The columns of a run's logs (training.run.loop writes them; plots, grid and compare read them).
 TRAIN_COLUMNS = ("episode", "total_steps", "return", "success", "length", "wall_s", "fault")
 EVAL_COLUMNS = ("episode", "total_steps", "mean_reward", "return", "success", "length", "fault")
 TEST_COLUMNS = ("test_episode", "return", "success", "length", "fault", "final_error_deg")

@@ -65,7 +65,7 @@ class Backend(abc.ABC):
     rig: RigConfig
     # Whether `move_joints` can report a fault (StepReport.fault). The real rig can; the sim's servo
     # I/O is in memory and cannot. The training loop runs a step concurrently with the updates only
-    # where a step cannot fault (training.loop), since a faulted step must not be followed by updates.
+    # where a step cannot fault (training.run.loop), since a faulted step must not be followed by updates.
     steps_may_fault: bool = True
     # Whether the backend simulates the rig (and so takes a parameter overlay, twin.sim.overlay).
     simulates: bool = False

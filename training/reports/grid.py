@@ -134,7 +134,7 @@ def _command(spec: GridSpec, algo: str, task: str, seeds: tuple[int, ...], out: 
 def run_grid(spec: GridSpec, out: Path, jobs: int | None = None, report_only: bool = False,
              executor: str = "local", ray_options: Any = None) -> int:
     """Run the grid's unfinished runs (`executor` "local": J processes here; "ray": Ray tasks, see
-    training.ray_grid), then write its table and figures."""
+    training.reports.ray_grid), then write its table and figures."""
     if executor not in ("local", "ray"):
         raise ValueError(f"unknown --executor {executor!r}; valid: local, ray")
     out = Path(out)
@@ -202,7 +202,7 @@ def _report_and_exit_code(spec: GridSpec, out: Path, failed: list[str]) -> int:
 def _run_grid_ray(spec: GridSpec, out: Path, todo: list[tuple[str, str, int]], opts: Any) -> int:
     from tqdm import tqdm
 
-    from training.ray_grid import RayJob, RayOptions, run_on_ray
+    from training.reports.ray_grid import RayJob, RayOptions, run_on_ray
 
     opts = opts or RayOptions()
     config_file = (spec.config.name, Path(spec.config).read_text()) if spec.config is not None else None
@@ -266,9 +266,10 @@ def collect(spec: GridSpec, out: Path) -> dict[tuple[str, str], list[tuple[int, 
 def write_report(spec: GridSpec, out: Path) -> None:
     """success_table.md/.csv (per cell: mean, IQM, 95 % bootstrap interval, seeds, the paper's
     value; per algorithm over the tasks: IQM with a stratified-bootstrap interval; probability of
-    improvement between algorithms), learning curves and a performance profile (training.stats)."""
-    from training import stats
-    from training.plots import load_curves, plot_grid, plot_profiles
+    improvement between algorithms), learning curves and a performance profile (training.reports.stats)."""
+    from training.reports import stats
+    from training.reports.plots import plot_grid, plot_profiles
+    from training.run.curves import load_curves
 
     results = collect(spec, out)
     algos = [a for a in ALGO_ORDER if a in spec.algos]

@@ -1,6 +1,6 @@
 """The reference update path: TorchRL's TD3Loss, DDPGLoss and SACLoss, torch.optim.Adam and SoftUpdate.
 
-This is the definition the fused path (training/fused.py) is tested against, and `impl = "torchrl"`
+This is the definition the fused path (training/algorithms/fused.py) is tested against, and `impl = "torchrl"`
 trains with it directly (slower: ~2.5-4x, see benchmarks/train_speed.py). Networks are built from
 nn.Linear in the order actor, critic 1, critic 2, so that from the same global seed both paths start
 from the same weights.
@@ -19,8 +19,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import DDPGLoss, SACLoss, SoftUpdate, TD3Loss, ValueEstimators
 
-from training.fused import MLPSpec
-from training.replay import split_rows
+from training.algorithms.fused import MLPSpec
+from training.algorithms.replay import split_rows
 from training.timing import Timer
 
 
@@ -66,7 +66,7 @@ def copy_linears_into_plain(layers: list[nn.Linear], p: dict[str, torch.Tensor])
 
 
 class TorchRLAgent:
-    """Same interface as training.fused.FusedAgent, computed by TorchRL's loss modules."""
+    """Same interface as training.algorithms.fused.FusedAgent, computed by TorchRL's loss modules."""
 
     def __init__(self, cfg: Any, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
         self.cfg, self.algo = cfg, cfg.algo
@@ -158,7 +158,7 @@ class TorchRLAgent:
     @torch.no_grad()
     def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor:
         if self.algo == "sac" and explore:
-            from training.fused import _safetanh
+            from training.algorithms.fused import _safetanh
 
             td = TensorDict({"observation": obs.reshape(1, -1)}, [1])
             with self.loss.actor_network_params.to_module(self.actor):

@@ -43,9 +43,9 @@ def make_agent(cfg: TrainConfig, obs_dim: int, act_dim: int, generator: torch.Ge
     if generator is None:
         generator = torch.Generator().manual_seed(int(cfg.seed))
     if cfg.impl == "torchrl":
-        from training.torchrl_agents import TorchRLAgent
+        from training.algorithms.torchrl_agents import TorchRLAgent
 
         return TorchRLAgent(cfg, obs_dim, act_dim, generator)
-    from training.fused import FUSED_AGENTS
+    from training.algorithms.fused import FUSED_AGENTS
 
     return FUSED_AGENTS[cfg.algo](cfg, obs_dim, act_dim, generator)

@@ -1,7 +1,7 @@
 """One training run: its folder, config, agent, replay buffer, logs, checkpoints and summary.
 
 `Trainer` holds a run and everything around its training loop; the loop itself, for one seed or
-several in lockstep, is training.lockstep's (act, step, store, G updates per env step, after the
+several in lockstep, is training.run.lockstep's (act, step, store, G updates per env step, after the
 1000 random exploration steps; the env beside the updates where that computes the same). Every
 10 training episodes one 50-step evaluation episode with the frozen deterministic policy
 (`evaluate_now`); a checkpoint every few episodes and at the end; a final test of 1000 steps
@@ -34,10 +34,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from training import checkpoint as ckpt
-from training.agents import Agent, make_agent
+from training.algorithms.agents import Agent, make_agent
+from training.algorithms.replay import ReplayBuffer
 from training.config import TrainConfig, available_cores
-from training.env_factory import default_env_factory
 from training.io import (
     EVAL_COLUMNS,
     TEST_COLUMNS,
@@ -47,7 +46,8 @@ from training.io import (
     prepare_output_dir,
     read_csv,
 )
-from training.replay import ReplayBuffer
+from training.run import checkpoint as ckpt
+from training.run.env_factory import default_env_factory
 from training.timing import Timer
 from twin.units import angular_distance_deg
 
@@ -168,7 +168,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
                  env_factory: Callable[[TrainConfig, Path | None], Any] | None = None) -> None:
         """`env_factory`: builds the env in this process instead of the default (the run's own env,
-        in a worker process in sim). training.lockstep sets `lane_env` for a seed of a group."""
+        in a worker process in sim). training.run.lockstep sets `lane_env` for a seed of a group."""
         self.cfg = cfg.resolved()
         self.paths = RunPaths(Path(run_dir))
         self.resume = resume
@@ -185,10 +185,10 @@ class Trainer:
         self._commit = "unknown"
         self._commits: list[str] = []  # the commit of every session that trained this run, in order
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
-        self.updates_stacked = 0  # this session's gradient updates run in a stack of seeds (training.stacked)
+        self.updates_stacked = 0  # this session's gradient updates run in a stack of seeds (training.algorithms.stacked)
         self.poll_log_dir = self.paths.root / "polls"  # --log-polls: one folder per episode
-        self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.lockstep)
-        self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.lockstep)
+        self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.run.lockstep)
+        self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.run.lockstep)
         self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin
 
     # --- set-up -------------------------------------------------------------------------------
@@ -248,7 +248,7 @@ class Trainer:
             self.eval_log.truncate_to(0)
 
     def _make_env(self) -> tuple[Any, bool]:
-        """The env, and whether its steps run beside the updates (training.env_worker): asked for
+        """The env, and whether its steps run beside the updates (training.run.env_worker): asked for
         (overlap_env), a second core to run on, the run's own env (the default factory) and a
         backend whose steps cannot fault, since a faulted step is followed by no updates and that is
         only known once it has ended."""
@@ -261,7 +261,7 @@ class Trainer:
             from twin.backend import load_backend_class
 
             if not load_backend_class(cfg.backend).steps_may_fault:
-                from training.env_worker import EnvProcess
+                from training.run.env_worker import EnvProcess
 
                 return EnvProcess(cfg), True
             log.info("env steps and updates run one after the other: the %s backend's steps can fault",
@@ -315,7 +315,7 @@ class Trainer:
 
     def run_episode(self, kind: int, index: int, explore: bool = False) -> EpisodeResult:
         """One episode without learning (an evaluation or a test): act, step, until it ends. The
-        training episodes are training.lockstep's, which steps every seed of a run together."""
+        training episodes are training.run.lockstep's, which steps every seed of a run together."""
         cfg, agent, timer = self.cfg, self.agent, self.timer
         res = EpisodeResult()
         t0 = timer.now()
@@ -376,13 +376,6 @@ class Trainer:
         return run_test(self, n, self.paths.test_csv)
 
     # --- the run ------------------------------------------------------------------------------
-    def run(self) -> int:
-        """Train (or resume) this run to its total steps, then its final test, summary and plot:
-        training.lockstep's loop with this run as its one seed. 0, or EXIT_RIG_UNAVAILABLE."""
-        from training.lockstep import run_seeds
-
-        return run_seeds([self], progress=self.progress)
-
     def start(self) -> bool:
         """Resume checks and set-up; False (and closed) when the run has finished already."""
         payload = self._prepare_dir()
@@ -408,7 +401,7 @@ class Trainer:
             return self._stop_for_rig(exc, None)
         c.wall_s = time.perf_counter() - wall0
         self._write_summary(train_wall_s, steps_done, updates_done)
-        from training.plots import plot_run
+        from training.run.curves import plot_run
 
         plot_run(self.paths.root)
         self.close()

@@ -1,6 +1,6 @@
 """The training loop, for one seed or K seeds in lockstep (`gripper-twin train --seeds 10,11,12`).
 
-Each seed is a lane: a `training.loop.Trainer` with its own run folder, config, replay buffer,
+Each seed is a lane: a `training.run.loop.Trainer` with its own run folder, config, replay buffer,
 agent, generators, logs and checkpoints, in the single-seed format. Every tick, each lane that is
 still training makes one environment step, in the TD3 reference's order:
 
@@ -10,7 +10,7 @@ Lanes start, end, evaluate and checkpoint their episodes on their own: a lane wh
 logs it, runs its evaluation episode when one is due (the other lanes wait; no updates run
 meanwhile) and starts its next episode in the next tick. What the lanes share is the work of a
 tick: their updates run as one stacked computation where the agents allow it
-(training.stacked: fused TD3 / DDPG / SAC lanes whose update counts are in phase; any other
+(training.algorithms.stacked: fused TD3 / DDPG / SAC lanes whose update counts are in phase; any other
 agent updates lane by lane), and their envs step in one worker process, beside the updates, while
 the rows those updates read are none that this tick writes (see `_Overlap`). A lane's results do
 not depend on its companions beyond float rounding: its episodes are seeded from its own seed
@@ -39,7 +39,7 @@ from typing import Any
 
 import torch
 
-from training.loop import KIND_TRAIN, EpisodeResult, Trainer
+from training.run.loop import EXIT_RIG_UNAVAILABLE, KIND_TRAIN, EpisodeResult, Trainer
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +85,7 @@ class _Stacked:
     """Fused lanes of one algorithm in phase: one stacked update and one stacked policy evaluation."""
 
     def __init__(self, lanes: list[_Lane]) -> None:
-        from training.stacked import stack_class
+        from training.algorithms.stacked import stack_class
 
         self.lanes = lanes
         agents = [lane.tr.agent for lane in lanes]
@@ -109,7 +109,7 @@ def _stack_key(lane: _Lane) -> tuple | None:
     the same number of updates done, so that their delayed-actor schedules and Adam step counts
     agree (seeds started together keep equal counts; seeds resumed from checkpoints made at
     different steps update one by one until `_level` has brought them level)."""
-    from training.stacked import stack_class
+    from training.algorithms.stacked import stack_class
 
     agent = lane.tr.agent
     if stack_class(agent) is None:
@@ -448,18 +448,22 @@ def _postfix(trainers: list[Trainer], steps: int, seconds: float) -> dict[str, A
     }
 
 
+def train(trainer: Trainer) -> int:
+    """Train (or resume) one run to its total steps, then its final test, summary and plot: the
+    loop with this run as its one seed. 0, or EXIT_RIG_UNAVAILABLE."""
+    return run_seeds([trainer], progress=trainer.progress)
+
+
 def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
     """Start every run of `trainers` (resume checks, set-up), then train the unfinished ones
     together. One trainer: its own env (a worker process in sim, the rig in this process);
     several: one env worker process with a lane per seed."""
-    from training.loop import EXIT_RIG_UNAVAILABLE
-
     worker = None
     for tr in trainers:
         tr.group_seeds = [t.cfg.seed for t in trainers]
     if len(trainers) > 1:
         _check_group(trainers)
-        from training.env_worker import EnvProcess
+        from training.run.env_worker import EnvProcess
 
         worker = EnvProcess([tr.cfg for tr in trainers])
         for k, tr in enumerate(trainers):

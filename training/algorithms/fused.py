@@ -256,7 +256,7 @@ class FusedAgent:
     """Common parts: networks, target copies, optimisers, acting, checkpoints.
 
     `update(rows)` takes G batches at once, rows (G, B, W) in the replay buffer's layout
-    (see training.replay.Layout) and runs G gradient updates in sequence.
+    (see training.algorithms.replay.Layout) and runs G gradient updates in sequence.
     """
 
     algo = "base"
@@ -305,7 +305,7 @@ class FusedAgent:
 
     def act_with(self, actor_p: dict[str, torch.Tensor], obs: torch.Tensor, explore: bool) -> torch.Tensor:
         """`act` with the actor parameters `actor_p` (plain layout) and this agent's generator:
-        a stack of seeds acts through it with each seed's slice (training.stacked)."""
+        a stack of seeds acts through it with each seed's slice (training.algorithms.stacked)."""
         a = torch.tanh(mlp_forward(self.actor_spec, actor_p, obs.reshape(1, -1))[0])[0]
         if explore:
             noise = torch.randn(self.act_dim, generator=self.gen) * self.cfg.exploration_noise
@@ -592,7 +592,7 @@ class FusedSAC(FusedAgent):
         return torch.randn(2, g, b, self.act_dim, generator=self.gen)
 
     def _update(self, rows: torch.Tensor) -> None:
-        from training.replay import split_rows
+        from training.algorithms.replay import split_rows
 
         s, a, r, s2, term = split_rows(rows, self.obs_dim, self.act_dim)
         n_batches, b = rows.shape[0], rows.shape[1]

@@ -1,7 +1,7 @@
 """`gripper-twin benchmark --executor ray`: the grid's runs as Ray tasks on a cluster.
 
 Each job is one Ray task: one run (algorithm, task, seed), or with `--seeds-per-job K` up to K
-seeds of one cell trained in lockstep by one `train --seeds` process (training.lockstep). It asks
+seeds of one cell trained in lockstep by one `train --seeds` process (training.run.lockstep). It asks
 for `cpus_per_run` CPUs (a group needs no more: one update thread and one env worker whatever
 K) and `memory_per_run_gb` of memory per seed. The task is a streaming generator (Ray's remote
 generators): it unpacks what the driver holds of its runs into a folder of its own on whatever
@@ -64,7 +64,7 @@ class RayOptions:
     HOST:PORT joins a running cluster (`ray start --head` on the head node)."""
 
     address: str | None = None
-    cpus_per_run: int = 2  # the env worker and the updates (training.loop: the env beside the updates); per job
+    cpus_per_run: int = 2  # the env worker and the updates (training.run.loop: the env beside the updates); per job
     memory_per_run_gb: float = 2.0  # per seed: a 60,000-step run peaks near 1 GiB (buffer, torch, MuJoCo)
     sync_every_s: float = 60.0  # ship a new checkpoint back at most this often (14-15 MB at the end of a 60,000-step run)
     max_restarts: int = 3  # per run, after a worker died
@@ -121,8 +121,8 @@ def read_snapshot(run_dir: Path, final: bool = False) -> dict[str, bytes]:
 
 def write_snapshot(run_dir: Path, files: dict[str, bytes]) -> None:
     """Write a snapshot into the driver's run folder: each file atomically, the logs first and the
-    checkpoint last (the one it replaces is kept as checkpoint.prev.pt, as training.checkpoint does)."""
-    from training import checkpoint as ckpt
+    checkpoint last (the one it replaces is kept as checkpoint.prev.pt, as training.run.checkpoint does)."""
+    from training.run import checkpoint as ckpt
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -163,7 +163,7 @@ def remote_run(job: str, argv: list[str], files: dict[str, dict[str, bytes]], co
     for name, snap in files.items():
         write_snapshot(run_dirs[name], snap)
     first = run_dirs[next(iter(files))]
-    group = len(files) > 1  # a `train --seeds` job (training.grid.job_args)
+    group = len(files) > 1  # a `train --seeds` job (training.reports.grid.job_args)
     cmd = [sys.executable, "-m", "training.cli", "train", *argv, "--run-dir", str(work if group else first)]
     if config_file is not None:  # the driver's --config, by name (its suffix picks the format) and text
         cfg_path = work / Path(config_file[0]).name
@@ -201,7 +201,7 @@ def remote_run(job: str, argv: list[str], files: dict[str, dict[str, bytes]], co
 
 
 def _project_version() -> str:
-    from training.loop import package_versions
+    from training.run.loop import package_versions
 
     return package_versions()["gripper-twin"]
 

@@ -8,8 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from training.io import atomic_write_text
-from training.env_factory import default_env_factory
-from training.loop import KIND_TEST, Trainer, load_agent_from_run, run_test
+from training.run.env_factory import default_env_factory
+from training.run.loop import KIND_TEST, Trainer, load_agent_from_run, run_test
 
 
 def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, seed: int | None = None,

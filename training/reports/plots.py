@@ -1,131 +1,22 @@
-"""Figures: a run's learning curves (the paper's three views), grid panels and run comparisons.
-
-The paper's views: training reward (per training episode), success rate, evaluation reward (mean
-reward per step of each evaluation episode). Raw values are drawn faintly, rolling means boldly.
+"""Figures over many runs: grid panels with interval bands, performance profiles, run comparisons,
+in the paper's three views (training reward, success rate, evaluation reward; training.run.curves
+reads a run's logs and draws one run's figure).
 """
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from training.io import EVAL_COLUMNS, TRAIN_COLUMNS, read_csv
-
-log = logging.getLogger(__name__)
+from training.run.curves import Curves, pyplot, rolling_mean
 
 VIEWS = (
     ("train_return", "training reward (episode return)"),
     ("success", "success rate (training episodes)"),
     ("eval_reward", "evaluation reward (mean per step)"),
 )
-
-
-@dataclass
-class Curves:
-    label: str
-    train_steps: np.ndarray
-    train_return: np.ndarray
-    train_success: np.ndarray
-    eval_steps: np.ndarray
-    eval_reward: np.ndarray
-    eval_success: np.ndarray
-    meta: dict
-
-
-def rolling_mean(x: np.ndarray, window: int) -> np.ndarray:
-    """Trailing mean over up to `window` values (shorter at the start), same length as x."""
-    x = np.asarray(x, dtype=float)
-    if x.size == 0:
-        return x
-    c = np.cumsum(np.insert(x, 0, 0.0))
-    idx = np.arange(1, x.size + 1)
-    lo = np.maximum(0, idx - window)
-    return (c[idx] - c[lo]) / (idx - lo)
-
-
-def load_curves(run_dir: Path, label: str | None = None) -> Curves:
-    import json
-
-    run_dir = Path(run_dir)
-    rows = {}
-    for name, columns in (("train.csv", TRAIN_COLUMNS), ("eval.csv", EVAL_COLUMNS)):
-        path = run_dir / name
-        if path.exists():
-            header = path.read_text(encoding="utf-8", errors="replace").partition("\n")[0].strip()
-            if header.split(",") != list(columns):
-                raise ValueError(f"{path} is not a gripper-twin {name} (columns {header!r}, expected "
-                                 f"{','.join(columns)!r}): pass run folders that `gripper-twin train` wrote")
-        rows[name] = [r for r in read_csv(path) if r.get("fault", "0") != "1"]
-    train, ev = rows["train.csv"], rows["eval.csv"]
-    meta = {}
-    cfg_path = run_dir / "config.json"
-    if cfg_path.exists():
-        meta = json.loads(cfg_path.read_text()).get("config", {})
-    if label is None:
-        twin = (" +params" if meta.get("params") else "") + (" +randomized" if meta.get("randomize") else "")
-        label = (f"{run_dir.name}: {meta.get('backend', '?')}{twin} {meta.get('algo', '?').upper()} "
-                 f"{meta.get('task', '?')} s{meta.get('seed', '?')}")
-    f = lambda rows, k: np.array([float(r[k]) for r in rows], dtype=float)  # noqa: E731
-    return Curves(label, f(train, "total_steps"), f(train, "return"), f(train, "success"),
-                  f(ev, "total_steps"), f(ev, "mean_reward"), f(ev, "success"), meta)
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plot_run(run_dir: Path, window: int | None = None) -> Path:
-    """learning_curves.png of one run."""
-    run_dir = Path(run_dir)
-    c = load_curves(run_dir)
-    window = window or int(c.meta.get("rolling_window_episodes", 20))
-    eval_window = max(1, window // 4)
-    plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
-    k = 1e3
-    ax = axes[0]
-    ax.plot(c.train_steps / k, c.train_return, color="tab:blue", alpha=0.2, lw=0.8, label="per episode")
-    ax.plot(c.train_steps / k, rolling_mean(c.train_return, window), color="tab:blue", lw=2,
-            label=f"rolling mean ({window} episodes)")
-    ax.set_title("Training reward")
-    ax.set_ylabel("episode return")
-    ax = axes[1]
-    ax.plot(c.train_steps / k, rolling_mean(c.train_success, window), color="tab:green", lw=2,
-            label=f"training, rolling mean ({window})")
-    if c.eval_steps.size:
-        ax.plot(c.eval_steps / k, rolling_mean(c.eval_success, eval_window), color="tab:orange", lw=1.5,
-                ls="--", label=f"evaluation, rolling mean ({eval_window})")
-    ax.set_ylim(-0.03, 1.03)
-    ax.set_title("Success rate")
-    ax.set_ylabel("fraction of episodes reaching the goal")
-    ax = axes[2]
-    if c.eval_steps.size:
-        ax.plot(c.eval_steps / k, c.eval_reward, "o", color="tab:red", alpha=0.3, ms=3, label="per evaluation")
-        ax.plot(c.eval_steps / k, rolling_mean(c.eval_reward, eval_window), color="tab:red", lw=2,
-                label=f"rolling mean ({eval_window} evaluations)")
-    ax.set_title("Evaluation reward (every 10 training episodes)")
-    ax.set_ylabel("mean reward per step")
-    for ax in axes:
-        ax.set_xlabel("environment steps (thousands)")
-        ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8, loc="best")
-    m = c.meta
-    fig.suptitle(f"{str(m.get('algo', '')).upper()} on task {m.get('task', '')} ({m.get('backend', '')}, "
-                 f"seed {m.get('seed', '')})", fontsize=12)
-    out = run_dir / "learning_curves.png"
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
 
 
 def _series(c: Curves, view: str, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -151,12 +42,12 @@ def _on_grid(curves: Sequence[Curves], view: str, window: int, n: int = 200) -> 
 def plot_grid(groups: dict[tuple[str, str], list[Curves]], out: Path, window: int = 20) -> Path:
     """Panels: rows = the three views, columns = tasks; per algorithm the mean across seeds and
     its 95 % bootstrap interval (over seeds, at each point) as a band."""
-    from training import stats
     from training.paper import ALGO_LABELS, ALGO_ORDER, TASK_ORDER
+    from training.reports import stats
 
     tasks = [t for t in TASK_ORDER if any(k[1] == t for k in groups)]
     algos = [a for a in ALGO_ORDER if any(k[0] == a for k in groups)]
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(len(VIEWS), max(1, len(tasks)), figsize=(5.2 * max(1, len(tasks)), 3.6 * len(VIEWS)),
                              squeeze=False, constrained_layout=True)
     colors = {"td3": "tab:blue", "ddpg": "tab:orange", "sac": "tab:green"}
@@ -193,11 +84,11 @@ def plot_grid(groups: dict[tuple[str, str], list[Curves]], out: Path, window: in
 
 def plot_profiles(scores: dict[str, dict[str, list[float]]], out: Path) -> Path:
     """Performance profiles: per algorithm the fraction of runs (all tasks) whose final success
-    exceeds tau, with a 95 % stratified-bootstrap band (training.stats.performance_profile)."""
-    from training import stats
+    exceeds tau, with a 95 % stratified-bootstrap band (training.reports.stats.performance_profile)."""
     from training.paper import ALGO_LABELS
+    from training.reports import stats
 
-    plt = _plt()
+    plt = pyplot()
     taus = np.linspace(0.0, 1.0, 101)
     fig, ax = plt.subplots(figsize=(6.5, 4.2), constrained_layout=True)
     colors = {"td3": "tab:blue", "ddpg": "tab:orange", "sac": "tab:green"}
@@ -222,7 +113,7 @@ def plot_profiles(scores: dict[str, dict[str, list[float]]], out: Path) -> Path:
 
 def plot_compare(curves: Sequence[Curves], out: Path, window: int = 20) -> Path:
     """Overlay the learning curves of any runs (e.g. sim against real), one colour per run."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.5), constrained_layout=True)
     for idx, c in enumerate(curves):
         color = f"C{idx % 10}"

@@ -1,6 +1,6 @@
 """K seeds' TD3, DDPG or SAC updates as one batched computation (issue 11, part 1: the update half).
 
-`StackedTD3` takes K `training.fused.FusedTD3` (or `FusedDDPG`) agents of one config, `StackedSAC`
+`StackedTD3` takes K `training.algorithms.fused.FusedTD3` (or `FusedDDPG`) agents of one config, `StackedSAC`
 K `FusedSAC` agents, each built with its own seed as a single-seed run builds it, and runs their
 updates together: every layer of the K actors is one `baddbmm` over (K, in, out) weights, the
 K x 2 critics (K x 1 for DDPG) one more, and each optimiser is one fused Adam call over the K
@@ -18,7 +18,7 @@ Layouts (K seeds, n critics per seed, H hidden units):
 Seed k's slices are exactly the single-seed agent's tensors (`to_agents` writes them back), so a
 checkpoint stays one file per seed in today's format.
 
-training.lockstep steps the K envs around these updates; benchmarks/seeds_speed.py measures them.
+training.run.lockstep steps the K envs around these updates; benchmarks/seeds_speed.py measures them.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 
-from training.fused import FlatAdam, FusedAgent, FusedSAC, FusedTD3, _loss_grad, flush_denormals
+from training.algorithms.fused import FlatAdam, FusedAgent, FusedSAC, FusedTD3, _loss_grad, flush_denormals
 
 
 class _StackedParams:
@@ -340,7 +340,7 @@ class StackedSAC(_Stack):
         self.log_alpha_grad.copy_(-(logp + self.cfg.target_entropy).mean(1))
 
     def _update(self, rows: torch.Tensor) -> None:
-        from training.replay import split_rows
+        from training.algorithms.replay import split_rows
 
         s, a, r, s2, term = split_rows(rows, self.obs_dim, self.act_dim)  # each (K, G, B, .)
         n_batches, b = rows.shape[1], rows.shape[2]

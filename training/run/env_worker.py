@@ -78,7 +78,7 @@ def serve(fd: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it closes us
     torch.set_num_threads(1)
     from training.config import TrainConfig
-    from training.env_factory import default_env_factory
+    from training.run.env_factory import default_env_factory
 
     conn = _Channel(fd)
     envs: list[Any] = []
@@ -141,7 +141,7 @@ def serve(fd: int) -> None:
 
 class EnvProcess:
     """The envs of one or more configs (one per lane, each built by
-    `training.env_factory.default_env_factory`) in one spawned process.
+    `training.run.env_factory.default_env_factory`) in one spawned process.
 
     With one config it stands in for that env (`set_seed`, `reset`, `step`, `step_send` /
     `step_recv`); with several, `lane(k)` is the stand-in for lane k's env and `steps_send` /
@@ -155,7 +155,7 @@ class EnvProcess:
         # The parent's end of the socket pair is not inherited, so the child sees EOF when the
         # parent dies, whatever kills it, and exits.
         parent_sock, child_sock = socket.socketpair()
-        code = f"from training.env_worker import serve; serve({child_sock.fileno()})"
+        code = f"from training.run.env_worker import serve; serve({child_sock.fileno()})"
         env = dict(os.environ)  # the child imports this package from where the parent did
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_PACKAGE_ROOT), env.get("PYTHONPATH", "")) if p)
         try:
