@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.reports.grid import finished_policies
+from training.reports.grid import finished_policies, why_skipped
 from training.run.env_factory import default_env_factory
 from training.run.loop import KIND_TEST, episode_seed, load_agent_from_run
 from twin.units import angular_distance_deg
@@ -124,7 +124,7 @@ def main() -> None:
     args = ap.parse_args()
     runs, skipped = finished_policies(args.paths)
     for r in skipped:
-        print(f"skipped {r}: not finished (no summary.json), its checkpoint is not the final policy")
+        print(f"skipped {r}: {why_skipped(r)}")
     if not runs:
         raise SystemExit("no finished run under " + ", ".join(map(str, args.paths)))
     rows = []

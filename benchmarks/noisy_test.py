@@ -12,7 +12,13 @@ the action a = clip(pi(s) + sigma * N(0, 1), -1, 1) for each sigma of `--sigmas`
 itself; TD3's exploration noise is 0.1), the noise drawn from a generator seeded by the run's seed,
 sigma and episode, so a rerun repeats. Prints the success rate and mean length per sigma.
 
+`--noise-on joints` puts the noise on what the policy reads instead: sigma degrees of Gaussian noise
+on each of the 9 joint angles of its observation (an XL-320 step is 0.29 deg), the env and its
+physics unchanged. It asks whether reading noise of the real servos' size would nudge a stalled
+policy as action noise does (the paper's rig reached 1.00 with the deterministic policy).
+
     .venv/bin/python benchmarks/noisy_test.py RUN_OR_GRID... [--sigmas 0,0.05,0.1,0.2] [--episodes 20]
+        [--noise-on action|joints]
 """
 
 from __future__ import annotations
@@ -24,38 +30,50 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from training.reports.grid import finished_policies
+from training.reports.grid import finished_policies, why_skipped
 from training.run.env_factory import default_env_factory
 from training.run.loop import KIND_TEST, Trainer, load_agent_from_run
+from twin.observation import JOINT_ANGLE_SCALE_DEG, JOINTS
+
+NOISE_ON = ("action", "joints")
 
 
 class NoisyPolicy:
-    """An agent's deterministic action plus Gaussian noise of std `sigma`, clipped to [-1, 1]:
-    what `Trainer.run_episode` acts with here. `reseed` before each episode makes a rerun repeat."""
+    """An agent's deterministic action with Gaussian noise of std `sigma`: on the action, clipped
+    to [-1, 1] (`on="action"`), or on the 9 joint angles it reads, sigma in degrees
+    (`on="joints"`). What `Trainer.run_episode` acts with here; `reseed` before each episode makes
+    a rerun repeat."""
 
-    def __init__(self, agent, sigma: float) -> None:
-        self.agent, self.sigma, self.gen = agent, sigma, torch.Generator()
+    def __init__(self, agent, sigma: float, on: str = "action") -> None:
+        if on not in NOISE_ON:
+            raise ValueError(f"noise goes on one of {NOISE_ON}, got {on!r}")
+        self.agent, self.sigma, self.on, self.gen = agent, sigma, on, torch.Generator()
 
     def reseed(self, seed: int) -> None:
         self.gen.manual_seed(seed)
 
     def act(self, obs: torch.Tensor, explore: bool = False) -> torch.Tensor:
+        if self.sigma > 0 and self.on == "joints":
+            obs = obs.clone()
+            n = obs[JOINTS].shape
+            obs[JOINTS] += (self.sigma / JOINT_ANGLE_SCALE_DEG) * torch.randn(n, generator=self.gen)
         a = self.agent.act(obs, explore=False)
-        if self.sigma > 0:
+        if self.sigma > 0 and self.on == "action":
             a = (a + self.sigma * torch.randn(a.shape, generator=self.gen)).clamp_(-1.0, 1.0)
         return a
 
 
-def noisy_test(run_dir: Path, sigmas: list[float], episodes: int) -> dict:
+def noisy_test(run_dir: Path, sigmas: list[float], episodes: int, on: str = "action") -> dict:
     """The run's final test episodes (`Trainer.run_episode`, as `gripper-twin evaluate` runs them,
-    in the run's own env) for each noise level."""
+    in the run's own env) for each noise level, the noise on `on` (see NoisyPolicy)."""
     cfg, agent, _ = load_agent_from_run(run_dir)
     trainer = Trainer(cfg, run_dir, resume=True, progress=False)
     trainer.env = default_env_factory(trainer.cfg, None)
-    out: dict = {"run": run_dir.name, "algo": cfg.algo, "task": cfg.task, "seed": cfg.seed, "by_sigma": {}}
+    out: dict = {"run": run_dir.name, "algo": cfg.algo, "task": cfg.task, "seed": cfg.seed, "noise_on": on,
+                 "by_sigma": {}}
     try:
         for sigma in sigmas:
-            policy = trainer.agent = NoisyPolicy(agent, sigma)
+            policy = trainer.agent = NoisyPolicy(agent, sigma, on)
             results = []
             for k in range(episodes):
                 policy.reseed(hash((cfg.seed, round(sigma * 1e6), k)) % 2**63)
@@ -71,7 +89,9 @@ def noisy_test(run_dir: Path, sigmas: list[float], episodes: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("paths", nargs="+", type=Path)
-    ap.add_argument("--sigmas", default="0,0.05,0.1,0.2", help="action noise levels (0: deterministic)")
+    ap.add_argument("--sigmas", default="0,0.05,0.1,0.2",
+                    help="noise levels (0: deterministic): action units, or degrees with --noise-on joints")
+    ap.add_argument("--noise-on", choices=NOISE_ON, default="action", help="the action, or the joint angles read")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args()
@@ -80,14 +100,14 @@ def main() -> None:
         raise SystemExit(f"--sigmas must be >= 0, got {args.sigmas}")
     runs, skipped = finished_policies(args.paths)
     for r in skipped:
-        print(f"skipped {r}: not finished (no summary.json), its checkpoint is not the final policy")
+        print(f"skipped {r}: {why_skipped(r)}")
     if not runs:
         raise SystemExit("no finished run under " + ", ".join(map(str, args.paths)))
     print("| run | " + " | ".join(f"sigma {s:g}: success (mean length)" for s in sigmas) + " |")
     print("|---|" + "---|" * len(sigmas))
     rows = []
     for run in runs:
-        r = noisy_test(run, sigmas, args.episodes)
+        r = noisy_test(run, sigmas, args.episodes, args.noise_on)
         rows.append(r)
         cells = [f"{v['success_rate']:.2f} ({v['mean_length']:.1f})" for v in r["by_sigma"].values()]
         print(f"| {r['run']} | " + " | ".join(cells) + " |", flush=True)

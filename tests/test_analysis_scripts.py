@@ -6,6 +6,9 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+import torch
+
 from training.config import TrainConfig
 from training.io import read_csv
 from training.run.lockstep import train
@@ -35,3 +38,43 @@ def test_noisy_test_at_sigma_zero_is_the_final_test(tmp_path: Path) -> None:
     assert noisy["by_sigma"][0.5]["final_error_deg"] != at_zero["final_error_deg"]  # noise changes them
     again = _script("noisy_test").noisy_test(run, [0.5], episodes=len(final))
     assert again["by_sigma"][0.5] == noisy["by_sigma"][0.5]  # the noise is seeded: a rerun repeats
+    # noise on the joint readings instead: none is the final test again; some reaches the policy's
+    # first observation of each episode in the joint angles only (the episodes start alike)
+    script = _script("noisy_test")
+    load = script.load_agent_from_run
+    seen: list[torch.Tensor] = []
+
+    def load_and_spy(run_dir):
+        cfg, agent, info = load(run_dir)
+        act = agent.act
+        agent.act = lambda obs, explore: (seen.append(obs.clone()), act(obs, explore))[1]
+        return cfg, agent, info
+
+    script.load_agent_from_run = load_and_spy
+    read = script.noisy_test(run, [0.0, 3.0], episodes=len(final), on="joints")
+    assert read["by_sigma"][0.0] == at_zero and read["noise_on"] == "joints"
+    steps = int(50 * len(final))
+    assert len(seen) == 2 * steps  # every episode ran its 50 steps
+    plain, noisy_obs = seen[:steps:50], seen[steps::50]  # each episode's first observation
+    for a, b in zip(plain, noisy_obs):
+        assert bool((a[:9] != b[:9]).all()) and torch.equal(a[9:], b[9:])
+
+
+def test_reading_noise_goes_on_the_joint_angles_only() -> None:
+    seen = []
+
+    class Agent:
+        def act(self, obs, explore):
+            seen.append(obs)
+            return torch.zeros(9)
+
+    obs = torch.linspace(-0.9, 0.9, 19)
+    policy = _script("noisy_test").NoisyPolicy(Agent(), 1.5, on="joints")
+    policy.reseed(1)
+    assert torch.equal(policy.act(obs), torch.zeros(9))  # the action itself untouched
+    moved = (seen[0] - obs).abs()
+    assert bool((moved[:9] > 0).all()) and bool((moved[9:] == 0).all())
+    assert float(moved[:9].max()) < 6 * 1.5 / 150  # degrees, in the observation's scale (deg / 150)
+    assert torch.equal(obs, torch.linspace(-0.9, 0.9, 19))  # the caller's observation is not changed
+    with pytest.raises(ValueError, match="action"):
+        _script("noisy_test").NoisyPolicy(Agent(), 1.0, on="valve")

@@ -358,4 +358,11 @@ def finished_policies(paths: list[Path]) -> tuple[list[Path], list[Path]]:
     return runs, sorted(set(found) - set(runs))
 
 
-__all__ = ["GridSpec", "run_grid", "write_report", "find_runs", "finished_policies"]
+def why_skipped(run: Path) -> str:
+    """What `finished_policies` found missing in `run`, in words."""
+    if not (run / "summary.json").exists():
+        return "not finished (no summary.json): its checkpoint is not the final policy"
+    return "no checkpoint.pt (a copy of a run's logs only, as docs/results keeps them): no policy to load"
+
+
+__all__ = ["GridSpec", "run_grid", "write_report", "find_runs", "finished_policies", "why_skipped"]
