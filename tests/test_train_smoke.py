@@ -288,21 +288,22 @@ def _fake_run(root: Path, algo: str, task: str, seed: int, rate: float) -> None:
 def test_grid_table_in_the_papers_layout(tmp_path: Path) -> None:
     spec = GridSpec.parse("td3,sac", "90,30-330", "10,11")
     for algo, task, seed, rate in [("td3", "90", 10, 0.9), ("td3", "90", 11, 0.7), ("sac", "30-330", 10, 0.2),
-                                   ("sac", "90", 11, 0.3)]:
+                                   ("sac", "30-330", 11, 0.2), ("sac", "90", 11, 0.3)]:
         _fake_run(tmp_path, algo, task, seed, rate)
     write_report(spec, tmp_path)
     md = (tmp_path / "success_table.md").read_text()
     assert "| Algorithm | 90 | 30-330 |" in md
     assert "| TD3 | 0.80 (IQM 0.80, 95 % [0.70, 0.90], n=2; paper 1.00) | - (paper 0.93) |" in md
-    assert "| SAC | 0.30 (IQM 0.30, 95 % n/a (1 seed), n=1; paper 0.88) | 0.20 (IQM 0.20, 95 % n/a (1 seed), n=1; paper 0.55) |" in md  # no spread claimed
+    assert ("| SAC | 0.30 (IQM 0.30, 95 % n/a (1 seed), n=1; paper 0.88) "  # no spread claimed from one seed ...
+            "| 0.20 (IQM 0.20, all 2 seeds 0.20, no spread over seeds, n=2; paper 0.55) |") in md  # ... nor from equal ones
     assert "| TD3 | SAC | 1.00 | [1.00, 1.00] |" in md  # on task 90, the only one both ran, both TD3 seeds beat SAC's
     csv_rows = read_csv(tmp_path / "success_table.csv")
-    assert {(r["algo"], r["task"], r["n_seeds"]) for r in csv_rows} >= {("td3", "90", "2"), ("sac", "30-330", "1")}
-    one_seed = next(r for r in csv_rows if (r["algo"], r["task"]) == ("sac", "30-330"))
-    assert one_seed["std"] == "" and one_seed["mean"] == "0.2000" and one_seed["ci95_low"] == ""
+    assert {(r["algo"], r["task"], r["n_seeds"]) for r in csv_rows} >= {("td3", "90", "2"), ("sac", "90", "1")}
+    one_seed = next(r for r in csv_rows if (r["algo"], r["task"]) == ("sac", "90"))
+    assert one_seed["std"] == "" and one_seed["mean"] == "0.3000" and one_seed["ci95_low"] == ""
     assert (tmp_path / "performance_profile.png").stat().st_size > 10_000
     assert (tmp_path / "learning_curves_grid.png").stat().st_size > 20_000
-    assert len(find_runs(tmp_path)) == 4
+    assert len(find_runs(tmp_path)) == 5
     # finished runs are skipped: nothing is started, the report is rebuilt
     assert run_grid(GridSpec.parse("td3", "90", "10,11"), tmp_path, jobs=2) == 0
     with pytest.raises(ValueError, match="valid: td3, ddpg, sac"):

@@ -279,7 +279,8 @@ def write_report(spec: GridSpec, out: Path) -> None:
         "# Success rate of the final policies (final test: 20 episodes of 50 steps)",
         "",
         "Per cell: mean over seeds, interquartile mean (IQM), 95 % percentile-bootstrap interval of the mean "
-        "(scipy.stats.bootstrap; n/a below two seeds, never a spread of zero), n seeds. The paper's value "
+        "(scipy.stats.bootstrap; n/a below two seeds; where every seed scored the same the bootstrap over seeds "
+        "has no spread to show, and the cell says so rather than claim certainty), n seeds. The paper's value "
         "(Cutler et al., one run per cell on the real rig) beside it. Empty: no finished run.",
         "",
         "| Algorithm | " + " | ".join(tasks) + " |",
@@ -296,7 +297,9 @@ def write_report(spec: GridSpec, out: Path) -> None:
                 m, q = float(np.mean(vals)), stats.iqm(vals)
                 ci = stats.cell_interval(vals)
                 sd = float(np.std(vals, ddof=1)) if len(vals) > 1 else None
-                cells.append(f"{m:.2f} (IQM {q:.2f}, 95 % {stats.format_interval(ci)}, n={len(vals)}; paper {ref_txt})")
+                ci_txt = (f"all {len(vals)} seeds {vals[0]:.2f}, no spread over seeds" if len(vals) > 1 and len(set(vals)) == 1
+                          else f"95 % {stats.format_interval(ci)}")
+                cells.append(f"{m:.2f} (IQM {q:.2f}, {ci_txt}, n={len(vals)}; paper {ref_txt})")
                 rows.append(f"{a},{t},{len(vals)},{' '.join(map(str, seeds))},{m:.4f},{q:.4f},"
                             f"{'' if ci is None else f'{ci[0]:.4f}'},{'' if ci is None else f'{ci[1]:.4f}'},"
                             f"{'' if sd is None else f'{sd:.4f}'},{min(vals):.4f},{max(vals):.4f},"
