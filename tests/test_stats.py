@@ -37,6 +37,11 @@ def test_probability_of_improvement():
     assert point == 1.0 and lo == hi == 1.0
     assert stats.probability_of_improvement(worse, better)[0] == 0.0
     assert np.isnan(stats.probability_of_improvement({"90": [1.0]}, {"180": [0.0]})[0])  # no task in common
+    # 0.5 on average from opposite tasks: the per-task figures tell it apart from "alike"
+    split_x, split_y = {"90": [0.8, 0.9], "180": [0.1, 0.2], "30": [0.5]}, {"90": [0.1, 0.2], "180": [0.8, 0.9]}
+    assert stats.probability_of_improvement(split_x, split_y)[0] == pytest.approx(0.5)
+    assert stats.improvement_by_task(split_x, split_y) == {"90": 1.0, "180": 0.0}  # "30": not run by Y
+    assert stats.improvement_by_task(same, same) == {"90": 0.5}
 
 
 def test_performance_profile_falls_from_one_to_zero():

@@ -320,15 +320,17 @@ def write_report(spec: GridSpec, out: Path) -> None:
                       f"{sum(len(v) for v in by_algo[a].values())} |")
         pairs = [(x, y) for i, x in enumerate(present) for y in present[i + 1:]]
         if pairs:
-            md += ["", "Probability of improvement, P(X > Y) on a task averaged over the tasks, 95 % "
-                   "stratified-bootstrap interval (0.5: no difference).", "", "| X | Y | P(X > Y) | 95 % interval |",
-                   "|---|---|---|---|"]
+            md += ["", "Probability of improvement, P(X > Y) on a task averaged over the tasks both ran, 95 % "
+                   "stratified-bootstrap interval (0.5: no difference on average; the last column says whether "
+                   "that is alike on every task or ahead on one and behind on another).", "",
+                   "| X | Y | P(X > Y) | 95 % interval | on each task |", "|---|---|---|---|---|"]
             for x, y in pairs:
                 point, ci = stats.probability_of_improvement(by_algo[x], by_algo[y])
                 if np.isnan(point):
-                    md.append(f"| {ALGO_LABELS[x]} | {ALGO_LABELS[y]} | n/a (no task run by both) | |")
+                    md.append(f"| {ALGO_LABELS[x]} | {ALGO_LABELS[y]} | n/a (no task run by both) | | |")
                     continue
-                md.append(f"| {ALGO_LABELS[x]} | {ALGO_LABELS[y]} | {point:.2f} | {stats.format_interval(ci)} |")
+                each = ", ".join(f"{t}: {p:.2f}" for t, p in stats.improvement_by_task(by_algo[x], by_algo[y]).items())
+                md.append(f"| {ALGO_LABELS[x]} | {ALGO_LABELS[y]} | {point:.2f} | {stats.format_interval(ci)} | {each} |")
         plot_profiles(by_algo, out / "performance_profile.png")
     atomic_write_text(out / "success_table.md", "\n".join(md) + "\n")
     atomic_write_text(out / "success_table.csv", "\n".join(rows) + "\n")

@@ -68,6 +68,13 @@ def _p_greater(x: NDArray, y: NDArray) -> float:
     return float(((diff > 0).sum() + 0.5 * (diff == 0).sum()) / diff.size)
 
 
+def improvement_by_task(x: Mapping[str, ArrayLike], y: Mapping[str, ArrayLike]) -> dict[str, float]:
+    """P(X > Y) on each task both have: what `probability_of_improvement` averages. Worth showing
+    beside the average: 0.5 can be 'alike everywhere' or 'X ahead on one task, Y on another'."""
+    return {t: _p_greater(np.asarray(x[t], dtype=np.float64).ravel(), np.asarray(y[t], dtype=np.float64).ravel())
+            for t in x if t in y and len(x[t]) and len(y[t])}
+
+
 def probability_of_improvement(x: Mapping[str, ArrayLike], y: Mapping[str, ArrayLike], n_resamples: int = N_RESAMPLES,
                                seed: int = 0) -> tuple[float, tuple[float, float] | None]:
     """P(algorithm X beats algorithm Y on a task), averaged over the tasks both have, with a
@@ -124,5 +131,5 @@ def format_interval(ci: tuple[float, float] | None) -> str:
     return "n/a (1 seed)" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
 
 
-__all__ = ["cell_interval", "format_interval", "iqm", "mean_band", "performance_profile", "probability_of_improvement",
+__all__ = ["cell_interval", "format_interval", "improvement_by_task", "iqm", "mean_band", "performance_profile", "probability_of_improvement",
            "stratified_bootstrap"]
