@@ -101,12 +101,22 @@ class _Stack:
     stacks: tuple[type[FusedAgent], ...] = ()
     what = ""
 
+    @classmethod
+    def why_not(cls, agent: Any) -> str | None:
+        """Why `agent` cannot be part of this stack, or None when it can."""
+        if not isinstance(agent, cls.stacks):
+            return f"{cls.__name__} stacks {cls.what} agents"
+        return None
+
     def __init__(self, agents: list[FusedAgent]) -> None:
         name = type(self).__name__
         if not agents:
             raise ValueError(f"{name} needs at least one agent")
         first = agents[0]
-        if not isinstance(first, self.stacks) or any(type(a) is not type(first) for a in agents):
+        reason = self.why_not(first)
+        if reason is not None:
+            raise TypeError(reason)
+        if any(type(a) is not type(first) for a in agents):
             raise TypeError(f"{name} stacks {self.what} agents, all of one class")
         mine = _settings(first.cfg)
         differ = sorted({key for a in agents[1:] for key, v in _settings(a.cfg).items() if mine.get(key) != v})
@@ -123,6 +133,9 @@ class _Stack:
         self.critic = _StackedParams(_shapes(self.critic_sizes, self.k, self.n))
         self.actor_target = self.actor.data.clone() if first.actor_target is not None else None
         self.critic_target = self.critic.data.clone()
+        # per-layer views of the targets, made once (the updates read them every call)
+        self.actor_target_p = self.actor.views(self.actor_target) if self.actor_target is not None else None
+        self.critic_target_p = self.critic.views(self.critic_target)
         self.actor_opt = FlatAdam(self.actor.data, self.actor.grad, self.cfg.actor_lr)
         self.critic_opt = FlatAdam(self.critic.data, self.critic.grad, self.cfg.critic_lr)
         self.n_updates = first.n_updates
@@ -208,11 +221,11 @@ class StackedTD3(_Stack):
 
     def _target(self, r, s2, notdone, noise) -> torch.Tensor:
         """Target values for (K, M) transitions: r, notdone (K, M, 1), s2 (K, M, obs)."""
-        actor_p = self.actor.views(self.actor_target) if self.actor_target is not None else self.actor.p
+        actor_p = self.actor_target_p if self.actor_target_p is not None else self.actor.p
         na = torch.tanh(_forward(actor_p, len(self.actor_sizes) - 1, 1, s2)[0])
         if noise is not None:
             na = (na + noise).clamp_(-1.0, 1.0)
-        qt, _ = _forward(self.critic.views(self.critic_target), len(self.critic_sizes) - 1, self.n,
+        qt, _ = _forward(self.critic_target_p, len(self.critic_sizes) - 1, self.n,
                          torch.cat((s2, na), 2))
         qt = qt.view(self.k, self.n, qt.shape[1], 1)
         next_v = qt.amin(1) if self.n > 1 else qt[:, 0]
@@ -283,12 +296,17 @@ class StackedSAC(_Stack):
     stacks = (FusedSAC,)
     what = "FusedSAC"
 
+    @classmethod
+    def why_not(cls, agent: Any) -> str | None:
+        reason = super().why_not(agent)
+        if reason is None and agent._softplus is None:
+            return ("StackedSAC differentiates the biased-softplus scale mapping by hand; "
+                    f"sac_scale_mapping {agent.cfg.sac_scale_mapping!r} updates seed by seed")
+        return reason
+
     def __init__(self, agents: list[FusedSAC]) -> None:
         super().__init__(agents)
-        if self.agents[0]._softplus is None:
-            raise TypeError("StackedSAC differentiates the biased-softplus scale mapping by hand; "
-                            f"sac_scale_mapping {self.cfg.sac_scale_mapping!r} updates seed by seed")
-        self.log_alpha = torch.stack([a.log_alpha for a in self.agents])
+        self.log_alpha = torch.zeros(self.k)  # filled from the agents by _load_alpha
         self.log_alpha_grad = torch.zeros(self.k)
         self.alpha_opt = FlatAdam(self.log_alpha, self.log_alpha_grad, self.cfg.alpha_lr)
         self._load_alpha()
@@ -318,7 +336,7 @@ class StackedSAC(_Stack):
         # critic target: next action from the current actor, target critics, soft value
         z2, _ = _forward(self.actor.p, a_layers, 1, s2)
         a2, logp2 = head._head(z2, eps_next)
-        qt, _ = _forward(self.critic.views(self.critic_target), c_layers, n, torch.cat((s2, a2), 2))
+        qt, _ = _forward(self.critic_target_p, c_layers, n, torch.cat((s2, a2), 2))
         next_v = (qt.view(k, n, b, 1) - alpha.unsqueeze(1) * logp2.view(k, 1, b, 1)).amin(1)
         y = torch.addcmul(r, 1.0 - term, next_v, value=self.cfg.gamma)
         q, c_acts = _forward(self.critic.p, c_layers, n, torch.cat((s, a), 2))
@@ -357,12 +375,9 @@ class StackedSAC(_Stack):
 def stack_class(agent: Any) -> type[_Stack] | None:
     """The stack that can update `agent` with others of its kind, or None (it updates alone):
     a fused agent whose update is its class's own (not one wrapped by a test)."""
-    for cls in (StackedTD3, StackedSAC):
-        if isinstance(agent, cls.stacks) and type(agent).update is FusedAgent.update:
-            if cls is StackedSAC and agent._softplus is None:
-                return None
-            return cls
-    return None
+    if type(agent).update is not FusedAgent.update:
+        return None
+    return next((cls for cls in (StackedTD3, StackedSAC) if cls.why_not(agent) is None), None)
 
 
 def _views(flat: torch.Tensor, shapes: dict[str, tuple[int, ...]]) -> dict[str, torch.Tensor]:
