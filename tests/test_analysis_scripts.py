@@ -101,3 +101,16 @@ def test_goal_noise_is_in_degrees_of_each_joints_goal() -> None:
     std_deg = goals_deg.std(dim=0)
     assert bool(((std_deg > 1.9) & (std_deg < 2.1)).all()), std_deg  # 2 deg on every joint, whatever its range
     assert bool((goals_deg.mean(dim=0).abs() < 0.15).all())
+
+
+def test_paper_acting_table_pairs_each_runs_two_tests() -> None:
+    table = _script("paper_acting").table
+    rows = [("td3", "90", 0.60, 0.80), ("td3", "90", 0.70, 0.70), ("td3", "90", 0.50, 0.75),
+            ("sac", "30-330", 0.70, 0.55)]
+    lines = table(rows).splitlines()
+    assert len(lines) == 4  # header, rule, one row per cell, in the paper's order (TD3 before SAC)
+    td3, sac = lines[2], lines[3]
+    assert td3.startswith("| TD3 | 90 | 3 | 0.60 [") and "| 0.75 [" in td3
+    assert "| +0.15 [" in td3  # the mean of the paired changes +0.20, 0.00, +0.25
+    assert "| 2 / 0 / 1 |" in td3 and td3.endswith("| 1.00 |")
+    assert sac.startswith("| SAC | 30-330 | 1 | 0.70 n/a (1 seed) | 0.55 n/a (1 seed) | -0.15 n/a (1 seed) | 0 / 1 / 0 |")

@@ -129,6 +129,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
                    help="render the test episodes headless (sim: the twin; a rig: the twin replaying its poll log)")
     p.add_argument("--video-seconds", type=float, default=120.0, metavar="S", help="length of the video (default 120)")
+    p.add_argument("--protocol", choices=("deterministic", "paper-acting"), default="deterministic",
+                   help="deterministic: this project's final test (default); paper-acting: acting as the paper's own code "
+                        "acted in its final evaluation (TD3 with decaying action noise 0.1, SAC sampling, DDPG "
+                        "deterministic)")
     p.set_defaults(handler=cmd_evaluate)
 
     p = subparsers.add_parser("benchmark", help="run the paper's grid (algorithms x tasks x seeds) and tabulate")
@@ -287,7 +291,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                               backend_options=_backend_options(args) if args.backend not in (None, "sim") else {},
                               params=_overlay_table(args.params) if args.params is not None else None,
                               label=args.params.stem if args.params is not None else None,
-                              video=args.video, video_s=args.video_seconds, log_polls=args.log_polls)
+                              video=args.video, video_s=args.video_seconds, log_polls=args.log_polls,
+                              protocol=args.protocol)
     except RigUnavailableError as exc:
         print(f"gripper-twin evaluate: the rig is unavailable: {exc}", file=sys.stderr)
         return 3

@@ -23,6 +23,7 @@ class Agent(Protocol):
     n_updates: int
     timer: Timer
     last_losses: dict[str, torch.Tensor]
+    gen: torch.Generator  # exploration noise, random actions, SAC's samples
 
     def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor: ...
     def random_action(self) -> torch.Tensor: ...

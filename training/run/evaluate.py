@@ -1,32 +1,87 @@
-"""`gripper-twin evaluate RUN_DIR`: the final test (deterministic last policy) again, on any backend."""
+"""`gripper-twin evaluate RUN_DIR`: the final test (deterministic last policy) again, on any backend.
+
+`--protocol paper-acting` tests the same policy acting the way the paper's own code acted in its
+final 1000-step evaluation (UoA-CARES/gripper_gym, `GripperTrainer.evaluate_at_end`, September
+2023, with UoA-CARES/cares_reinforcement_learning of that month; docs/sources.md, "The paper's
+code"): TD3 with Gaussian action noise whose scale keeps decaying (`PaperActingNoise`), SAC
+sampling its stochastic policy, DDPG deterministic. This project's final test is deterministic for
+all three. The paper's table of final success rates came from the noisy way of acting.
+
+Not replicated: that code tested the policy saved at the step where a training episode's running
+return first beat every earlier one (`best_` model), not the last policy; runs here keep the last.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import torch
 
 from training.io import atomic_write_text
 from training.run.env_factory import default_env_factory
 from training.run.loop import KIND_TEST, Trainer, load_agent_from_run, run_test
 
+TEST_PROTOCOLS = ("deterministic", "paper-acting")
+
+
+@dataclass(frozen=True)
+class PaperActingNoise:
+    """TD3's action noise in the paper's code, final evaluation included: before each action the
+    scale becomes max(min_noise, scale * noise_decay), starting from noise_scale (so the first
+    action already has 0.1 * 0.9999). The values are the lab's example learning configuration
+    (gripper_gym `scripts/config_examples/learning_config_example.json`); the paper prints none."""
+
+    noise_scale: float = 0.1
+    noise_decay: float = 0.9999
+    min_noise: float = 0.01
+
+
+class PaperActingPolicy:
+    """Acts as the paper's code acted in its final evaluation (see the module docstring): TD3 the
+    deterministic action plus N(0, sigma_t) noise, clipped to [-1, 1], sigma_t decaying over the
+    whole test and not reset between episodes; SAC a sample of its policy; DDPG its deterministic
+    action. Seeded, so a rerun repeats."""
+
+    def __init__(self, agent: Any, algo: str, seed: int, noise: PaperActingNoise = PaperActingNoise()) -> None:
+        self.agent, self.algo, self.noise = agent, algo, noise
+        self.sigma = noise.noise_scale
+        self.gen = torch.Generator().manual_seed(int(seed))
+        if algo == "sac":
+            agent.gen.manual_seed(int(seed))  # SAC's samples come from its own generator
+
+    def act(self, obs: torch.Tensor, explore: bool = False) -> torch.Tensor:
+        if self.algo == "sac":
+            return self.agent.act(obs, explore=True)
+        a = self.agent.act(obs, explore=False)
+        if self.algo != "td3":
+            return a
+        self.sigma = max(self.noise.min_noise, self.sigma * self.noise.noise_decay)
+        return (a + self.sigma * torch.randn(a.shape, generator=self.gen)).clamp_(-1.0, 1.0)
+
 
 def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, seed: int | None = None,
                  backend_options: dict[str, Any] | None = None,
                  params: dict[str, Any] | None = None, label: str | None = None,
-                 video: Path | None = None, video_s: float = 120.0, log_polls: bool = False) -> dict[str, Any]:
+                 video: Path | None = None, video_s: float = 120.0, log_polls: bool = False,
+                 protocol: str = "deterministic") -> dict[str, Any]:
     """Run `steps // max_episode_steps` test episodes with the run's newest checkpointed policy.
 
     In sim with the run's own seed this reproduces the run's final test episode for episode.
     Writes evaluate-<backend>[-<label>].csv and .json into the run folder and returns the summary
-    (`label`: e.g. the name of the parameter overlay the twin was evaluated with). `video`: an .mp4
+    (`label`: e.g. the name of the parameter overlay the twin was evaluated with; a `protocol` other
+    than "deterministic" adds its name to the file names). `video`: an .mp4
     of the first `video_s` seconds of the test, rendered headless: the twin itself in sim; on a rig,
     the twin replaying the poll log of the test (where sim and rig part ways is where they differ).
     """
     run_dir = Path(run_dir)
     if steps < 1:
         raise ValueError(f"--steps must be >= 1, got {steps}")
+    if protocol not in TEST_PROTOCOLS:
+        raise ValueError(f"unknown test protocol {protocol!r}: use one of {', '.join(TEST_PROTOCOLS)}")
     cfg, agent, payload = load_agent_from_run(run_dir)
     changes: dict[str, Any] = {}
     if backend is not None and backend != cfg.backend:
@@ -45,10 +100,11 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     eval_cfg = dataclasses.replace(cfg, **changes)
     eval_cfg.validate()
     trainer = Trainer(eval_cfg, run_dir, resume=True, progress=False)
-    trainer.agent = agent
+    trainer.agent = agent if protocol == "deterministic" else PaperActingPolicy(agent, cfg.algo, eval_cfg.seed)
     trainer.env = default_env_factory(eval_cfg, None)
     n = max(1, steps // eval_cfg.max_episode_steps)
     name = f"evaluate-{eval_cfg.backend}" + (f"-{label}" if label else "")
+    name += f"-{protocol}" if protocol != "deterministic" else ""
     trainer.poll_log_dir = run_dir / "polls" / name  # --log-polls
     recorder = frames = None
     if video is not None:
@@ -81,7 +137,7 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     result.update({
         "run_dir": str(run_dir), "backend": eval_cfg.backend, "seed": eval_cfg.seed, "algo": cfg.algo,
         "task": cfg.task, "checkpoint_steps": payload["counters"]["total_steps"], "episode_kind": KIND_TEST,
-        "params": eval_cfg.params,
+        "params": eval_cfg.params, "protocol": protocol,
     })
     atomic_write_text(run_dir / f"{name}.json", json.dumps(result, indent=2) + "\n")
     return result

@@ -1,0 +1,93 @@
+"""The grid's policies acting as the paper's own code acted in its final test, beside this project's test.
+
+This project's final test is deterministic: every algorithm acts with its mean action. The paper's
+code acted otherwise in its final 1000-step evaluation (UoA-CARES/gripper_gym, September 2023; see
+`training/run/evaluate.py` and docs/sources.md, "The paper's code"): TD3 with Gaussian action noise
+of scale ~0.1, SAC sampling its stochastic policy, DDPG deterministic. Its table of final success
+rates, the numbers this project compares against, came from that way of acting (and from the
+policy of its best training episode, which runs here do not keep: this tests their last policy).
+
+For every finished run under the given paths (runs or grid folders whose runs keep their
+checkpoints) this runs `gripper-twin evaluate RUN --protocol paper-acting` (the final test's 20 seeded
+episodes, same start angles and goals), which writes `evaluate-sim-paper-acting.json` and `.csv` into
+the run. With `--report-only` it reads those files instead (so the copies in docs/results, which keep
+no checkpoints, rebuild the table). Prints one row per cell: both protocols' mean over seeds with 95 %
+percentile-bootstrap intervals, the paired change, and the paper's value.
+
+    .venv/bin/python benchmarks/paper_acting.py GRID_OR_RUN... [--report-only] [--markdown FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from training.paper import ALGO_LABELS, ALGO_ORDER, TASK_ORDER, paper_success
+from training.reports.grid import find_runs, finished_policies, why_skipped
+from training.reports.stats import cell_interval, format_interval
+from training.run.evaluate import evaluate_run
+
+RESULT = "evaluate-sim-paper-acting.json"
+
+
+def evaluated(run: Path) -> tuple[str, str, float, float]:
+    """(algo, task, deterministic final test, paper-acting test) of one run, from its files."""
+    summary = json.loads((run / "summary.json").read_text())
+    paper = json.loads((run / RESULT).read_text())
+    if paper["seed"] != summary["seed"]:
+        raise SystemExit(f"{run / RESULT} tested other episodes (seed {paper['seed']}) than the final test")
+    return summary["algo"], summary["task"], float(summary["final_success_rate"]), float(paper["success_rate"])
+
+
+def table(rows: list[tuple[str, str, float, float]]) -> str:
+    cells: dict[tuple[str, str], list[tuple[float, float]]] = defaultdict(list)
+    for algo, task, det, paper in rows:
+        cells[(algo, task)].append((det, paper))
+    out = ["| algorithm | task | seeds | deterministic (this project's final test) | paper-acting protocol "
+           "| paired change | runs better / worse / same | paper (real rig, 1 run) |",
+           "|---|---|---|---|---|---|---|---|"]
+    for algo in ALGO_ORDER:
+        for task in TASK_ORDER:
+            if (algo, task) not in cells:
+                continue
+            v = np.array(cells[(algo, task)])
+            d = v[:, 1] - v[:, 0]
+            paper = paper_success(algo, task)
+            out.append(
+                f"| {ALGO_LABELS[algo]} | {task} | {len(v)} | {v[:, 0].mean():.2f} {format_interval(cell_interval(v[:, 0]))} "
+                f"| {v[:, 1].mean():.2f} {format_interval(cell_interval(v[:, 1]))} "
+                f"| {d.mean():+.2f} {format_interval(cell_interval(d))} "
+                f"| {(d > 0).sum()} / {(d < 0).sum()} / {(d == 0).sum()} "
+                f"| {'' if paper is None else f'{paper:.2f}'} |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("paths", nargs="+", type=Path)
+    ap.add_argument("--report-only", action="store_true", help=f"read each run's {RESULT} instead of testing")
+    ap.add_argument("--markdown", type=Path, default=None, help="also write the table here")
+    args = ap.parse_args()
+    if args.report_only:
+        runs = [r for p in args.paths for r in find_runs(p) if (r / RESULT).exists() and (r / "summary.json").exists()]
+    else:
+        runs, skipped = finished_policies(args.paths)
+        for r in skipped:
+            print(f"skipped {r}: {why_skipped(r)}")
+        for run in runs:
+            res = evaluate_run(run, protocol="paper-acting")
+            print(f"{run.name}: paper-acting {res['success_rate']:.2f}", flush=True)
+    if not runs:
+        raise SystemExit("no run to tabulate under " + ", ".join(map(str, args.paths)))
+    text = table([evaluated(r) for r in runs])
+    print(text)
+    if args.markdown is not None:
+        args.markdown.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
