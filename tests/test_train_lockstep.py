@@ -55,11 +55,15 @@ def _same_run(a: Path, b: Path) -> None:
     assert pa["counters"]["total_steps"] == pb["counters"]["total_steps"]
 
 
-@pytest.mark.parametrize("algo", ["td3", "sac"])
-def test_a_seed_in_a_group_trains_as_it_does_alone(tmp_path: Path, algo: str) -> None:
+DECAYING_NOISE = {"exploration_noise_decay": 0.99, "exploration_noise_min": 0.02}  # the floor from step ~160
+
+
+@pytest.mark.parametrize("algo, extra", [("td3", {}), ("sac", {}), ("td3", DECAYING_NOISE)],
+                         ids=["td3", "sac", "td3-decaying-noise"])
+def test_a_seed_in_a_group_trains_as_it_does_alone(tmp_path: Path, algo: str, extra: dict) -> None:
     alone = tmp_path / "alone"
-    assert train(Trainer(lane_cfg(11, algo=algo), alone, progress=False)) == 0
-    group = [Trainer(lane_cfg(s, algo=algo), tmp_path / f"seed{s}", progress=False) for s in (10, 11, 12)]
+    assert train(Trainer(lane_cfg(11, algo=algo, **extra), alone, progress=False)) == 0
+    group = [Trainer(lane_cfg(s, algo=algo, **extra), tmp_path / f"seed{s}", progress=False) for s in (10, 11, 12)]
     assert run_seeds(group, progress=False) == 0
     _same_run(alone, tmp_path / "seed11")
     s10 = json.loads((tmp_path / "seed10" / "summary.json").read_text())
@@ -69,6 +73,14 @@ def test_a_seed_in_a_group_trains_as_it_does_alone(tmp_path: Path, algo: str) ->
     assert json.loads((alone / "summary.json").read_text())["this_session"]["updates_stacked"] == 0
     # different seeds did different things (the comparison above is not between identical lanes)
     assert rows_without_wall(tmp_path / "seed10" / "train.csv") != rows_without_wall(tmp_path / "seed11" / "train.csv")
+    if extra:  # each lane of the stack acted with its own step's noise, which reached its floor
+        assert all(tr.agent.exploration_std == 0.02 for tr in group)
+        constant = tmp_path / "constant"
+        assert train(Trainer(lane_cfg(11, algo=algo), constant, progress=False)) == 0
+        acted = [ckpt.load(run, {})[0]["buffer"]["rows"][:, 19:28] for run in (constant, alone)]
+        assert torch.equal(acted[0][:60], acted[1][:60])  # the random steps: the same
+        noise_gap = (acted[0][60:] - acted[1][60:]).abs().mean()  # the learning steps: other noise
+        assert noise_gap > 0.01
 
 
 class Killed(BaseException):

@@ -210,6 +210,22 @@ def test_config_files_and_unknown_settings(tmp_path: Path) -> None:
 
 
 # --- the loop -----------------------------------------------------------------------------------------
+def test_exploration_noise_decays_per_learning_step_to_its_floor() -> None:
+    constant = TrainConfig(algo="td3", exploration_steps=100).resolved()
+    assert [constant.exploration_noise_at(n) for n in (0, 100, 10**6)] == [0.1, 0.1, 0.1]  # the default
+    assert TrainConfig(algo="sac").resolved().exploration_noise_at(500) is None  # SAC samples its policy
+    paper = TrainConfig(algo="td3", exploration_steps=100, exploration_noise_decay=0.9999,
+                        exploration_noise_min=0.01).resolved()
+    # the first learning step (after 100 random ones) already has one decay, as in the paper's code
+    assert paper.exploration_noise_at(100) == pytest.approx(0.1 * 0.9999)
+    assert paper.exploration_noise_at(1100) == pytest.approx(0.1 * 0.9999**1001)
+    assert paper.exploration_noise_at(100 + 23_000) == pytest.approx(0.01, rel=0.01)  # the floor, ~23,000 steps on
+    assert paper.exploration_noise_at(60_000) == 0.01
+    for bad in ({"exploration_noise_decay": 0.0}, {"exploration_noise_decay": 1.5}, {"exploration_noise_min": -0.1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            TrainConfig(algo="td3", **bad).resolved()
+
+
 def test_bookkeeping_of_a_short_run(tmp_path: Path) -> None:
     cfg = small_cfg()
     tr = Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory())

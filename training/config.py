@@ -106,6 +106,9 @@ SOURCES: dict[str, str] = {
     "gamma": "standard default (TD3 reference, SAC paper)",
     "tau": "standard default (TD3 reference, SAC paper)",
     "exploration_noise": "TD3 reference (Gaussian, std 0.1 of the action range)",
+    "exploration_noise_decay": "TD3 reference: 1.0 (constant noise); the paper's code: 0.9999 per step "
+                               "(docs/sources.md, \"The paper's code\")",
+    "exploration_noise_min": "TD3 reference: none (0.0); the paper's code: 0.01",
     "policy_noise": "TD3 reference",
     "noise_clip": "TD3 reference",
     "policy_delay": "TD3 reference (2); DDPG and SAC update the actor every step",
@@ -153,6 +156,10 @@ class TrainConfig:
     tau: float = 0.005
     critic_loss: str = "l2"
     exploration_noise: float | None = None
+    # The exploration noise's std on the n-th learning step (n = 1 on the first after the random
+    # steps): max(exploration_noise_min, exploration_noise * exploration_noise_decay ** n).
+    exploration_noise_decay: float = 1.0
+    exploration_noise_min: float = 0.0
     policy_noise: float | None = None
     noise_clip: float | None = None
     policy_delay: int | None = None
@@ -189,6 +196,14 @@ class TrainConfig:
         cfg = TrainConfig(**values)
         cfg.validate()
         return cfg
+
+    def exploration_noise_at(self, steps_done: int) -> float | None:
+        """The exploration noise's std for the step that follows `steps_done` training steps (None
+        for SAC, which samples its policy instead). Constant unless exploration_noise_decay < 1."""
+        if self.exploration_noise is None:
+            return None
+        n = max(0, int(steps_done) - self.exploration_steps + 1)
+        return max(self.exploration_noise_min, self.exploration_noise * self.exploration_noise_decay**n)
 
     def check_types(self, origin: str = "config") -> None:
         """Every field's type, before anything uses it: `total_steps = "300"`, `gamma = "high"` or
@@ -232,6 +247,10 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and not value >= 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
+        if not 0.0 < self.exploration_noise_decay <= 1.0:
+            raise ValueError(f"exploration_noise_decay must be in (0, 1] (1: constant noise), got {self.exploration_noise_decay}")
+        if not self.exploration_noise_min >= 0.0:
+            raise ValueError(f"exploration_noise_min must be >= 0, got {self.exploration_noise_min}")
         if self.policy_delay is not None and self.policy_delay < 1:
             raise ValueError(f"policy_delay must be >= 1, got {self.policy_delay}")
         if self.params or self.randomize:

@@ -24,6 +24,7 @@ class Agent(Protocol):
     timer: Timer
     last_losses: dict[str, torch.Tensor]
     gen: torch.Generator  # exploration noise, random actions, SAC's samples
+    exploration_std: float | None  # TD3 / DDPG: the std of the next exploring action's noise (the loop sets it)
 
     def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor: ...
     def random_action(self) -> torch.Tensor: ...

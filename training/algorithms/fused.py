@@ -266,6 +266,7 @@ class FusedAgent:
         self.cfg = cfg
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.gen = generator
+        self.exploration_std = cfg.exploration_noise  # the loop sets it per step (a decaying schedule)
         hidden = tuple(cfg.hidden_sizes)
         self.actor_spec = MLPSpec((obs_dim, *hidden, self.actor_out_dim()))
         self.critic_spec = MLPSpec((obs_dim + act_dim, *hidden, 1), stack=self.n_critics)
@@ -308,7 +309,7 @@ class FusedAgent:
         a stack of seeds acts through it with each seed's slice (training.algorithms.stacked)."""
         a = torch.tanh(mlp_forward(self.actor_spec, actor_p, obs.reshape(1, -1))[0])[0]
         if explore:
-            noise = torch.randn(self.act_dim, generator=self.gen) * self.cfg.exploration_noise
+            noise = torch.randn(self.act_dim, generator=self.gen) * self.exploration_std
             a = (a + noise).clamp_(-1.0, 1.0)
         return a
 

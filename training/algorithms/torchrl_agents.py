@@ -72,6 +72,7 @@ class TorchRLAgent:
         self.cfg, self.algo = cfg, cfg.algo
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.gen = generator
+        self.exploration_std = cfg.exploration_noise  # the loop sets it per step (a decaying schedule)
         hidden = tuple(cfg.hidden_sizes)
         n_critics = 1 if cfg.algo == "ddpg" else 2
         spec = Bounded(-1.0, 1.0, shape=(act_dim,))
@@ -167,7 +168,7 @@ class TorchRLAgent:
             return _safetanh(out["loc"] + eps * out["scale"])[0]
         a = self.policy(obs.reshape(1, -1))[0]
         if explore:
-            a = (a + torch.randn(self.act_dim, generator=self.gen) * self.cfg.exploration_noise).clamp_(-1.0, 1.0)
+            a = (a + torch.randn(self.act_dim, generator=self.gen) * self.exploration_std).clamp_(-1.0, 1.0)
         return a
 
     def random_action(self) -> torch.Tensor:

@@ -326,6 +326,7 @@ def _tick(active: list[_Lane], groups: _Groups, overlap: _Overlap) -> None:
         lane.due = tr.counters.total_steps >= tr.cfg.exploration_steps
         lane.idx, lane.fault, lane.beside = None, False, False
         if lane.due:
+            tr.agent.exploration_std = tr.cfg.exploration_noise_at(tr.counters.total_steps)
             learners.append(lane)
         else:
             lane.action = tr.agent.random_action()
