@@ -10,7 +10,7 @@ policy of its best training episode, which runs here do not keep: this tests the
 For every finished run under the given paths (runs or grid folders whose runs keep their
 checkpoints) this runs `gripper-twin evaluate RUN --protocol paper-acting` (the final test's 20 seeded
 episodes, same start angles and goals), which writes `evaluate-sim-paper-acting.json` and `.csv` into
-the run. With `--report-only` it reads those files instead (so the copies in docs/results, which keep
+the run; a DDPG run's final test already is that test (DDPG acted deterministically there too). With `--report-only` it reads those files instead (so the copies in docs/results, which keep
 no checkpoints, rebuild the table). Prints one row per cell: both protocols' mean over seeds with 95 %
 percentile-bootstrap intervals, the paired change, and the paper's value.
 
@@ -34,13 +34,31 @@ from training.run.evaluate import evaluate_run
 RESULT = "evaluate-sim-paper-acting.json"
 
 
+def acts_deterministically(run: Path) -> bool:
+    """DDPG: the paper's code acted deterministically too, so its paper-acting test is the final
+    test itself, episode for episode (tests/test_paper_acting.py checks that); it is not rerun."""
+    return json.loads((run / "summary.json").read_text())["algo"] == "ddpg"
+
+
 def evaluated(run: Path) -> tuple[str, str, float, float]:
     """(algo, task, deterministic final test, paper-acting test) of one run, from its files."""
     summary = json.loads((run / "summary.json").read_text())
+    if acts_deterministically(run):
+        rate = float(summary["final_success_rate"])
+        return summary["algo"], summary["task"], rate, rate
     paper = json.loads((run / RESULT).read_text())
     if paper["seed"] != summary["seed"]:
         raise SystemExit(f"{run / RESULT} tested other episodes (seed {paper['seed']}) than the final test")
     return summary["algo"], summary["task"], float(summary["final_success_rate"]), float(paper["success_rate"])
+
+
+def interval(values: np.ndarray) -> str:
+    """The 95 % interval of the mean, or, where every run has the same value, that it has none to show
+    (as the grid's success table says it): a bootstrap over identical values claims a certainty that a
+    few seeds cannot give."""
+    if len(values) > 1 and np.all(values == values[0]):
+        return f"(all {len(values)} the same: no spread)"
+    return format_interval(cell_interval(values))
 
 
 def table(rows: list[tuple[str, str, float, float]]) -> str:
@@ -58,9 +76,8 @@ def table(rows: list[tuple[str, str, float, float]]) -> str:
             d = v[:, 1] - v[:, 0]
             paper = paper_success(algo, task)
             out.append(
-                f"| {ALGO_LABELS[algo]} | {task} | {len(v)} | {v[:, 0].mean():.2f} {format_interval(cell_interval(v[:, 0]))} "
-                f"| {v[:, 1].mean():.2f} {format_interval(cell_interval(v[:, 1]))} "
-                f"| {d.mean():+.2f} {format_interval(cell_interval(d))} "
+                f"| {ALGO_LABELS[algo]} | {task} | {len(v)} | {v[:, 0].mean():.2f} {interval(v[:, 0])} "
+                f"| {v[:, 1].mean():.2f} {interval(v[:, 1])} | {d.mean():+.2f} {interval(d)} "
                 f"| {(d > 0).sum()} / {(d < 0).sum()} / {(d == 0).sum()} "
                 f"| {'' if paper is None else f'{paper:.2f}'} |")
     return "\n".join(out)
@@ -73,12 +90,15 @@ def main() -> None:
     ap.add_argument("--markdown", type=Path, default=None, help="also write the table here")
     args = ap.parse_args()
     if args.report_only:
-        runs = [r for p in args.paths for r in find_runs(p) if (r / RESULT).exists() and (r / "summary.json").exists()]
+        runs = [r for p in args.paths for r in find_runs(p)
+                if (r / "summary.json").exists() and (acts_deterministically(r) or (r / RESULT).exists())]
     else:
         runs, skipped = finished_policies(args.paths)
         for r in skipped:
             print(f"skipped {r}: {why_skipped(r)}")
         for run in runs:
+            if acts_deterministically(run):
+                continue
             res = evaluate_run(run, protocol="paper-acting")
             print(f"{run.name}: paper-acting {res['success_rate']:.2f}", flush=True)
     if not runs:

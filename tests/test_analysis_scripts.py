@@ -106,10 +106,12 @@ def test_goal_noise_is_in_degrees_of_each_joints_goal() -> None:
 def test_paper_acting_table_pairs_each_runs_two_tests() -> None:
     table = _script("paper_acting").table
     rows = [("td3", "90", 0.60, 0.80), ("td3", "90", 0.70, 0.70), ("td3", "90", 0.50, 0.75),
-            ("sac", "30-330", 0.70, 0.55)]
+            ("sac", "30-330", 0.70, 0.55), ("ddpg", "90", 0.0, 0.0), ("ddpg", "90", 0.0, 0.0)]
     lines = table(rows).splitlines()
-    assert len(lines) == 4  # header, rule, one row per cell, in the paper's order (TD3 before SAC)
-    td3, sac = lines[2], lines[3]
+    assert len(lines) == 5  # header, rule, one row per cell, in the paper's order (TD3, DDPG, SAC)
+    td3, ddpg, sac = lines[2], lines[3], lines[4]
+    assert ddpg.startswith("| DDPG | 90 | 2 | 0.00 (all 2 the same: no spread) | 0.00 (all 2 the same: no spread) "
+                           "| +0.00 (all 2 the same: no spread) | 0 / 0 / 2 |")
     assert td3.startswith("| TD3 | 90 | 3 | 0.60 [") and "| 0.75 [" in td3
     assert "| +0.15 [" in td3  # the mean of the paired changes +0.20, 0.00, +0.25
     assert "| 2 / 0 / 1 |" in td3 and td3.endswith("| 1.00 |")
