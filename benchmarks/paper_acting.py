@@ -10,8 +10,9 @@ policy of its best training episode, which runs here do not keep: this tests the
 For every finished run under the given paths (runs or grid folders whose runs keep their
 checkpoints) this runs `gripper-twin evaluate RUN --protocol paper-acting` (the final test's 20 seeded
 episodes, same start angles and goals), which writes `evaluate-sim-paper-acting.json` and `.csv` into
-the run; a DDPG run's final test already is that test (DDPG acted deterministically there too). With `--report-only` it reads those files instead (so the copies in docs/results, which keep
-no checkpoints, rebuild the table). Prints one row per cell: both protocols' mean over seeds with 95 %
+the run; a DDPG run's final test already is that test (DDPG acted deterministically there too).
+With `--report-only` it reads those files instead (so the copies in docs/results, which keep no
+checkpoints, rebuild the table). Prints one row per cell: both protocols' mean over seeds with 95 %
 percentile-bootstrap intervals, the paired change, and the paper's value.
 
     .venv/bin/python benchmarks/paper_acting.py GRID_OR_RUN... [--report-only] [--markdown FILE]
@@ -34,16 +35,17 @@ from training.run.evaluate import evaluate_run
 RESULT = "evaluate-sim-paper-acting.json"
 
 
-def acts_deterministically(run: Path) -> bool:
+def acts_deterministically(run: Path, summary: dict | None = None) -> bool:
     """DDPG: the paper's code acted deterministically too, so its paper-acting test is the final
     test itself, episode for episode (tests/test_paper_acting.py checks that); it is not rerun."""
-    return json.loads((run / "summary.json").read_text())["algo"] == "ddpg"
+    summary = summary if summary is not None else json.loads((run / "summary.json").read_text())
+    return summary["algo"] == "ddpg"
 
 
 def evaluated(run: Path) -> tuple[str, str, float, float]:
     """(algo, task, deterministic final test, paper-acting test) of one run, from its files."""
     summary = json.loads((run / "summary.json").read_text())
-    if acts_deterministically(run):
+    if acts_deterministically(run, summary):
         rate = float(summary["final_success_rate"])
         return summary["algo"], summary["task"], rate, rate
     paper = json.loads((run / RESULT).read_text())

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from training.config import ALGOS, IMPLS, TrainConfig, load_overrides
+from training.config import ALGOS, IMPLS, TEST_PROTOCOLS, TrainConfig, load_overrides
 from twin.reward import REWARD_RULES
 
 log = logging.getLogger(__name__)
@@ -129,7 +129,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
                    help="render the test episodes headless (sim: the twin; a rig: the twin replaying its poll log)")
     p.add_argument("--video-seconds", type=float, default=120.0, metavar="S", help="length of the video (default 120)")
-    p.add_argument("--protocol", choices=("deterministic", "paper-acting"), default="deterministic",
+    p.add_argument("--protocol", choices=TEST_PROTOCOLS, default="deterministic",
                    help="deterministic: this project's final test (default); paper-acting: acting as the paper's own code "
                         "acted in its final evaluation (TD3 with decaying action noise 0.1, SAC sampling, DDPG "
                         "deterministic)")

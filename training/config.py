@@ -28,6 +28,9 @@ from twin.reward import DEFAULT_EPS_DEG, DEFAULT_REWARD_RULE, check_reward_rule
 
 ALGOS = ("td3", "ddpg", "sac")
 IMPLS = ("fused", "torchrl")
+# How `gripper-twin evaluate` acts: this project's deterministic final test, or as the paper's own
+# code acted in its final test (training/run/evaluate.py)
+TEST_PROTOCOLS = ("deterministic", "paper-acting")
 CRITIC_LOSSES = ("l2", "smooth_l1")
 
 # Values the paper leaves open, per algorithm. TD3/DDPG: Fujimoto et al. 2018's reference
@@ -199,7 +202,9 @@ class TrainConfig:
 
     def exploration_noise_at(self, steps_done: int) -> float | None:
         """The exploration noise's std for the step that follows `steps_done` training steps (None
-        for SAC, which samples its policy instead). Constant unless exploration_noise_decay < 1."""
+        for SAC, which samples its policy instead). Constant unless exploration_noise_decay < 1. A
+        closed form of the step count, so a resumed run needs no state for it (the paper-acting test,
+        training.run.evaluate.PaperActingPolicy, multiplies step by step as the paper's code did)."""
         if self.exploration_noise is None:
             return None
         n = max(0, int(steps_done) - self.exploration_steps + 1)

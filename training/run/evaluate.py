@@ -21,11 +21,10 @@ from typing import Any
 
 import torch
 
+from training.config import TEST_PROTOCOLS
 from training.io import atomic_write_text
 from training.run.env_factory import default_env_factory
 from training.run.loop import KIND_TEST, Trainer, load_agent_from_run, run_test
-
-TEST_PROTOCOLS = ("deterministic", "paper-acting")
 
 
 @dataclass(frozen=True)
@@ -59,6 +58,8 @@ class PaperActingPolicy:
         a = self.agent.act(obs, explore=False)
         if self.algo != "td3":
             return a
+        # step by step, as the paper's code did (TrainConfig.exploration_noise_at is the closed form
+        # training needs for resume; the two differ in the last bits)
         self.sigma = max(self.noise.min_noise, self.sigma * self.noise.noise_decay)
         return (a + self.sigma * torch.randn(a.shape, generator=self.gen)).clamp_(-1.0, 1.0)
 
