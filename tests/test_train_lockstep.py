@@ -52,6 +52,9 @@ def _same_run(a: Path, b: Path) -> None:
         x, y = pa["agent"][key], pb["agent"][key]
         assert float((x - y).norm() / x.norm()) < 0.02, key
     assert torch.equal(pa["buffer"]["rows"][:, :19], pb["buffer"]["rows"][:, :19])  # the same observations
+    ba, bb = pa["best_policy"], pb["best_policy"]  # the same record, kept from the same step
+    assert (ba["return"], ba["steps"], ba["episode"]) == (bb["return"], bb["steps"], bb["episode"])
+    assert float((ba["policy"] - bb["policy"]).norm() / ba["policy"].norm()) < 0.02
     assert pa["counters"]["total_steps"] == pb["counters"]["total_steps"]
 
 

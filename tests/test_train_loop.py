@@ -350,3 +350,6 @@ def test_killed_then_resumed_equals_uninterrupted(tmp_path: Path, kill_at_update
         assert torch.equal(a["agent"][key], b["agent"][key]), key
     assert torch.equal(a["buffer"]["rows"], b["buffer"]["rows"])
     assert a["counters"]["total_steps"] == b["counters"]["total_steps"] == cfg.total_steps
+    best_a, best_b = a["best_policy"], b["best_policy"]  # the best policy survives the kill as well
+    assert {k: v for k, v in best_a.items() if k != "policy"} == {k: v for k, v in best_b.items() if k != "policy"}
+    assert torch.equal(best_a["policy"], best_b["policy"])

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from training.config import ALGOS, IMPLS, TEST_PROTOCOLS, TrainConfig, load_overrides
+from training.config import ALGOS, IMPLS, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, load_overrides
 from twin.reward import REWARD_RULES
 
 log = logging.getLogger(__name__)
@@ -117,7 +117,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar (logs only)")
     p.set_defaults(handler=cmd_train)
 
-    p = subparsers.add_parser("evaluate", help="rerun the final test of a run's last policy on any backend")
+    p = subparsers.add_parser("evaluate", help="rerun the final test of a run's last (or best) policy on any backend")
     p.add_argument("run_dir", type=Path, help="a training run folder")
     p.add_argument("--steps", type=_count(1), default=1000, help="test steps (default 1000 = 20 episodes of 50)")
     _add_backend_args(p, default=None)
@@ -133,6 +133,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="deterministic: this project's final test (default); paper-acting: acting as the paper's own code "
                         "acted in its final evaluation (TD3 with decaying action noise 0.1, SAC sampling, DDPG "
                         "deterministic)")
+    p.add_argument("--policy", choices=TEST_POLICIES, default="last",
+                   help="last: the run's last policy (default, as its final test); best: the actor kept where a "
+                        "training episode's running return beat every earlier one, as the paper's code kept its "
+                        "best_ model")
     p.set_defaults(handler=cmd_evaluate)
 
     p = subparsers.add_parser("benchmark", help="run the paper's grid (algorithms x tasks x seeds) and tabulate")
@@ -292,7 +296,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                               params=_overlay_table(args.params) if args.params is not None else None,
                               label=args.params.stem if args.params is not None else None,
                               video=args.video, video_s=args.video_seconds, log_polls=args.log_polls,
-                              protocol=args.protocol)
+                              protocol=args.protocol, policy=args.policy)
     except RigUnavailableError as exc:
         print(f"gripper-twin evaluate: the rig is unavailable: {exc}", file=sys.stderr)
         return 3

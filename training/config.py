@@ -31,6 +31,9 @@ IMPLS = ("fused", "torchrl")
 # How `gripper-twin evaluate` acts: this project's deterministic final test, or as the paper's own
 # code acted in its final test (training/run/evaluate.py)
 TEST_PROTOCOLS = ("deterministic", "paper-acting")
+# Which of a run's policies `gripper-twin evaluate` tests: the last one, or the best one kept as the
+# paper's own code kept its `best_` model (training/run/best.py)
+TEST_POLICIES = ("last", "best")
 CRITIC_LOSSES = ("l2", "smooth_l1")
 
 # Values the paper leaves open, per algorithm. TD3/DDPG: Fujimoto et al. 2018's reference

@@ -6,6 +6,8 @@ Interface (both implementations):
     policy(obs (B, obs_dim)) -> deterministic actions (B, act_dim)
     update(rows (G, B, width)) -> None: G gradient updates, one per batch, in sequence
     state_dict() / load_state_dict(state); n_updates; timer (losses / optimiser seconds)
+    policy_fingerprint() -> the actor's weights, one flat copy; load_policy(flat) sets them again
+        (the run's best policy: training.run.best)
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ class Agent(Protocol):
     def state_dict(self) -> dict[str, Any]: ...
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
     def policy_fingerprint(self) -> torch.Tensor: ...
+    def load_policy(self, flat: torch.Tensor) -> None: ...
 
 
 def make_agent(cfg: TrainConfig, obs_dim: int, act_dim: int, generator: torch.Generator | None = None) -> Agent:

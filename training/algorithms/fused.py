@@ -121,6 +121,12 @@ class FlatAdam:
         self.step_t.copy_(state["step"])
 
 
+def check_policy_size(flat: torch.Tensor, numel: int) -> None:
+    if flat.dim() != 1 or flat.numel() != numel:
+        raise ValueError(f"a policy of {flat.numel()} weights does not fit this agent's actor of {numel} "
+                         "(another network size or algorithm than the run's config)")
+
+
 # --- MLPs with hand-written backward ---------------------------------------------------------------
 @dataclass(frozen=True)
 class MLPSpec:
@@ -363,6 +369,11 @@ class FusedAgent:
 
     def policy_fingerprint(self) -> torch.Tensor:
         return self.actor.data.clone()
+
+    def load_policy(self, flat: torch.Tensor) -> None:
+        """Set the actor's weights from `policy_fingerprint()`'s flat layout (critics untouched)."""
+        check_policy_size(flat, self.actor.numel())
+        self.actor.data.copy_(flat)
 
 
 class FusedTD3(FusedAgent):

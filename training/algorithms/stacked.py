@@ -187,6 +187,11 @@ class _Stack:
             agent.n_updates = self.n_updates
         return self.agents
 
+    def policy_fingerprint(self, k: int) -> torch.Tensor:
+        """Seed k's actor weights as its agent's `policy_fingerprint()` would give them after
+        `to_agents` (one flat copy in the single-seed layout), without writing anything back."""
+        return torch.cat([v.reshape(-1) for v in self._slices(self.actor.data, self.actor.shapes, k, 1).values()])
+
     # --- acting ---------------------------------------------------------------------------------
     def _actor_of(self, k: int) -> dict[str, torch.Tensor]:
         """Seed k's actor as plain-layout views (FusedAgent's), for acting with its own kernels."""

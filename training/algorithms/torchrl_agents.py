@@ -19,7 +19,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import DDPGLoss, SACLoss, SoftUpdate, TD3Loss, ValueEstimators
 
-from training.algorithms.fused import MLPSpec
+from training.algorithms.fused import MLPSpec, check_policy_size
 from training.algorithms.replay import split_rows
 from training.timing import Timer
 
@@ -262,3 +262,13 @@ class TorchRLAgent:
 
     def policy_fingerprint(self) -> torch.Tensor:
         return torch.cat([p.detach().reshape(-1).clone() for p in self.loss.actor_network_params.values(True, True)])
+
+    @torch.no_grad()
+    def load_policy(self, flat: torch.Tensor) -> None:
+        """Set the actor's weights from `policy_fingerprint()`'s flat layout (critics untouched)."""
+        params = list(self.loss.actor_network_params.values(True, True))
+        check_policy_size(flat, sum(p.numel() for p in params))
+        offset = 0
+        for p in params:
+            p.copy_(flat[offset : offset + p.numel()].view_as(p))
+            offset += p.numel()

@@ -7,8 +7,9 @@ code"): TD3 with Gaussian action noise whose scale keeps decaying (`PaperActingN
 sampling its stochastic policy, DDPG deterministic. This project's final test is deterministic for
 all three. The paper's table of final success rates came from the noisy way of acting.
 
-Not replicated: that code tested the policy saved at the step where a training episode's running
-return first beat every earlier one (`best_` model), not the last policy; runs here keep the last.
+That code tested the policy saved at the step where a training episode's running return beat every
+earlier one (its `best_` model), not the last policy: `--policy best` tests the one a run kept in
+the same way (training/run/best.py; runs trained before it was kept have none).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from typing import Any
 
 import torch
 
-from training.config import TEST_PROTOCOLS
+from training.config import TEST_POLICIES, TEST_PROTOCOLS
 from training.io import atomic_write_text
 from training.run.env_factory import default_env_factory
 from training.run.loop import KIND_TEST, Trainer, load_agent_from_run, run_test
@@ -68,8 +69,9 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
                  backend_options: dict[str, Any] | None = None,
                  params: dict[str, Any] | None = None, label: str | None = None,
                  video: Path | None = None, video_s: float = 120.0, log_polls: bool = False,
-                 protocol: str = "deterministic") -> dict[str, Any]:
-    """Run `steps // max_episode_steps` test episodes with the run's newest checkpointed policy.
+                 protocol: str = "deterministic", policy: str = "last") -> dict[str, Any]:
+    """Run `steps // max_episode_steps` test episodes with the run's newest checkpointed policy
+    (`policy` "last"), or with the best policy that checkpoint kept ("best").
 
     In sim with the run's own seed this reproduces the run's final test episode for episode.
     Writes evaluate-<backend>[-<label>].csv and .json into the run folder and returns the summary
@@ -83,7 +85,16 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
         raise ValueError(f"--steps must be >= 1, got {steps}")
     if protocol not in TEST_PROTOCOLS:
         raise ValueError(f"unknown test protocol {protocol!r}: use one of {', '.join(TEST_PROTOCOLS)}")
+    if policy not in TEST_POLICIES:
+        raise ValueError(f"unknown policy {policy!r}: use one of {', '.join(TEST_POLICIES)}")
     cfg, agent, payload = load_agent_from_run(run_dir)
+    best = None
+    if policy == "best":
+        best = payload.get("best_policy")
+        if best is None or best.get("policy") is None:
+            raise ValueError(f"{run_dir} keeps no best policy: its checkpoint predates them (they are kept since "
+                             "training.run.best) or no training step has run; test its last one (--policy last)")
+        agent.load_policy(best["policy"])
     changes: dict[str, Any] = {}
     if backend is not None and backend != cfg.backend:
         changes["backend"] = backend
@@ -106,6 +117,7 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     n = max(1, steps // eval_cfg.max_episode_steps)
     name = f"evaluate-{eval_cfg.backend}" + (f"-{label}" if label else "")
     name += f"-{protocol}" if protocol != "deterministic" else ""
+    name += "-best" if policy == "best" else ""
     trainer.poll_log_dir = run_dir / "polls" / name  # --log-polls
     recorder = frames = None
     if video is not None:
@@ -138,7 +150,9 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     result.update({
         "run_dir": str(run_dir), "backend": eval_cfg.backend, "seed": eval_cfg.seed, "algo": cfg.algo,
         "task": cfg.task, "checkpoint_steps": payload["counters"]["total_steps"], "episode_kind": KIND_TEST,
-        "params": eval_cfg.params, "protocol": protocol,
+        "params": eval_cfg.params, "protocol": protocol, "policy": policy,
     })
+    if best is not None:
+        result["best_policy"] = {"return": best["return"], "steps": best["steps"], "episode": best["episode"]}
     atomic_write_text(run_dir / f"{name}.json", json.dumps(result, indent=2) + "\n")
     return result

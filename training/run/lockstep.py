@@ -77,6 +77,9 @@ class _Separate:
         for lane, r in zip(self.lanes, rows):
             lane.tr.agent.update(r)
 
+    def policy_of(self, lane: _Lane) -> torch.Tensor:
+        return lane.tr.agent.policy_fingerprint()
+
     def sync(self) -> None:
         """The agents are up to date (they are the ones updated)."""
 
@@ -98,6 +101,10 @@ class _Stacked:
         self.stack.update(torch.stack(rows))
         for lane, r in zip(self.lanes, rows):
             lane.tr.updates_stacked += r.shape[0]
+
+    def policy_of(self, lane: _Lane) -> torch.Tensor:
+        """The lane's actor as it is in the stack (its agent's copy is stale until a sync)."""
+        return self.stack.policy_fingerprint(self.lanes.index(lane))
 
     def sync(self) -> None:
         """Write the stack's state back into each lane's agent (for checkpoints and evaluations)."""
@@ -358,6 +365,20 @@ def _tick(active: list[_Lane], groups: _Groups, overlap: _Overlap) -> None:
         for lane in kept:
             lane.tr.timer.add("sampling", t4 - t3)
             lane.tr.timer.add("updates", t5 - t4)
+    _note_best(active, update_groups)
+
+
+def _note_best(active: list[_Lane], update_groups: list[_Separate | _Stacked]) -> None:
+    """After the tick's updates: a lane whose episode's return so far beats its run's best keeps
+    its actor as the run's best policy (training.run.best, the paper's code's `best_` model)."""
+    group_of = {id(lane): group for group in update_groups for lane in group.lanes}
+    for lane in active:
+        if lane.fault or lane.res is None or lane.res.length == 0:
+            continue
+        tr = lane.tr
+        group = group_of.get(id(lane))
+        tr.best.offer(lane.res.ret, tr.counters.total_steps, tr.counters.episodes + 1,
+                      lambda: group.policy_of(lane) if group is not None else tr.agent.policy_fingerprint())
 
 
 def _store(lane: _Lane) -> None:

@@ -47,6 +47,7 @@ from training.io import (
     read_csv,
 )
 from training.run import checkpoint as ckpt
+from training.run.best import BestPolicy
 from training.run.env_factory import default_env_factory
 from training.timing import Timer
 from twin.units import angular_distance_deg
@@ -190,6 +191,7 @@ class Trainer:
         self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.run.lockstep)
         self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.run.lockstep)
         self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin
+        self.best = BestPolicy()  # the paper's code's `best_` model (training.run.best)
 
     # --- set-up -------------------------------------------------------------------------------
     def _prepare_dir(self) -> dict[str, Any] | None:
@@ -279,6 +281,8 @@ class Trainer:
         self.buffer.load_state_dict(payload["buffer"])
         torch.set_rng_state(payload["rng"]["torch"])
         self.counters = Counters(**payload["counters"])
+        if payload.get("best_policy") is not None:  # checkpoints from before it was kept have none
+            self.best.load_state_dict(payload["best_policy"])
         # checkpoints from before the list was kept: the sessions before this one are unknown
         self._commits = list(payload.get("git_commits", ["unknown (before git_commits were kept)"]))
         # rows written after this checkpoint belong to episodes that are re-run now
@@ -297,6 +301,7 @@ class Trainer:
             "rng": {"torch": torch.get_rng_state()},
             "counters": self.counters.as_dict(),
             "git_commits": list(self._commits),
+            "best_policy": self.best.state_dict(),
         }
 
     def save_checkpoint(self) -> None:
@@ -451,6 +456,7 @@ class Trainer:
             },
             "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
             "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
+            "best_policy": self.best.summary(),
             "critic": self._critic_check(),
             "rig_health": self._rig_health(),
             "versions": package_versions(),
