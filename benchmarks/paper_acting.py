@@ -4,8 +4,8 @@ This project's final test is deterministic: every algorithm acts with its mean a
 code acted otherwise in its final 1000-step evaluation (UoA-CARES/gripper_gym, September 2023; see
 `training/run/evaluate.py` and docs/sources.md, "The paper's code"): TD3 with Gaussian action noise
 of scale ~0.1, SAC sampling its stochastic policy, DDPG deterministic. Its table of final success
-rates, the numbers this project compares against, came from that way of acting (and from the
-policy of its best training episode, which runs here do not keep: this tests their last policy).
+rates, the numbers this project compares against, came from that way of acting, and from the
+policy kept where a training episode's running return beat every earlier one (its `best_` model).
 
 For every finished run under the given paths (runs or grid folders whose runs keep their
 checkpoints) this runs `gripper-twin evaluate RUN --protocol paper-acting` (the final test's 20 seeded
@@ -15,7 +15,12 @@ With `--report-only` it reads those files instead (so the copies in docs/results
 checkpoints, rebuild the table). Prints one row per cell: both protocols' mean over seeds with 95 %
 percentile-bootstrap intervals, the paired change, and the paper's value.
 
-    .venv/bin/python benchmarks/paper_acting.py GRID_OR_RUN... [--report-only] [--markdown FILE]
+`--policy best` tests each run's best policy too (`evaluate --policy best`, both protocols; runs
+trained before best policies were kept are skipped) and tabulates the four tests per cell: the last
+and the best policy, each deterministic and acting as the paper's code did. The last of the four is
+the paper's final test as its code ran it; the paired change is against this project's final test.
+
+    .venv/bin/python benchmarks/paper_acting.py GRID_OR_RUN... [--policy best] [--report-only] [--markdown FILE]
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from training.reports.stats import cell_interval, format_interval
 from training.run.evaluate import evaluate_run
 
 RESULT = "evaluate-sim-paper-acting.json"
+BEST_RESULTS = {"deterministic": "evaluate-sim-best.json", "paper-acting": "evaluate-sim-paper-acting-best.json"}
 
 
 def acts_deterministically(run: Path, summary: dict | None = None) -> bool:
@@ -52,6 +58,31 @@ def evaluated(run: Path) -> tuple[str, str, float, float]:
     if paper["seed"] != summary["seed"]:
         raise SystemExit(f"{run / RESULT} tested other episodes (seed {paper['seed']}) than the final test")
     return summary["algo"], summary["task"], float(summary["final_success_rate"]), float(paper["success_rate"])
+
+
+def has_best(run: Path) -> bool:
+    """Whether the run's checkpoint keeps a best policy (runs from before they were kept do not)."""
+    from training.run import checkpoint as ckpt
+
+    return ckpt.load(run, {})[0].get("best_policy") is not None
+
+
+def evaluated_best(run: Path) -> tuple[str, str, float, float, float, float, int]:
+    """(algo, task, last deterministic, last paper-acting, best deterministic, best paper-acting, the step
+    count where the best was kept) of one run, from its files."""
+    algo, task, last_det, last_paper = evaluated(run)
+    seed = json.loads((run / "summary.json").read_text())["seed"]
+    best = {}
+    for protocol, name in BEST_RESULTS.items():
+        if protocol == "paper-acting" and acts_deterministically(run):
+            best[protocol] = best["deterministic"]
+            continue
+        result = json.loads((run / name).read_text())
+        if result["seed"] != seed:
+            raise SystemExit(f"{run / name} tested other episodes (seed {result['seed']}) than the final test")
+        best[protocol] = result
+    return (algo, task, last_det, last_paper, float(best["deterministic"]["success_rate"]),
+            float(best["paper-acting"]["success_rate"]), int(best["deterministic"]["best_policy"]["steps"]))
 
 
 def interval(values: np.ndarray) -> str:
@@ -85,27 +116,65 @@ def table(rows: list[tuple[str, str, float, float]]) -> str:
     return "\n".join(out)
 
 
+def table_best(rows: list[tuple[str, str, float, float, float, float, int]]) -> str:
+    cells: dict[tuple[str, str], list[tuple]] = defaultdict(list)
+    for algo, task, *values in rows:
+        cells[(algo, task)].append(values)
+    out = ["| algorithm | task | seeds | last policy, deterministic (this project's final test) | last, paper-acting "
+           "| best policy, deterministic | best, paper-acting (the paper's final test) | paired change, "
+           "best paper-acting - last deterministic | runs better / worse / same | best kept at step (median, range) "
+           "| paper (real rig, 1 run) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for algo in ALGO_ORDER:
+        for task in TASK_ORDER:
+            if (algo, task) not in cells:
+                continue
+            v = np.array(cells[(algo, task)], dtype=float)
+            d = v[:, 3] - v[:, 0]
+            steps = v[:, 4]
+            paper = paper_success(algo, task)
+            tests = " | ".join(f"{v[:, i].mean():.2f} {interval(v[:, i])}" for i in range(4))
+            out.append(
+                f"| {ALGO_LABELS[algo]} | {task} | {len(v)} | {tests} | {d.mean():+.2f} {interval(d)} "
+                f"| {(d > 0).sum()} / {(d < 0).sum()} / {(d == 0).sum()} "
+                f"| {np.median(steps):,.0f} ({steps.min():,.0f}-{steps.max():,.0f}) "
+                f"| {'' if paper is None else f'{paper:.2f}'} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("paths", nargs="+", type=Path)
     ap.add_argument("--report-only", action="store_true", help=f"read each run's {RESULT} instead of testing")
+    ap.add_argument("--policy", choices=("last", "best"), default="last",
+                    help="best: also test each run's best policy, both protocols, and tabulate all four tests")
     ap.add_argument("--markdown", type=Path, default=None, help="also write the table here")
     args = ap.parse_args()
+    best = args.policy == "best"
     if args.report_only:
         runs = [r for p in args.paths for r in find_runs(p)
-                if (r / "summary.json").exists() and (acts_deterministically(r) or (r / RESULT).exists())]
+                if (r / "summary.json").exists() and (acts_deterministically(r) or (r / RESULT).exists())
+                and (not best or (r / BEST_RESULTS["deterministic"]).exists())]
     else:
         runs, skipped = finished_policies(args.paths)
         for r in skipped:
             print(f"skipped {r}: {why_skipped(r)}")
+        if best:
+            for r in [r for r in runs if not has_best(r)]:
+                print(f"skipped {r}: its checkpoint keeps no best policy (trained before they were kept)")
+            runs = [r for r in runs if has_best(r)]
         for run in runs:
-            if acts_deterministically(run):
-                continue
-            res = evaluate_run(run, protocol="paper-acting")
-            print(f"{run.name}: paper-acting {res['success_rate']:.2f}", flush=True)
+            deterministic = acts_deterministically(run)
+            if not deterministic and not (best and (run / RESULT).exists()):
+                res = evaluate_run(run, protocol="paper-acting")
+                print(f"{run.name}: paper-acting {res['success_rate']:.2f}", flush=True)
+            if best:
+                for protocol in ("deterministic",) if deterministic else ("deterministic", "paper-acting"):
+                    res = evaluate_run(run, protocol=protocol, policy="best")
+                    print(f"{run.name}: best policy, {protocol} {res['success_rate']:.2f}", flush=True)
     if not runs:
         raise SystemExit("no run to tabulate under " + ", ".join(map(str, args.paths)))
-    text = table([evaluated(r) for r in runs])
+    text = table_best([evaluated_best(r) for r in runs]) if best else table([evaluated(r) for r in runs])
     print(text)
     if args.markdown is not None:
         args.markdown.write_text(text + "\n")

@@ -116,3 +116,17 @@ def test_paper_acting_table_pairs_each_runs_two_tests() -> None:
     assert "| +0.15 [" in td3  # the mean of the paired changes +0.20, 0.00, +0.25
     assert "| 2 / 0 / 1 |" in td3 and td3.endswith("| 1.00 |")
     assert sac.startswith("| SAC | 30-330 | 1 | 0.70 n/a (1 seed) | 0.55 n/a (1 seed) | -0.15 n/a (1 seed) | 0 / 1 / 0 |")
+
+
+def test_paper_acting_best_table_has_the_four_tests_and_where_the_best_was_kept() -> None:
+    table_best = _script("paper_acting").table_best
+    rows = [("td3", "90", 0.60, 0.80, 0.70, 0.95, 20_000), ("td3", "90", 0.50, 0.75, 0.40, 0.85, 40_000),
+            ("td3", "90", 0.70, 0.85, 0.90, 1.00, 30_000), ("ddpg", "90", 0.0, 0.0, 0.65, 0.65, 45_000)]
+    lines = table_best(rows).splitlines()
+    assert len(lines) == 4 and lines[1].count("|") == lines[0].count("|")
+    td3, ddpg = lines[2], lines[3]
+    cells = [c.strip() for c in td3.strip("|").split("|")]
+    assert cells[:3] == ["TD3", "90", "3"]
+    assert [c.split()[0] for c in cells[3:8]] == ["0.60", "0.80", "0.67", "0.93", "+0.33"]
+    assert cells[8] == "3 / 0 / 0" and cells[9] == "30,000 (20,000-40,000)" and cells[10] == "1.00"
+    assert "| +0.65 n/a (1 seed) | 1 / 0 / 0 | 45,000 (45,000-45,000) | 0.87 |" in ddpg
