@@ -122,9 +122,9 @@ def table_best(rows: list[tuple[str, str, float, float, float, float, int]]) -> 
         cells[(algo, task)].append(values)
     out = ["| algorithm | task | seeds | last policy, deterministic (this project's final test) | last, paper-acting "
            "| best policy, deterministic | best, paper-acting (the paper's final test) | paired change, "
-           "best paper-acting - last deterministic | runs better / worse / same | best kept at step (median, range) "
-           "| paper (real rig, 1 run) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "best paper-acting - last deterministic | runs better / worse / same | paired change, best - last, "
+           "both paper-acting | best kept at step (median, range) | paper (real rig, 1 run) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for algo in ALGO_ORDER:
         for task in TASK_ORDER:
             if (algo, task) not in cells:
@@ -137,6 +137,7 @@ def table_best(rows: list[tuple[str, str, float, float, float, float, int]]) -> 
             out.append(
                 f"| {ALGO_LABELS[algo]} | {task} | {len(v)} | {tests} | {d.mean():+.2f} {interval(d)} "
                 f"| {(d > 0).sum()} / {(d < 0).sum()} / {(d == 0).sum()} "
+                f"| {(v[:, 3] - v[:, 1]).mean():+.2f} {interval(v[:, 3] - v[:, 1])} "
                 f"| {np.median(steps):,.0f} ({steps.min():,.0f}-{steps.max():,.0f}) "
                 f"| {'' if paper is None else f'{paper:.2f}'} |")
     return "\n".join(out)

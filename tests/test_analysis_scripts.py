@@ -128,5 +128,6 @@ def test_paper_acting_best_table_has_the_four_tests_and_where_the_best_was_kept(
     cells = [c.strip() for c in td3.strip("|").split("|")]
     assert cells[:3] == ["TD3", "90", "3"]
     assert [c.split()[0] for c in cells[3:8]] == ["0.60", "0.80", "0.67", "0.93", "+0.33"]
-    assert cells[8] == "3 / 0 / 0" and cells[9] == "30,000 (20,000-40,000)" and cells[10] == "1.00"
-    assert "| +0.65 n/a (1 seed) | 1 / 0 / 0 | 45,000 (45,000-45,000) | 0.87 |" in ddpg
+    assert cells[8] == "3 / 0 / 0" and cells[9].split()[0] == "+0.13"  # the best's paper-acting gains
+    assert cells[10] == "30,000 (20,000-40,000)" and cells[11] == "1.00"
+    assert "| +0.65 n/a (1 seed) | 1 / 0 / 0 | +0.65 n/a (1 seed) | 45,000 (45,000-45,000) | 0.87 |" in ddpg
