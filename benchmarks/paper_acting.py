@@ -71,10 +71,11 @@ def evaluated_best(run: Path) -> tuple[str, str, float, float, float, float, int
     """(algo, task, last deterministic, last paper-acting, best deterministic, best paper-acting, the step
     count where the best was kept) of one run, from its files."""
     algo, task, last_det, last_paper = evaluated(run)
-    seed = json.loads((run / "summary.json").read_text())["seed"]
+    summary = json.loads((run / "summary.json").read_text())
+    seed = summary["seed"]
     best = {}
     for protocol, name in BEST_RESULTS.items():
-        if protocol == "paper-acting" and acts_deterministically(run):
+        if protocol == "paper-acting" and acts_deterministically(run, summary):
             best[protocol] = best["deterministic"]
             continue
         result = json.loads((run / name).read_text())
@@ -161,9 +162,10 @@ def main() -> None:
         for r in skipped:
             print(f"skipped {r}: {why_skipped(r)}")
         if best:
-            for r in [r for r in runs if not has_best(r)]:
+            kept = {r: has_best(r) for r in runs}  # one checkpoint load per run
+            for r in [r for r in runs if not kept[r]]:
                 print(f"skipped {r}: its checkpoint keeps no best policy (trained before they were kept)")
-            runs = [r for r in runs if has_best(r)]
+            runs = [r for r in runs if kept[r]]
         for run in runs:
             deterministic = acts_deterministically(run)
             if not deterministic and not (best and (run / RESULT).exists()):

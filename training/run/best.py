@@ -30,11 +30,12 @@ class BestPolicy:
     policy: torch.Tensor | None = None  # the actor's weights, `Agent.policy_fingerprint()` layout
 
     def offer(self, running_return: float, steps: int, episode: int, policy: Callable[[], torch.Tensor]) -> bool:
-        """A record when `running_return` beats the best so far: keep `policy()` (called only then)."""
+        """A record when `running_return` beats the best so far: keep `policy()` (called only then;
+        it returns a copy, as `Agent.policy_fingerprint()` does)."""
         if not running_return > self.return_:
             return False
         self.return_, self.steps, self.episode = float(running_return), int(steps), int(episode)
-        self.policy = policy().clone()
+        self.policy = policy()
         return True
 
     def state_dict(self) -> dict[str, Any]:

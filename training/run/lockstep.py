@@ -373,7 +373,7 @@ def _note_best(active: list[_Lane], update_groups: list[_Separate | _Stacked]) -
     its actor as the run's best policy (training.run.best, the paper's code's `best_` model)."""
     group_of = {id(lane): group for group in update_groups for lane in group.lanes}
     for lane in active:
-        if lane.fault or lane.res is None or lane.res.length == 0:
+        if lane.fault:  # a faulted step is no transition (every active lane has an episode in flight)
             continue
         tr = lane.tr
         group = group_of.get(id(lane))
