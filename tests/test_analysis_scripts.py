@@ -24,6 +24,7 @@ def _script(name: str):
     return module
 
 
+@pytest.mark.heavy
 def test_noisy_test_at_sigma_zero_is_the_final_test(tmp_path: Path) -> None:
     run = tmp_path / "run"
     cfg = TrainConfig(algo="td3", total_steps=150, exploration_steps=100, hidden_sizes=(32, 32),

@@ -111,6 +111,7 @@ def test_a_lane_of_a_stack_keeps_its_actor_from_the_stack() -> None:
     assert not torch.equal(lanes[0].tr.best.policy, lanes[1].tr.best.policy)
 
 
+@pytest.mark.heavy
 def test_evaluate_tests_the_best_policy_and_says_when_a_run_has_none(tmp_path: Path,
                                                                      capsys: pytest.CaptureFixture) -> None:
     run = tmp_path / "run"

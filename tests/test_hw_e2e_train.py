@@ -38,6 +38,8 @@ boot_timeout_s = 2.0
 
 FAULTS = "seed=4,overload=5@8,drop=3@20,crc=8@33,vanish=7@47:0.3"
 
+pytestmark = pytest.mark.heavy  # whole training runs (make test-all)
+
 
 def read_csv(path):
     with open(path, newline="") as fh:
@@ -131,7 +133,6 @@ def test_short_training_on_the_virtual_rig_with_faults(tmp_path):
     check_run(run_dir, injected, steps=60)
 
 
-@pytest.mark.slow
 def test_longer_training_with_random_faults(tmp_path):
     cfg = tmp_path / "config.toml"
     cfg.write_text(CONFIG.replace("max_episode_steps = 10", "max_episode_steps = 25"))
@@ -173,7 +174,6 @@ def test_training_on_a_bus_that_loses_packets_keeps_its_transitions(tmp_path):
     packet_loss_run(tmp_path, steps=80, episode_steps=10)
 
 
-@pytest.mark.slow
 def test_500_steps_on_a_bus_that_loses_packets(tmp_path):
     summary = packet_loss_run(tmp_path, steps=500, episode_steps=50)
     assert summary["total_steps"] == 500
@@ -240,7 +240,6 @@ def test_the_readmes_fault_example_completes_recovering_the_overload_and_the_van
     assert detected == {("overload", "5"), ("lost", "7")}  # the two servo faults, and no lost packet
 
 
-@pytest.mark.slow
 def test_fault_soak_every_kind_at_once(tmp_path):
     cfg = tmp_path / "config.toml"
     cfg.write_text(CONFIG.replace("max_episode_steps = 10", "max_episode_steps = 20"))

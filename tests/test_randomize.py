@@ -94,6 +94,7 @@ def test_bad_randomisations_are_named(table, message):
         Randomization.load(table)
 
 
+@pytest.mark.heavy
 def test_train_with_randomize_records_its_ranges_and_the_rig_refuses_it(tmp_path, capsys):
     from training.cli import main
 

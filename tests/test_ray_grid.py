@@ -76,6 +76,7 @@ def _ray_worker_parent(pid: int) -> int:
     return parent
 
 
+@pytest.mark.heavy
 def test_grid_on_a_two_node_ray_cluster_survives_a_killed_worker(tmp_path: Path, caplog) -> None:
     """Three seeds as two Ray tasks (`--seeds-per-job 2`): seeds 1 and 2 in lockstep on one node,
     seed 3 alone on the other. The group's worker is killed once seed 1 has shipped a checkpoint:
@@ -143,6 +144,7 @@ def test_grid_on_a_two_node_ray_cluster_survives_a_killed_worker(tmp_path: Path,
     assert run_grid(spec, out, executor="ray", ray_options=opts) == 0
 
 
+@pytest.mark.heavy
 def test_sigterm_to_a_ray_driver_stops_its_runs(tmp_path: Path) -> None:
     """`benchmark --executor ray` with no address: a local Ray instance; SIGTERM to the driver
     cancels its tasks, so no training process outlives it, and the shipped checkpoint stays."""

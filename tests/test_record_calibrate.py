@@ -47,6 +47,7 @@ def test_a_recording_replays_in_the_twin_to_the_servos_resolution(tmp_path):
     assert other["joints_rms_step"] > 3 * err["joints_rms_step"] or other["valve_rms_deg"] > 1.0  # the replay sees a build
 
 
+@pytest.mark.heavy
 def test_calibration_recovers_a_rig_that_is_not_the_nominal_twin(tmp_path):
     record_sim(tmp_path / "rec", 25.0, RIG)
     result = calibrate([tmp_path / "rec"], ["valve.frictionloss", "xl320.stall_torque"], max_iters=15)
@@ -119,6 +120,7 @@ def test_the_rig_recording_has_what_the_sim_recording_has(tmp_path):
         be.home()
 
 
+@pytest.mark.heavy
 def test_evaluate_renders_a_video_in_sim_and_of_a_rig_through_its_poll_log(tmp_path):
     import imageio.v3 as iio
 

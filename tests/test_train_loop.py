@@ -310,6 +310,7 @@ class Killed(BaseException):
     """Stands in for SIGKILL: nothing in the loop catches it, so no cleanup code runs for it."""
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("kill_at_update_call", [3, 95, 151])
 def test_killed_then_resumed_equals_uninterrupted(tmp_path: Path, kill_at_update_call: int) -> None:
     cfg = small_cfg()

@@ -83,6 +83,7 @@ def test_a_critic_above_the_return_bound_is_flagged(tmp_path: Path, caplog) -> N
     assert "has diverged" in caplog.text
 
 
+@pytest.mark.heavy
 def test_cli_train_then_evaluate_reproduces_the_final_test(tmp_path: Path, capsys) -> None:
     settings = tmp_path / "quick.toml"
     settings.write_text("exploration_steps = 60\neval_every_episodes = 2\nfinal_test_steps = 100\nhidden_sizes = [64, 64]\n")
@@ -109,6 +110,7 @@ class Killed(BaseException):
     pass
 
 
+@pytest.mark.heavy
 def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkeypatch) -> None:
     cfg = sim_cfg(total_steps=260, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50)
     assert train(Trainer(cfg, tmp_path / "ref", progress=False)) == 0
@@ -161,6 +163,7 @@ def _assert_same_tensors(a, b, where: str = "") -> None:
         assert a == b, where
 
 
+@pytest.mark.heavy
 @pytest.mark.skipif(available_cores() < 2, reason="the env worker needs a second core")
 @pytest.mark.parametrize("algo", ["td3", "sac"])
 def test_env_beside_the_updates_computes_what_the_serial_loop_does(tmp_path: Path, algo: str) -> None:
@@ -196,6 +199,7 @@ def test_env_beside_the_updates_computes_what_the_serial_loop_does(tmp_path: Pat
     assert serial["gradient_updates"] == beside["gradient_updates"] == 7 * 240
 
 
+@pytest.mark.heavy
 def test_env_worker_reports_errors_and_its_death_clearly(tmp_path: Path) -> None:
     from training.run.env_worker import EnvProcess, EnvWorkerError
 
@@ -216,6 +220,7 @@ def test_env_worker_reports_errors_and_its_death_clearly(tmp_path: Path) -> None
         env.close()
 
 
+@pytest.mark.heavy
 def test_env_worker_exits_when_its_trainer_is_killed() -> None:
     """SIGKILL leaves no orphan: the worker sees its socket close and exits."""
     code = ("import sys, time\n"
@@ -252,7 +257,7 @@ def test_the_real_backend_keeps_its_steps_in_the_main_process() -> None:
     assert load_backend_class("sim").steps_may_fault is False
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path: Path) -> None:
     """A real SIGKILL of the training process at a random moment, then --resume."""
     settings = tmp_path / "s.toml"
@@ -285,6 +290,7 @@ def _fake_run(root: Path, algo: str, task: str, seed: int, rate: float) -> None:
     (d / "summary.json").write_text(json.dumps({"final_success_rate": rate, "total_steps": 2000}))
 
 
+@pytest.mark.heavy
 def test_grid_table_in_the_papers_layout(tmp_path: Path) -> None:
     spec = GridSpec.parse("td3,sac", "90,30-330", "10,11")
     for algo, task, seed, rate in [("td3", "90", 10, 0.9), ("td3", "90", 11, 0.7), ("sac", "30-330", 10, 0.2),
@@ -315,7 +321,7 @@ def test_grid_table_in_the_papers_layout(tmp_path: Path) -> None:
         GridSpec.parse("td3", "45", "10")
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_grid_runs_processes_and_resumes(tmp_path: Path) -> None:
     settings = tmp_path / "s.toml"
     settings.write_text("exploration_steps = 50\nfinal_test_steps = 50\nhidden_sizes = [32, 32]\n")
@@ -325,7 +331,7 @@ def test_grid_runs_processes_and_resumes(tmp_path: Path) -> None:
     assert run_grid(spec, tmp_path / "g", jobs=2) == 0  # all finished: skipped
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_train_on_the_virtual_rig_through_the_real_backend(tmp_path: Path) -> None:
     """`--backend real --port <pty>` against hardware's virtual rig: the same loop, over the bus."""
     rig = subprocess.Popen([sys.executable, "-m", "training.cli", "virtual-rig", "--world", "kinematic"], cwd=REPO,
@@ -362,6 +368,7 @@ def _pids_running(fragment: str) -> list[int]:
     return pids
 
 
+@pytest.mark.heavy
 def test_sigterm_to_the_grid_stops_its_runs(tmp_path: Path) -> None:
     """A stopped benchmark leaves no orphaned training process behind (each resumes later)."""
     out = tmp_path / "grid"

@@ -201,7 +201,7 @@ def remote_run(job: str, argv: list[str], files: dict[str, dict[str, bytes]], co
 
 
 def _project_version() -> str:
-    from training.run.loop import package_versions
+    from training.versions import package_versions
 
     return package_versions()["gripper-twin"]
 

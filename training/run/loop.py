@@ -37,6 +37,7 @@ import torch
 from training.algorithms.agents import Agent, make_agent
 from training.algorithms.replay import ReplayBuffer
 from training.config import TrainConfig, available_cores
+from training.versions import lock_differences, package_versions
 from training.io import (
     EVAL_COLUMNS,
     TEST_COLUMNS,
@@ -133,18 +134,6 @@ class RunPaths:
     @property
     def faults(self) -> Path:
         return self.root / "faults.csv"
-
-
-def package_versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version()}
-    for name in ("torch", "torchrl", "tensordict", "mujoco", "numpy", "gripper-twin"):
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = "not installed"
-    return out
 
 
 def git_commit(path: Path) -> str:
@@ -460,6 +449,7 @@ class Trainer:
             "critic": self._critic_check(),
             "rig_health": self._rig_health(),
             "versions": package_versions(),
+            "versions_vs_lock": lock_differences(),  # the tested set (requirements.lock) and what differs
             "git_commit": self._commit,  # this session's code
             "git_commits": list(self._commits),  # every session's, in order: a resumed run may span several
             "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
