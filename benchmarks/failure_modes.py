@@ -4,12 +4,13 @@ For each run folder (or every run of a grid folder) this replays the final test 
 last checkpoint (the same 20 seeded episodes as `final_test.csv`, deterministic policy, the run's
 own env settings) step by step, and sorts every failed episode by how it ended:
 
-  stalled near the goal  it came within 2 eps of the goal and ended there, the valve no longer
-                         moving by eps per step (each such step scores -1 under the paper's rule)
-  near, then lost        it came within 2 eps of the goal and ended farther away
-  never near             it never came within 2 eps of the goal
+  stalled near the goal  it came within twice the success tolerance of the goal and ended there,
+                         the valve no longer moving by the no-progress band per step (-1 a step)
+  near, then lost        it came within twice the success tolerance and ended farther away
+  never near             it never came within twice the success tolerance of the goal
 
-It counts the joint moves that end on the rig's step timeout (`step_timeout_s`, 2 s) and, for
+(the run's task definition's tolerances, twin/task_def.py). It counts the joint moves that end on
+the step rule's timeout (`StepRule.step_timeout_s`: 5 s for "lab", 2 s for "strict") and, for
 those, whether the joint farthest from its goal was still travelling in the last 0.5 s (a long move
 at the speed limit) or had stopped or jittered (a finger blocked, contact chatter).
 
@@ -34,6 +35,7 @@ from training.reports.grid import finished_policies, why_skipped
 from training.run.env_factory import default_env_factory
 from training.run.loop import KIND_TEST, episode_seed, load_agent_from_run
 from twin.units import angular_distance_deg
+from twin.task_def import get_task_def
 
 
 def q_value(agent, obs: torch.Tensor) -> float:
@@ -60,7 +62,7 @@ class MoveLog:
         self.polls.clear()
         report = self._move(goal)
         self.moves += 1
-        if report.duration_s >= self.backend.rig.step_timeout_s - 1e-6 and len(self.polls) > 2:
+        if report.duration_s >= self.backend.step_rule.step_timeout_s - 1e-6 and len(self.polls) > 2:
             self.timeouts += 1
             arr = np.array(self.polls)
             j = int(np.abs(goal - arr[-1]).argmax())
@@ -75,7 +77,8 @@ def trace_run(run_dir: Path, episodes: int) -> dict:
     cfg, agent, _ = load_agent_from_run(run_dir)
     env = default_env_factory(cfg, None)
     moves = MoveLog(env.backend)
-    near_deg = 2.0 * cfg.eps_deg
+    definition = get_task_def(cfg.task_def)
+    near_deg = 2.0 * definition.success_tolerance_deg
     kinds = {"success": 0, "stalled near the goal": 0, "near, then lost": 0, "never near": 0}
     q_first, q_all, lengths, final_err = [], [], [], []
     try:
@@ -91,7 +94,7 @@ def trace_run(run_dir: Path, episodes: int) -> dict:
                 td = env.step(td)
                 nxt = td["next"]
                 d = float(angular_distance_deg(float(nxt["goal_angle_deg"]), float(nxt["valve_angle_deg"])))
-                moved.append(abs(d - dist[-1]) >= cfg.eps_deg if dist else True)
+                moved.append(abs(d - dist[-1]) >= definition.noise_tolerance_deg if dist else True)
                 dist.append(d)
                 if bool(nxt["done"]):
                     break
@@ -108,7 +111,7 @@ def trace_run(run_dir: Path, episodes: int) -> dict:
                 kinds["near, then lost"] += 1
     finally:
         env.close()
-    return {"run": run_dir.name, "algo": cfg.algo, "reward_rule": getattr(cfg, "reward_rule", "paper"),
+    return {"run": run_dir.name, "algo": cfg.algo, "task_def": cfg.task_def,
             "episodes": episodes, **kinds, "q_first_mean": float(np.mean(q_first)),
             "q_visited_min": float(np.min(q_all)), "q_visited_max": float(np.max(q_all)),
             "mean_length": float(np.mean(lengths)), "moves": moves.moves,
@@ -128,13 +131,13 @@ def main() -> None:
     if not runs:
         raise SystemExit("no finished run under " + ", ".join(map(str, args.paths)))
     rows = []
-    print("| run | rule | success | stalled near the goal | near, then lost | never near | mean length | "
+    print("| run | task definition | success | stalled near the goal | near, then lost | never near | mean length | "
           "Q(s0, pi) mean | Q visited min..max | moves on the 2 s timeout | of those, still travelling |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for run in runs:
         r = trace_run(run, args.episodes)
         rows.append(r)
-        print(f"| {r['run']} | {r['reward_rule']} | {r['success']}/{r['episodes']} | {r['stalled near the goal']} | "
+        print(f"| {r['run']} | {r['task_def']} | {r['success']}/{r['episodes']} | {r['stalled near the goal']} | "
               f"{r['near, then lost']} | {r['never near']} | {r['mean_length']:.1f} | {r['q_first_mean']:.1f} | "
               f"{r['q_visited_min']:.1f}..{r['q_visited_max']:.1f} | {r['timeout_share']:.0%} | "
               f"{r['timeouts_still_travelling']:.0%} |", flush=True)

@@ -10,13 +10,12 @@ its torque off (the valve turns freely) in Position Control mode (goals are abso
 turn: a reset from 359 to 1 deg goes the long way round, as on the rig).
 
 A step (twin.backend.ServoBackend): the 9 goals, clamped to the joint limits whatever the caller
-asks, go out in ONE Sync Write; the positions come back by Sync Read, which the XL-320 supports
-(ROBOTIS's DynamixelSDK: the XL-320 does not support Bulk Read/Write; its sync_read_write
-example lists the XL-320), checked at connect against per-servo READs (falling back to those if
-the Sync Read disagrees or is not answered). The poll repeats until every joint is within 10
-steps of its goal or 2 s (wall time) passed, or until no joint has
-moved more than a step over the stall window (`RigConfig.stall_window_s`, shared with the twin: a
-finger pressing on the valve, where waiting changes nothing). Then the valve encoder is read, so
+asks, go out in ONE Sync Write; the positions come back by Sync Read (ROBOTIS's DynamixelSDK
+sync_read_write example lists the XL-320; the lab's code used Bulk transfers, docs/sources.md),
+checked at connect against per-servo READs (falling back to those if the Sync Read disagrees or
+is not answered). The poll repeats until every joint is within 10 steps of its goal or the task
+definition's step rule ends it (twin.task_def.StepRule, shared with the twin: the lab's 5 s of
+wall time; "strict" adds a stall rule). Then the valve encoder is read, so
 a step's bus traffic is Sync Write + Sync Read(s) + one READ, and the observation that follows
 comes from those reads without touching the bus again.
 
@@ -250,6 +249,9 @@ class DynamixelBackend(ServoBackend):
         if off:
             log.warning("Sync Read disagrees with READ for %s; reading each servo instead", off)
             self.joint_read = "single"
+
+    def begin_step(self) -> None:
+        self._invalidate()
 
     # --- ServoBackend raw hooks -----------------------------------------------------------------
     def _invalidate(self) -> None:
@@ -528,7 +530,7 @@ class DynamixelBackend(ServoBackend):
             self._log(None, kind, "restore-settings", attempt, "ok", f"servos {sorted(affected)}")
         report = self._move_to_steps(np.asarray(self.rig.home_step, dtype=np.int64))
         if not report.converged:
-            raise BusFault(f"homing did not reach the home pose within {self.rig.step_timeout_s} s", "home-timeout")
+            raise BusFault(f"homing did not reach the home pose within {self.step_rule.step_timeout_s} s", "home-timeout")
         self._log(None, kind, "home", attempt, "ok", f"{report.duration_s:.2f} s")
         silent, errors = self._scan()
         if silent or errors:

@@ -14,6 +14,7 @@ from hardware.operator import NoOperator
 from hardware.virtual.rig import VirtualRig
 from twin.backend import make_backend
 from twin.rig import RigConfig
+from twin.task_def import STRICT
 from twin.units import angular_distance_deg, xl320_step_to_deg
 
 FAST_RECOVERY = dict(reboot_interval_s=0.01, boot_grace_s=0.01, boot_timeout_s=1.0, operator=NoOperator())
@@ -28,6 +29,9 @@ def rig():
 @pytest.fixture
 def backend(rig, tmp_path):
     be = DynamixelBackend(port=rig.port, fault_log=tmp_path, **FAST_RECOVERY)
+    # The strict definition's stall rule: a blocked move ends in ~50 ms of the rig's wall time,
+    # not the lab's 5 s (the step rule itself is ServoBackend's, tested in tests/test_sim_backend.py)
+    be.set_step_rule(STRICT.step_rule)
     yield be
     be.close()
 
@@ -150,18 +154,15 @@ def test_sync_read_matches_per_servo_reads_and_single_mode_works(rig):
         be.close()
 
 
-def test_steps_on_the_virtual_rig_take_a_fraction_of_a_second(rig, backend):
-    # Random targets across the whole range, fingers hitting the valve: on the rig's wall clock
-    # each would take up to 2 s; on the virtual rig's lockstep clock (and with stall detection)
-    # a 50-step episode takes seconds (benchmarks/bus_speed.py reports the figure).
-    import time
-
+def test_random_steps_across_the_range_on_the_virtual_rig_raise_no_fault(rig, backend):
+    # Random targets across the whole range, fingers hitting the valve. The strict definition's
+    # stall rule (the fixture's) ends a blocked step within ~50 ms; the lab's plain rule would wait
+    # out its 5 s of wall time, as the lab's rig did (benchmarks/bus_speed.py reports step times).
     rng = np.random.default_rng(0)
     backend.home()
-    t0 = time.perf_counter()
     reports = [backend.move_joints(rng.uniform(backend.rig.joint_min_deg, backend.rig.joint_max_deg)) for _ in range(8)]
-    assert time.perf_counter() - t0 < 8 * 1.0
     assert all(r.fault is None for r in reports)
+    assert not all(r.converged for r in reports)  # some were blocked: the stall rule was exercised
 
 
 def test_realtime_rig_ties_simulated_time_to_wall_time():

@@ -20,7 +20,10 @@ from hardware.fault_log import read_fault_log
 
 GRIPPER_TWIN = shutil.which("gripper-twin") or str(Path(__file__).resolve().parents[1] / ".venv/bin/gripper-twin")
 
+# task_def strict: its stall rule ends a blocked step in ~50 ms of wall time where the lab's plain
+# rule waits 5 s as the lab's rig did; the fault handling under test is the same under both.
 CONFIG = """
+task_def = "strict"
 exploration_steps = 30
 max_episode_steps = 10
 eval_every_episodes = 3

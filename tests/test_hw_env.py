@@ -14,7 +14,7 @@ FAST = dict(reboot_interval_s=0.01, boot_grace_s=0.01, boot_timeout_s=1.0, opera
 def test_env_episodes_on_the_virtual_rig_end_and_flag_on_a_fault(tmp_path):
     with VirtualRig(faults="overload=5@5") as rig:
         env = twin.make_env("90", backend="real", seed=10, port=rig.port, fault_log=tmp_path / "faults.csv",
-                            max_episode_steps=5, **FAST)
+                            max_episode_steps=5, task_def="strict", **FAST)  # strict: blocked steps end in ~50 ms
         try:
             rng = np.random.default_rng(0)
             flags = []

@@ -52,7 +52,7 @@ def test_move_joints_converges_within_tolerance(backend: SimBackend) -> None:
     target[[1, 4, 7]] = -40.0
     report = backend.move_joints(target)
     assert report.converged and report.fault is None
-    assert 0.1 < report.duration_s < backend.rig.step_timeout_s
+    assert 0.1 < report.duration_s < backend.step_rule.step_timeout_s
     steps = xl320_deg_to_step(backend.read_joints_deg())
     assert np.all(np.abs(steps - np.asarray(report.goal_step)) <= backend.rig.goal_tolerance_step)
     assert backend.sim.time_s == pytest.approx(report.duration_s, abs=0.02)
@@ -67,18 +67,18 @@ def test_targets_are_clamped_to_the_limits(backend: SimBackend) -> None:
 
 def test_a_blocked_move_reports_and_ends_at_the_timeout_or_at_rest(backend: SimBackend) -> None:
     """Finger 1 swung into the base plate cannot reach its goal: the step ends unconverged at
-    the 2 s timeout, or earlier once nothing moves any more."""
+    the step rule's timeout, or earlier once nothing moves any more."""
     target = backend.rig.home_deg.copy()
     target[0] = backend.rig.joint_max_deg[0]  # 113 deg sideways: the finger meets the plate
     target[1] = backend.rig.joint_max_deg[1]
     target[2] = 0.0
     report = backend.move_joints(target)
     assert not report.converged
-    assert report.duration_s <= backend.rig.step_timeout_s + backend.rig.poll_interval_s + 1e-9
-    if report.duration_s < backend.rig.step_timeout_s:
+    assert report.duration_s <= backend.step_rule.step_timeout_s + backend.rig.poll_interval_s + 1e-9
+    if report.duration_s < backend.step_rule.step_timeout_s:
         # Ended early (at rest or stalled): waiting the rest of the timeout would change nothing.
         before = backend.sim.joint_steps()
-        backend.sim.advance(backend.rig.step_timeout_s - report.duration_s)
+        backend.sim.advance(backend.step_rule.step_timeout_s - report.duration_s)
         assert np.abs(backend.sim.joint_steps() - before).max() <= 2
 
 

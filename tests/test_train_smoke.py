@@ -341,7 +341,8 @@ def test_train_on_the_virtual_rig_through_the_real_backend(tmp_path: Path) -> No
         assert port.startswith("/dev/"), port
         settings = tmp_path / "s.toml"
         settings.write_text("exploration_steps = 30\nfinal_test_steps = 20\nmax_episode_steps = 10\n"
-                            "eval_every_episodes = 2\nhidden_sizes = [32, 32]\n")
+                            "eval_every_episodes = 2\nhidden_sizes = [32, 32]\n"
+                            "task_def = \"strict\"\n")  # stall rule: no 5 s wall-time waits on blocked steps
         run = tmp_path / "real"
         assert main(["train", "--backend", "real", "--port", port, "--steps", "60", "--config", str(settings),
                      "--run-dir", str(run), "--no-progress"]) == 0

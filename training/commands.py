@@ -10,14 +10,14 @@ from pathlib import Path
 from typing import Any
 
 from training.config import ALGOS, IMPLS, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, load_overrides
-from twin.reward import REWARD_RULES
+from twin.task_def import TASK_DEFINITIONS, legacy_task_def
 
 log = logging.getLogger(__name__)
 
 # `gripper-twin train` flags that set a TrainConfig field directly: (argparse dest, field)
 TRAIN_FLAGS = (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("steps", "total_steps"),
                ("seed", "seed"), ("threads", "num_threads"), ("impl", "impl"), ("overlap", "overlap_env"),
-               ("log_polls", "log_polls"), ("reward_rule", "reward_rule"))
+               ("log_polls", "log_polls"), ("task_def", "task_def"))
 
 FULL_BENCHMARK_HINT = (
     "Full benchmark (the paper's grid, 60,000 steps per run, resumable):\n"
@@ -41,6 +41,14 @@ def _backend_options(args: argparse.Namespace) -> dict[str, Any]:
     if options and getattr(args, "backend", "sim") == "sim":
         raise ValueError("--port/--baudrate are options of the real rig; add --backend real")
     return options
+
+
+def _reward_rule(text: str) -> str:
+    """--reward-rule, the flag from before task definitions: the strict definition it names."""
+    try:
+        return legacy_task_def(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected paper or goal-first, got {text!r}") from None
 
 
 def _count(minimum: int) -> Any:
@@ -104,9 +112,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "(models/randomize.toml); the ranges go into config.json")
     p.add_argument("--log-polls", dest="log_polls", action="store_const", const=True, default=None,
                    help="write every episode's poll log under RUN/polls/ (for gripper-twin calibrate)")
-    p.add_argument("--reward-rule", choices=REWARD_RULES, default=None,
-                   help="paper (default): the paper's reward formula as printed; goal-first: +10 on every step "
-                        "that reaches the goal, as the paper's text reads (twin/reward.py)")
+    defs = p.add_mutually_exclusive_group()
+    defs.add_argument("--task-def", choices=list(TASK_DEFINITIONS), default=None,
+                      help="the task's reward, success test and step rule (twin/task_def.py): lab (default), the "
+                           "paper's lab's code (success within 10 deg, +10 added, 5 s steps); strict, "
+                           "strict-goal-first: this project's earlier definitions (success within < 5 deg, 2 s)")
+    defs.add_argument("--reward-rule", dest="task_def", type=_reward_rule, default=None, metavar="{paper,goal-first}",
+                      help="the earlier flag: paper = --task-def strict, goal-first = --task-def strict-goal-first")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
                         "one core less, which the env worker steps on)")

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from twin.episode import DEFAULT_MAX_EPISODE_STEPS
-from twin.reward import DEFAULT_EPS_DEG, DEFAULT_REWARD_RULE, check_reward_rule
+from twin.task_def import DEFAULT_TASK_DEF, get_task_def, legacy_task_def
 
 ALGOS = ("td3", "ddpg", "sac")
 IMPLS = ("fused", "torchrl")
@@ -105,9 +105,9 @@ SOURCES: dict[str, str] = {
     "total_steps": "paper (training steps)",
     "eval_every_episodes": "paper: 1 evaluation episode of 50 steps every 10 training episodes",
     "final_test_steps": "paper: final test of 1000 steps with the last policy",
-    "eps_deg": "lab setting (the lab used 5 deg)",
-    "reward_rule": "paper: the case formula as printed; goal-first: the text's '+10 if the goal has been reached' "
-                   "(twin/reward.py; the paper leaves the order open)",
+    "task_def": "the paper's lab's code, UoA-CARES/gripper_gym b379990 (lab: success within 10 deg, +10 added, "
+                "5 s steps); strict / strict-goal-first: this project's earlier definitions (twin/task_def.py; "
+                "config.json's task_definition has every value)",
     "hidden_sizes": "Fujimoto et al. TD3 reference / Haarnoja et al. SAC (256x256)",
     "gamma": "standard default (TD3 reference, SAC paper)",
     "tau": "standard default (TD3 reference, SAC paper)",
@@ -147,8 +147,7 @@ class TrainConfig:
     total_steps: int = 60_000
     exploration_steps: int = 1_000
     max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS  # the paper's 50, defined once in twin
-    eps_deg: float = DEFAULT_EPS_DEG  # the lab's 5 deg, defined once in twin
-    reward_rule: str = DEFAULT_REWARD_RULE  # twin.reward.REWARD_RULES
+    task_def: str = DEFAULT_TASK_DEF  # twin.task_def.TASK_DEFINITIONS: reward, success test, step rule
     actor_lr: float = 1e-4
     critic_lr: float = 1e-3
     batch_size: int = 32
@@ -228,7 +227,7 @@ class TrainConfig:
             raise ValueError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASKS)}")
         if self.impl not in IMPLS:
             raise ValueError(f"unknown impl {self.impl!r}; valid: {', '.join(IMPLS)}")
-        check_reward_rule(self.reward_rule)
+        get_task_def(self.task_def)  # a ValueError naming the valid definitions
         if self.critic_loss not in CRITIC_LOSSES:
             raise ValueError(f"unknown critic_loss {self.critic_loss!r}; valid: {', '.join(CRITIC_LOSSES)}")
         positive = ("total_steps", "max_episode_steps", "batch_size", "buffer_size", "updates_per_step",
@@ -247,7 +246,7 @@ class TrainConfig:
             raise ValueError(f"need 0 <= gamma <= 1 and 0 < tau <= 1, got gamma={self.gamma}, tau={self.tau}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0 (numpy seeds are non-negative), got {self.seed}")
-        for name in ("actor_lr", "critic_lr", "eps_deg", "sac_scale_lb", "alpha_init", "alpha_lr"):
+        for name in ("actor_lr", "critic_lr", "sac_scale_lb", "alpha_init", "alpha_lr"):
             value = getattr(self, name)
             if value is not None and not value > 0:
                 raise ValueError(f"{name} must be > 0, got {value}")
@@ -287,11 +286,12 @@ class TrainConfig:
         """config.json: every value used, and where each came from."""
         from training.io import atomic_write_text
 
-        doc = {"config": self.to_dict(), "sources": SOURCES}
+        doc = {"config": self.to_dict(), "task_definition": get_task_def(self.task_def).to_dict(), "sources": SOURCES}
         atomic_write_text(Path(path), json.dumps(doc, indent=2, sort_keys=False) + "\n")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], origin: str = "config") -> "TrainConfig":
+        values = _from_before_task_defs(values, origin)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - names)
         if unknown:
@@ -343,6 +343,26 @@ def load_overrides(path: Path | None) -> dict[str, Any]:
 
 
 _FIELD_TYPES: dict[str, Any] = typing.get_type_hints(TrainConfig)
+
+
+def _from_before_task_defs(values: dict[str, Any], origin: str) -> dict[str, Any]:
+    """Settings written before task definitions existed (`eps_deg`, `reward_rule`; every such run's
+    config.json has both) name the definition they ran under: "strict" or "strict-goal-first"."""
+    if "eps_deg" not in values and "reward_rule" not in values:
+        return values
+    values = dict(values)
+    eps, rule = values.pop("eps_deg", 5.0), values.pop("reward_rule", "paper")
+    if eps != 5.0:
+        raise ValueError(f"{origin}: eps_deg = {eps} has no task definition (the strict ones use 5 deg); "
+                         "choose one with task_def (twin/task_def.py)")
+    try:
+        legacy = legacy_task_def(str(rule))
+    except ValueError as exc:
+        raise ValueError(f"{origin}: {exc}") from None
+    if values.setdefault("task_def", legacy) != legacy:
+        raise ValueError(f"{origin}: reward_rule = {rule!r} is the definition {legacy!r}, but task_def is "
+                         f"{values['task_def']!r}: give only task_def")
+    return values
 
 
 def _normalise(value: Any, hint: Any) -> Any:

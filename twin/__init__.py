@@ -17,25 +17,26 @@ import gymnasium as _gym
 
 from twin.backend import Backend, BackendFault, RigUnavailableError, backend_names, make_backend
 from twin.episode import EpisodeConfig
-from twin.reward import goal_reached, reward
 from twin.rig import RigConfig
+from twin.task_def import TASK_DEFINITIONS, TaskDefinition, get_task_def
 from twin.tasks import TASKS, get_task
 
 __all__ = [
     "TASKS",
+    "TASK_DEFINITIONS",
     "Backend",
     "BackendFault",
     "EpisodeConfig",
     "RigConfig",
     "RigUnavailableError",
+    "TaskDefinition",
     "backend_names",
     "get_task",
-    "goal_reached",
+    "get_task_def",
     "make_env",
-    "reward",
 ]
 
-_EPISODE_OPTIONS = ("eps_deg", "max_episode_steps", "reward_rule")
+_EPISODE_OPTIONS = ("task_def", "max_episode_steps")
 
 
 def _split_options(task: str, options: dict[str, Any]) -> tuple[EpisodeConfig, RigConfig | None, Path | None, dict[str, Any]]:
@@ -53,8 +54,9 @@ def _split_options(task: str, options: dict[str, Any]) -> tuple[EpisodeConfig, R
 def make_env(task: str, backend: str = "sim", seed: int | None = None, **options: Any):
     """The TorchRL environment for `task` ("90", "90-180-270" or "30-330") on `backend`.
 
-    Options: eps_deg (noise tolerance, default 5), max_episode_steps (default 50), reward_rule
-    (twin.reward: "paper", the default, or "goal-first"), rig (a RigConfig
+    Options: task_def (twin.task_def: "lab", the default, the lab's reward, success test and 5 s
+    steps; "strict" or "strict-goal-first", this project's earlier ones), max_episode_steps
+    (default 50), rig (a RigConfig
     or dict of its fields), fault_log (path of faults.csv); anything else goes to the backend's
     constructor (e.g. port=..., baudrate=... for the real rig).
     """

@@ -5,7 +5,7 @@ backend only moves joints, reads angles, homes the gripper and resets the valve.
 
 `ServoBackend` holds the rig's step semantics once, for both backends: write the 9 goals (clamped
 to the joint limits), then poll until every joint is within `goal_tolerance_step` raw steps of its
-goal or `step_timeout_s` passed. A backend supplies the raw I/O and the clock: wall time on the
+goal or the step rule (twin.task_def.StepRule, handed in by the episode's task definition) ends it. A backend supplies the raw I/O and the clock: wall time on the
 rig, simulated time in MuJoCo.
 """
 
@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from twin.rig import JOINTS_PER_FINGER, N_JOINTS, N_FINGERS, RigConfig
+from twin.task_def import DEFAULT_TASK_DEF, StepRule, get_task_def
 from twin.units import angular_distance_deg, xl320_step_to_deg, xl330_step_to_deg
 
 log = logging.getLogger(__name__)
@@ -96,6 +97,13 @@ class Backend(abc.ABC):
     def begin_episode(self) -> None:  # noqa: B027 - optional hook
         """An episode starts (called before its homing): the rig closes its per-episode bus counts."""
 
+    def begin_step(self) -> None:  # noqa: B027 - optional hook
+        """A step starts: readings kept from the last move are stale from here (the rig drops them,
+        so the next read goes to the bus; the twin's state has not changed since)."""
+
+    def set_step_rule(self, rule: StepRule) -> None:  # noqa: B027 - optional hook
+        """How a move waits (timeout, stall rule): the episode's task definition hands it in."""
+
     def health(self) -> dict[str, Any]:
         """Counts of what went wrong and was handled (packets retried, faults, recoveries); {} in sim."""
         return {}
@@ -118,7 +126,11 @@ class ServoBackend(Backend):
 
     def __init__(self, rig: RigConfig | None = None) -> None:
         self.rig = rig or RigConfig()
+        self.step_rule: StepRule = get_task_def(DEFAULT_TASK_DEF).step_rule
         self._goal_step = np.asarray(self.rig.home_step, dtype=np.int64)
+
+    def set_step_rule(self, rule: StepRule) -> None:
+        self.step_rule = rule
 
     # --- raw I/O a backend provides -------------------------------------------------------------
     @abc.abstractmethod
@@ -164,13 +176,13 @@ class ServoBackend(Backend):
     @property
     def stall_window_polls(self) -> int:
         """How many consecutive polls make up the stall window (0: the stall rule is off)."""
-        if self.rig.stall_window_s <= 0:
+        if self.step_rule.stall_window_s <= 0:
             return 0
-        return max(2, int(np.ceil(self.rig.stall_window_s / self.rig.poll_interval_s)))
+        return max(2, int(np.ceil(self.step_rule.stall_window_s / self.rig.poll_interval_s)))
 
     def _stalled(self, earlier: NDArray[np.int64], present: NDArray[np.int64]) -> bool:
         """No joint moved more than `stall_motion_step` between two reads one stall window apart."""
-        return bool((np.abs(present - earlier) <= self.rig.stall_motion_step).all())
+        return bool((np.abs(present - earlier) <= self.step_rule.stall_motion_step).all())
 
     def _recover(self, fault: BackendFault) -> None:
         """Bring the rig back after a fault; raise RigUnavailableError if that is impossible."""
@@ -187,7 +199,7 @@ class ServoBackend(Backend):
         stall_polls = self.stall_window_polls
         # The loop runs every poll (~150 per environment step): its calls are bound once here.
         read, now, wait, at_rest = self._read_joint_steps, self._now_s, self._wait_s, self._at_rest
-        timeout_s, poll_s = rig.step_timeout_s, rig.poll_interval_s
+        timeout_s, poll_s = self.step_rule.step_timeout_s, rig.poll_interval_s
         t0 = now()
         try:
             self._write_goal_steps(goal)

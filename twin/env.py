@@ -4,10 +4,10 @@ Keys (all declared in the specs):
     observation        float32 (19,)  see twin.observation for the order and normalisation
     valve_angle_deg    float32 (1,)   the valve angle, unnormalised (for logging and analysis)
     goal_angle_deg     float32 (1,)   the episode's goal angle
-    success            bool    (1,)   the valve is within eps_deg of the goal
+    success            bool    (1,)   the valve reached the goal (the task definition's success test)
     fault              bool    (1,)   a hardware fault ended this episode: do not learn from it
     action             float32 (9,)   in [-1, 1], mapped linearly onto each joint's limits
-    reward             float32 (1,)   twin.reward.reward
+    reward             float32 (1,)   the task definition's step_reward (twin.task_def)
     done/terminated/truncated bool (1,)  terminated = goal reached; truncated = step limit or fault
 """
 

@@ -2,8 +2,8 @@
 
 One episode: home the gripper, reset the valve to a random start angle in [0, 360), draw the goal
 from the task, then up to `max_episode_steps` steps of "9 target joint angles -> move -> read".
-Reaching the goal (within eps) ends the episode as terminated; the step limit or a hardware fault
-ends it as truncated.
+Reaching the goal (as the task definition, twin.task_def, says) ends the episode as terminated; the
+step limit or a hardware fault ends it as truncated.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from twin.backend import Backend, BackendClosedError, BackendFault, RigUnavailableError
 from twin.observation import build_observation
-from twin.reward import DEFAULT_EPS_DEG, DEFAULT_REWARD_RULE, check_reward_rule, goal_reached, reward
 from twin.rig import N_JOINTS, RigConfig
+from twin.task_def import DEFAULT_TASK_DEF, TaskDefinition, get_task_def
 from twin.tasks import Task, get_task
 
 log = logging.getLogger(__name__)
@@ -29,17 +29,18 @@ RESET_ATTEMPTS = 3  # resets that hit a fault are retried this often before the 
 @dataclass(frozen=True)
 class EpisodeConfig:
     task: str = "90"
-    eps_deg: float = DEFAULT_EPS_DEG
+    task_def: str = DEFAULT_TASK_DEF  # twin.task_def: "lab" (the lab's code), "strict", "strict-goal-first"
     max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS
-    reward_rule: str = DEFAULT_REWARD_RULE  # twin.reward: "paper" (the formula as printed) or "goal-first"
 
     def __post_init__(self) -> None:
         get_task(self.task)  # raises ValueError naming the valid tasks
-        check_reward_rule(self.reward_rule)
-        if not self.eps_deg > 0:
-            raise ValueError(f"eps_deg must be > 0 degrees, got {self.eps_deg}")
+        get_task_def(self.task_def)  # the same for definitions
         if int(self.max_episode_steps) < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+
+    @property
+    def definition(self) -> TaskDefinition:
+        return get_task_def(self.task_def)
 
 
 def action_to_targets_deg(action: ArrayLike, rig: RigConfig) -> NDArray[np.float64]:
@@ -80,6 +81,8 @@ class ValveEpisode:
         self.backend = backend
         self.config = config
         self.task: Task = get_task(config.task)
+        self.definition: TaskDefinition = config.definition
+        self.backend.set_step_rule(self.definition.step_rule)
         self.rng = np.random.default_rng(seed)
         self.backend.seed(seed)
         self.steps = 0
@@ -117,7 +120,7 @@ class ValveEpisode:
     def reset(self) -> StepOutcome:
         self._check_open()
         target_deg = float(self.rng.uniform(0.0, 360.0))
-        rotation_deg = self.task.sample_rotation_deg(self.rng)
+        rotation_deg = self.task.sample_rotation_deg(self.rng, self.definition.whole_degree_rotations)
         self.backend.begin_episode()
         for attempt in range(1, RESET_ATTEMPTS + 1):
             try:
@@ -147,27 +150,37 @@ class ValveEpisode:
             raise RuntimeError("the episode has ended (or never started): call reset() before step()")
         targets_deg = action_to_targets_deg(action, self.rig)
         before_deg = self.valve_deg
+        if self.definition.reread_valve_before_step:  # the lab's code reads yaw_before afresh
+            self.backend.begin_step()
+            try:
+                before_deg = self.backend.read_valve_deg()
+            except BackendFault as fault:  # the backend has recovered: end the episode, flagged
+                self.steps += 1
+                return self._faulted(str(fault), 0.0)
         report = self.backend.move_joints(targets_deg)
         self.steps += 1
         if report.fault is not None:
-            # The backend has recovered; this episode's data is not trustworthy: end it, flag it.
-            self._needs_reset = True
-            try:
-                self.joints_deg = self.backend.read_joints_deg()
-                self.valve_deg = self.backend.read_valve_deg()
-            except BackendFault:
-                pass  # keep the last good reading; the transition is discarded anyway
-            return StepOutcome(
-                self.observation(), 0.0, False, True, False, True, self.valve_deg, self.goal_deg,
-                {"fault": report.fault, "step_duration_s": report.duration_s},
-            )
+            return self._faulted(report.fault, report.duration_s)
         self.joints_deg = self.backend.read_joints_deg()
         self.valve_deg = self.backend.read_valve_deg()
-        r = reward(before_deg, self.valve_deg, self.goal_deg, self.config.eps_deg, self.config.reward_rule)
-        success = goal_reached(self.valve_deg, self.goal_deg, self.config.eps_deg)
+        r, success = self.definition.step_reward(before_deg, self.valve_deg, self.goal_deg)
         truncated = (not success) and self.steps >= self.config.max_episode_steps
         self._needs_reset = success or truncated
         return StepOutcome(
             self.observation(), r, success, truncated, success, False, self.valve_deg, self.goal_deg,
-            {"step_duration_s": report.duration_s, "converged": report.converged},
+            {"step_duration_s": report.duration_s, "converged": report.converged, "before_deg": before_deg},
+        )
+
+    def _faulted(self, fault: str, duration_s: float) -> StepOutcome:
+        """A step a fault interrupted: the backend has recovered, but this episode's data is not
+        trustworthy, so it ends here, flagged (its transitions stay out of the replay buffer)."""
+        self._needs_reset = True
+        try:
+            self.joints_deg = self.backend.read_joints_deg()
+            self.valve_deg = self.backend.read_valve_deg()
+        except BackendFault:
+            pass  # keep the last good reading; the transition is discarded anyway
+        return StepOutcome(
+            self.observation(), 0.0, False, True, False, True, self.valve_deg, self.goal_deg,
+            {"fault": fault, "step_duration_s": duration_s},
         )

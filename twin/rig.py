@@ -7,6 +7,7 @@ value is per joint and can be overridden from a config file (`RigConfig.from_dic
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -14,6 +15,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from twin.units import xl320_deg_to_step, xl320_step_to_deg
+
+log = logging.getLogger(__name__)
+
+# Settings a rig file or recording made before task definitions may hold (twin.task_def.StepRule).
+MOVED_TO_TASK_DEF = ("step_timeout_s", "stall_window_s", "stall_motion_step")
 
 N_FINGERS = 3
 JOINTS_PER_FINGER = 3
@@ -34,15 +40,9 @@ class RigConfig:
     home_step: tuple[int, ...] = (512, 250, 750, 512, 250, 750, 512, 250, 750)
     torque_limit_raw: int = 200  # XL-320 register 35 (of 1023)
     speed_limit_raw: int = 200  # XL-320 register 32, 0.111 rpm/unit
-    goal_tolerance_step: int = 10  # a step ends when every joint is this close to its goal...
-    step_timeout_s: float = 2.0  # ...or after this long
+    goal_tolerance_step: int = 10  # a step ends when every joint is this close to its goal (or on
+    # the task definition's step rule: twin.task_def.StepRule, its timeout and any stall rule)
     poll_interval_s: float = 0.01  # how often a step re-reads positions while waiting
-    # A step also ends once no joint has moved more than `stall_motion_step` between two reads
-    # `stall_window_s` apart (a finger pressing on the valve: waiting the full timeout changes nothing).
-    # The window is long enough that a joint moving at the speed limit covers several steps in it.
-    # stall_window_s = 0 restores the lab's plain rule (within tolerance, or the timeout).
-    stall_window_s: float = 0.05
-    stall_motion_step: int = 1
     valve_reset_tolerance_deg: float = 3.0  # a valve reset is checked against its target
     valve_reset_timeout_s: float = 3.0  # how long the XL330 may take to reach a start angle
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
@@ -114,6 +114,11 @@ class RigConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "RigConfig":
+        d = dict(d)
+        moved = sorted(k for k in MOVED_TO_TASK_DEF if d.pop(k, None) is not None)
+        if moved:  # older recordings and rig files carry them; the task definition decides them now
+            log.warning("rig setting(s) %s ignored: a step's timeout and stall rule are part of the task "
+                        "definition now (--task-def; twin/task_def.py)", ", ".join(moved))
         known = {f.name for f in dataclasses.fields(cls)} - {"extra"}
         unknown = set(d) - known
         if unknown:

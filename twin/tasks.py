@@ -13,17 +13,19 @@ class Task:
     gym_id: str
     description: str
 
-    def sample_rotation_deg(self, rng: np.random.Generator) -> float:
+    def sample_rotation_deg(self, rng: np.random.Generator, whole_degrees: bool = False) -> float:
+        """The rotation asked for. `whole_degrees`: 30-330 draws an integer in [30, 330), as the lab's
+        code did (`np.random.randint(30, 330)`, twin.task_def); otherwise a real number."""
         if self.name == "90":
             return 90.0
         if self.name == "90-180-270":
             return float(rng.choice((90.0, 180.0, 270.0)))
         if self.name == "30-330":
-            return float(rng.uniform(30.0, 330.0))
+            return float(rng.integers(30, 330)) if whole_degrees else float(rng.uniform(30.0, 330.0))
         raise AssertionError(self.name)  # unreachable: TASKS is the only source of Task objects
 
-    def sample_goal_deg(self, start_deg: float, rng: np.random.Generator) -> float:
-        return float(np.mod(start_deg + self.sample_rotation_deg(rng), 360.0))
+    def sample_goal_deg(self, start_deg: float, rng: np.random.Generator, whole_degrees: bool = False) -> float:
+        return float(np.mod(start_deg + self.sample_rotation_deg(rng, whole_degrees), 360.0))
 
 
 TASKS: dict[str, Task] = {

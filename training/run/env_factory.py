@@ -21,8 +21,8 @@ def default_env_factory(cfg: TrainConfig, fault_log: Path | None) -> Any:
         options["params"] = cfg.params
     if cfg.randomize:
         options["randomize"] = cfg.randomize
-    return twin.make_env(cfg.task, backend=cfg.backend, seed=cfg.seed, eps_deg=cfg.eps_deg,
-                         max_episode_steps=cfg.max_episode_steps, reward_rule=cfg.reward_rule, **options)
+    return twin.make_env(cfg.task, backend=cfg.backend, seed=cfg.seed, task_def=cfg.task_def,
+                         max_episode_steps=cfg.max_episode_steps, **options)
 
 
 __all__ = ["default_env_factory"]

@@ -458,9 +458,9 @@ class Trainer:
 
     def _critic_check(self) -> dict[str, Any] | None:
         """The final critic's Q1(s, pi(s)) over (up to 4096, evenly spaced) replay states, against
-        the most any return can be (twin.reward.value_upper_bound); a warning when it is above.
+        the most any return can be (TaskDefinition.value_upper_bound); a warning when it is above.
         None where the agent has no such method (impl torchrl)."""
-        from twin.reward import value_upper_bound
+        from twin.task_def import get_task_def
 
         q_fn = getattr(self.agent, "q_of_policy", None)
         if q_fn is None or len(self.buffer) == 0:
@@ -468,7 +468,7 @@ class Trainer:
         rows = self.buffer.rows()
         rows = rows[torch.linspace(0, len(rows) - 1, min(len(rows), 4096)).long()]  # no draw from any generator
         q = q_fn(rows[:, : self.obs_dim])
-        bound = value_upper_bound(self.cfg.gamma)
+        bound = get_task_def(self.cfg.task_def).value_upper_bound(self.cfg.gamma)
         out = {"q_mean": round(float(q.mean()), 3), "q_min": round(float(q.min()), 3),
                "q_max": round(float(q.max()), 3), "q_upper_bound": round(bound, 3),
                "states": int(q.numel()), "overestimated": bool(float(q.max()) > bound)}
