@@ -14,6 +14,8 @@ from typing import Any
 TRAIN_COLUMNS = ("episode", "total_steps", "return", "success", "length", "wall_s", "fault")
 EVAL_COLUMNS = ("episode", "total_steps", "mean_reward", "return", "success", "length", "fault")
 TEST_COLUMNS = ("test_episode", "return", "success", "length", "fault", "final_error_deg")
+# <test>_steps.csv beside each test's CSV: the valve after the reset (step 0) and after every step
+TEST_STEP_COLUMNS = ("test_episode", "step", "valve_deg", "goal_deg", "reward")
 
 
 def _fsync_dir(directory: Path) -> None:

@@ -27,7 +27,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,7 @@ from training.versions import lock_differences, package_versions
 from training.io import (
     EVAL_COLUMNS,
     TEST_COLUMNS,
+    TEST_STEP_COLUMNS,
     TRAIN_COLUMNS,
     CsvLog,
     atomic_write_text,
@@ -76,6 +77,16 @@ class EpisodeResult:
     success: bool = False
     fault: bool = False
     final_error_deg: float = float("nan")
+    goal_deg: float = float("nan")
+    # the valve angle at the reset and after each good step, and each step's reward (for rescoring a
+    # test under another task definition: training/reports/rescore.py)
+    valve_deg: list[float] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+
+    def add_reset(self, td: Any) -> None:
+        if "valve_angle_deg" in td.keys():
+            self.valve_deg.append(float(td["valve_angle_deg"]))
+            self.goal_deg = float(td["goal_angle_deg"])
 
     def add_step(self, nxt: Any) -> None:
         """Count one good step of the episode: its reward, success and the valve's distance from
@@ -83,7 +94,9 @@ class EpisodeResult:
         self.length += 1
         self.ret += float(nxt["reward"])
         self.success = bool(nxt["success"])
+        self.rewards.append(float(nxt["reward"]))
         if "valve_angle_deg" in nxt.keys() and "goal_angle_deg" in nxt.keys():
+            self.valve_deg.append(float(nxt["valve_angle_deg"]))
             self.final_error_deg = float(angular_distance_deg(float(nxt["valve_angle_deg"]),
                                                               float(nxt["goal_angle_deg"])))
 
@@ -314,6 +327,7 @@ class Trainer:
         res = EpisodeResult()
         t0 = timer.now()
         td, recorder = self._reset(kind, index)
+        res.add_reset(td)
         timer.add("env", timer.now() - t0)
         for _ in range(cfg.max_episode_steps):
             t0 = timer.now()
@@ -499,14 +513,19 @@ def run_test(trainer: Trainer, n_episodes: int, csv_path: Path) -> dict[str, Any
     """Final test: `n_episodes` episodes with the deterministic policy, written to `csv_path`."""
     if n_episodes == 0:
         return {"episodes": 0, "success_rate": None}
-    if csv_path.exists():
-        csv_path.unlink()
+    steps_path = csv_path.with_name(csv_path.stem + "_steps.csv")
+    for path in (csv_path, steps_path):
+        if path.exists():
+            path.unlink()
     results = []
-    with CsvLog(csv_path, TEST_COLUMNS) as out:
+    with CsvLog(csv_path, TEST_COLUMNS) as out, CsvLog(steps_path, TEST_STEP_COLUMNS) as per_step:
         for k in range(n_episodes):
             res = trainer.run_episode(KIND_TEST, k)
             results.append(res)
             out.append((k, f"{res.ret:.6g}", int(res.success), res.length, int(res.fault), f"{res.final_error_deg:.3f}"))
+            for step, valve in enumerate(res.valve_deg):  # step 0: the reading after the reset
+                reward = f"{res.rewards[step - 1]:.6g}" if step else ""
+                per_step.append((k, step, f"{valve:.4f}", f"{res.goal_deg:.4f}", reward))
     valid = [r for r in results if not r.fault]
     rate = sum(r.success for r in valid) / len(valid) if valid else None
     return {
