@@ -138,6 +138,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="evaluate on a twin with this parameter overlay (default: the run's own twin)")
     p.add_argument("--log-polls", action="store_true",
                    help="write each test episode's poll log under RUN/polls/evaluate-<backend>/ (for calibrate)")
+    p.add_argument("--task-def", choices=list(TASK_DEFINITIONS), default=None,
+                   help="test under this task definition (default: the run's own; twin/task_def.py); another "
+                        "one adds its name to the output files")
     p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
                    help="render the test episodes headless (sim: the twin; a rig: the twin replaying its poll log)")
     p.add_argument("--video-seconds", type=float, default=120.0, metavar="S", help="length of the video (default 120)")
@@ -308,7 +311,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                               params=_overlay_table(args.params) if args.params is not None else None,
                               label=args.params.stem if args.params is not None else None,
                               video=args.video, video_s=args.video_seconds, log_polls=args.log_polls,
-                              protocol=args.protocol, policy=args.policy)
+                              protocol=args.protocol, policy=args.policy, task_def=args.task_def)
     except RigUnavailableError as exc:
         print(f"gripper-twin evaluate: the rig is unavailable: {exc}", file=sys.stderr)
         return 3

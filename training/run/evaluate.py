@@ -69,14 +69,15 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
                  backend_options: dict[str, Any] | None = None,
                  params: dict[str, Any] | None = None, label: str | None = None,
                  video: Path | None = None, video_s: float = 120.0, log_polls: bool = False,
-                 protocol: str = "deterministic", policy: str = "last") -> dict[str, Any]:
+                 protocol: str = "deterministic", policy: str = "last", task_def: str | None = None) -> dict[str, Any]:
     """Run `steps // max_episode_steps` test episodes with the run's newest checkpointed policy
     (`policy` "last"), or with the best policy that checkpoint kept ("best").
 
     In sim with the run's own seed this reproduces the run's final test episode for episode.
     Writes evaluate-<backend>[-<label>].csv and .json into the run folder and returns the summary
     (`label`: e.g. the name of the parameter overlay the twin was evaluated with; a `protocol` other
-    than "deterministic" adds its name to the file names). `video`: an .mp4
+    than "deterministic" adds its name to the file names; so does a `task_def` other than the run's,
+    twin.task_def, the reward, success test and step rule the test runs under). `video`: an .mp4
     of the first `video_s` seconds of the test, rendered headless: the twin itself in sim; on a rig,
     the twin replaying the poll log of the test (where sim and rig part ways is where they differ).
     """
@@ -103,6 +104,8 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
         changes["backend_options"] = {**cfg.backend_options, **backend_options}
     if seed is not None:
         changes["seed"] = seed
+    if task_def is not None and task_def != cfg.task_def:
+        changes["task_def"] = task_def
     if params is not None:
         changes["params"] = params  # another build of the twin than the one the policy trained on
     elif "backend" in changes:
@@ -116,6 +119,7 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     trainer.env = default_env_factory(eval_cfg, None)
     n = max(1, steps // eval_cfg.max_episode_steps)
     name = f"evaluate-{eval_cfg.backend}" + (f"-{label}" if label else "")
+    name += f"-{eval_cfg.task_def}" if "task_def" in changes else ""
     name += f"-{protocol}" if protocol != "deterministic" else ""
     name += "-best" if policy == "best" else ""
     trainer.poll_log_dir = run_dir / "polls" / name  # --log-polls
@@ -150,7 +154,7 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     result.update({
         "run_dir": str(run_dir), "backend": eval_cfg.backend, "seed": eval_cfg.seed, "algo": cfg.algo,
         "task": cfg.task, "checkpoint_steps": payload["counters"]["total_steps"], "episode_kind": KIND_TEST,
-        "params": eval_cfg.params, "protocol": protocol, "policy": policy,
+        "params": eval_cfg.params, "protocol": protocol, "policy": policy, "task_def": eval_cfg.task_def,
     })
     if best is not None:
         result["best_policy"] = {"return": best["return"], "steps": best["steps"], "episode": best["episode"]}
