@@ -26,6 +26,7 @@ from training.config import TEST_POLICIES, TEST_PROTOCOLS
 from training.io import atomic_write_text
 from training.run.env_factory import default_env_factory
 from training.run.loop import KIND_TEST, Trainer, load_agent_from_run, run_test
+from training.run.run_lock import RunLock
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,17 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
         raise ValueError(f"unknown test protocol {protocol!r}: use one of {', '.join(TEST_PROTOCOLS)}")
     if policy not in TEST_POLICIES:
         raise ValueError(f"unknown policy {policy!r}: use one of {', '.join(TEST_POLICIES)}")
+    if not (run_dir / "config.json").is_file():
+        raise FileNotFoundError(f"{run_dir} is not a training run (no config.json)")
+    with RunLock(run_dir).acquire("evaluate"):  # one writer per run folder (a training there is refused)
+        return _evaluate(run_dir, steps, backend, seed, backend_options, params, label, video, video_s,
+                         log_polls, protocol, policy, task_def)
+
+
+def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
+              backend_options: dict[str, Any] | None, params: dict[str, Any] | None, label: str | None,
+              video: Path | None, video_s: float, log_polls: bool, protocol: str, policy: str,
+              task_def: str | None) -> dict[str, Any]:
     cfg, agent, payload = load_agent_from_run(run_dir)
     best = None
     if policy == "best":

@@ -50,6 +50,7 @@ from training.io import (
 )
 from training.run import checkpoint as ckpt
 from training.run.best import BestPolicy
+from training.run.run_lock import RunLock
 from training.run.env_factory import default_env_factory
 from training.timing import Timer
 from twin.units import angular_distance_deg
@@ -194,10 +195,21 @@ class Trainer:
         self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.run.lockstep)
         self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin
         self.best = BestPolicy()  # the paper's code's `best_` model (training.run.best)
+        self._lock: RunLock | None = None  # held from start() to close(): one writer per run folder
 
     # --- set-up -------------------------------------------------------------------------------
     def _prepare_dir(self) -> dict[str, Any] | None:
+        """Lock the folder (one writer per run: training.run.run_lock), then check it and read the
+        checkpoint to resume from; the lock is let go again if the checks refuse the run."""
         root = prepare_output_dir(self.paths.root)  # a clear error for a file in the way or no write access
+        self._lock = RunLock(root).acquire("resume" if self.resume else "train")
+        try:
+            return self._check_dir(root)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _check_dir(self, root: Path) -> dict[str, Any] | None:
         has_run = self.paths.config.exists() or self.paths.train_csv.exists() or (root / ckpt.CHECKPOINT_NAME).exists()
         if has_run and not self.resume:
             raise RunExistsError(
@@ -497,6 +509,8 @@ class Trainer:
         return backend.health() if backend is not None else {}
 
     def close(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
         for name in ("train_log", "eval_log"):
             logger = getattr(self, name, None)
             if logger is not None:
