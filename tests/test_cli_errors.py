@@ -106,7 +106,9 @@ def test_corrupt_checkpoints_with_a_corrupt_fallback_are_a_message(tmp_path, cap
         (run / name).write_bytes(data[:-10] + b"0123456789")
     code, err = run_cli(["train", "--resume", "--run-dir", run], capsys)
     assert code == 2 and "no usable checkpoint" in err and "checksum" in err
-    code, err = run_cli(["evaluate", run], capsys)
+    code, err = run_cli(["evaluate", run], capsys)  # it tests checkpoint.pt or nothing
+    assert code == 2 and "checksum" in err and "--allow-older-checkpoint" in err
+    code, err = run_cli(["evaluate", run, "--allow-older-checkpoint"], capsys)
     assert code == 2 and "no usable checkpoint" in err
 
 

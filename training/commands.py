@@ -138,6 +138,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="evaluate on a twin with this parameter overlay (default: the run's own twin)")
     p.add_argument("--log-polls", action="store_true",
                    help="write each test episode's poll log under RUN/polls/evaluate-<backend>/ (for calibrate)")
+    p.add_argument("--allow-older-checkpoint", action="store_true",
+                   help="if checkpoint.pt is damaged, test checkpoint.prev.pt (the output's \"checkpoint\" says "
+                        "which); without it a damaged checkpoint.pt stops evaluate")
     p.add_argument("--task-def", choices=list(TASK_DEFINITIONS), default=None,
                    help="test under this task definition (default: the run's own; twin/task_def.py); another "
                         "one adds its name to the output files")
@@ -311,7 +314,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                               params=_overlay_table(args.params) if args.params is not None else None,
                               label=args.params.stem if args.params is not None else None,
                               video=args.video, video_s=args.video_seconds, log_polls=args.log_polls,
-                              protocol=args.protocol, policy=args.policy, task_def=args.task_def)
+                              protocol=args.protocol, policy=args.policy, task_def=args.task_def,
+                              allow_older_checkpoint=args.allow_older_checkpoint)
     except RigUnavailableError as exc:
         print(f"gripper-twin evaluate: the rig is unavailable: {exc}", file=sys.stderr)
         return 3

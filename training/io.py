@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import os
 import tempfile
@@ -16,6 +17,23 @@ EVAL_COLUMNS = ("episode", "total_steps", "mean_reward", "return", "success", "l
 TEST_COLUMNS = ("test_episode", "return", "success", "length", "fault", "final_error_deg")
 # <test>_steps.csv beside each test's CSV: the valve after the reset (step 0) and after every step
 TEST_STEP_COLUMNS = ("test_episode", "step", "valve_deg", "goal_deg", "reward")
+
+
+NO_SPACE_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
+
+
+class DiskFullError(ValueError):
+    """The disk (or quota) a run writes to is full: one line naming the folder and the fix (a
+    ValueError: the command line prints it alone, exit 2). Nothing written before is harmed: a
+    whole-file write leaves the old file, a log keeps its complete rows."""
+
+
+def _disk_full(path: Path, nbytes: int) -> DiskFullError:
+    return DiskFullError(
+        f"no space left on the device of {Path(path).parent} while writing {Path(path).name} "
+        f"({max(nbytes, 1) / 1e6:.2f} MB, and more as the run goes on): free space there, then run the same "
+        "command again (a training with --resume: its last checkpoint is intact)"
+    )
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -47,8 +65,10 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS:
+            raise _disk_full(path, len(data)) from exc
         raise
     _fsync_dir(path.parent)
 
@@ -116,9 +136,15 @@ class CsvLog:
     def append(self, row: Sequence[Any]) -> None:
         if len(row) != len(self.columns):
             raise ValueError(f"{self.path.name}: row has {len(row)} values, expected {len(self.columns)}")
-        self._file.write(self._format(row))
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        line = self._format(row)
+        try:
+            self._file.write(line)
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError as exc:  # a torn last row is dropped when the log is opened again
+            if exc.errno in NO_SPACE_ERRNOS:
+                raise _disk_full(self.path, len(line)) from exc
+            raise
 
     def n_rows(self) -> int:
         return len(read_csv(self.path))

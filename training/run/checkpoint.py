@@ -74,12 +74,13 @@ def save(run_dir: Path, payload: dict[str, Any]) -> Path:
     return current
 
 
-def load(run_dir: Path, expect: dict[str, Any]) -> tuple[dict[str, Any], Path]:
+def load(run_dir: Path, expect: dict[str, Any], newest_only: bool = False) -> tuple[dict[str, Any], Path]:
     """The newest good checkpoint of this run among checkpoint.pt, checkpoint.prev.pt and a staged one.
 
     `expect` holds identity fields (algo, task, seed, ...) that the checkpoint must match. A corrupt
     or foreign file is reported (logged) and skipped. Raises FileNotFoundError if there is no
-    checkpoint at all, CheckpointError if none is usable.
+    checkpoint at all, CheckpointError if none is usable. `newest_only`: checkpoint.pt or nothing
+    (a damaged one is a CheckpointError naming the older one that could be used instead).
     """
     run_dir = Path(run_dir)
     candidates = [run_dir / CHECKPOINT_NAME, run_dir / PREVIOUS_NAME, run_dir / f".{CHECKPOINT_NAME}.staged"]
@@ -96,6 +97,9 @@ def load(run_dir: Path, expect: dict[str, Any]) -> tuple[dict[str, Any], Path]:
                 detail = ", ".join(f"{k}: checkpoint {a!r} vs run {b!r}" for k, (a, b) in mismatch.items())
                 raise CheckpointError(f"{path} belongs to another run ({detail})")
         except CheckpointError as exc:
+            if newest_only and path.name == CHECKPOINT_NAME:
+                raise CheckpointError(f"{exc}; {run_dir / PREVIOUS_NAME} is the one before it (evaluate "
+                                      "--allow-older-checkpoint tests that one and says so in its output)") from None
             log.warning("%s; falling back to an older checkpoint", exc)
             problems.append(str(exc))
             continue

@@ -70,7 +70,8 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
                  backend_options: dict[str, Any] | None = None,
                  params: dict[str, Any] | None = None, label: str | None = None,
                  video: Path | None = None, video_s: float = 120.0, log_polls: bool = False,
-                 protocol: str = "deterministic", policy: str = "last", task_def: str | None = None) -> dict[str, Any]:
+                 protocol: str = "deterministic", policy: str = "last", task_def: str | None = None,
+                 allow_older_checkpoint: bool = False) -> dict[str, Any]:
     """Run `steps // max_episode_steps` test episodes with the run's newest checkpointed policy
     (`policy` "last"), or with the best policy that checkpoint kept ("best").
 
@@ -78,7 +79,9 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     Writes evaluate-<backend>[-<label>].csv and .json into the run folder and returns the summary
     (`label`: e.g. the name of the parameter overlay the twin was evaluated with; a `protocol` other
     than "deterministic" adds its name to the file names; so does a `task_def` other than the run's,
-    twin.task_def, the reward, success test and step rule the test runs under). `video`: an .mp4
+    twin.task_def, the reward, success test and step rule the test runs under). It tests the run's
+    checkpoint.pt, or stops if that is damaged; `allow_older_checkpoint` lets it test
+    checkpoint.prev.pt instead, and the output names the file it tested. `video`: an .mp4
     of the first `video_s` seconds of the test, rendered headless: the twin itself in sim; on a rig,
     the twin replaying the poll log of the test (where sim and rig part ways is where they differ).
     """
@@ -93,14 +96,14 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
         raise FileNotFoundError(f"{run_dir} is not a training run (no config.json)")
     with RunLock(run_dir).acquire("evaluate"):  # one writer per run folder (a training there is refused)
         return _evaluate(run_dir, steps, backend, seed, backend_options, params, label, video, video_s,
-                         log_polls, protocol, policy, task_def)
+                         log_polls, protocol, policy, task_def, allow_older_checkpoint)
 
 
 def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
               backend_options: dict[str, Any] | None, params: dict[str, Any] | None, label: str | None,
               video: Path | None, video_s: float, log_polls: bool, protocol: str, policy: str,
-              task_def: str | None) -> dict[str, Any]:
-    cfg, agent, payload = load_agent_from_run(run_dir)
+              task_def: str | None, allow_older_checkpoint: bool) -> dict[str, Any]:
+    cfg, agent, payload = load_agent_from_run(run_dir, newest_only=not allow_older_checkpoint)
     best = None
     if policy == "best":
         best = payload.get("best_policy")
@@ -165,7 +168,8 @@ def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
         render_recording(recorder.recording({"rig": backend.rig.to_dict()}), video, max_s=video_s)
     result.update({
         "run_dir": str(run_dir), "backend": eval_cfg.backend, "seed": eval_cfg.seed, "algo": cfg.algo,
-        "task": cfg.task, "checkpoint_steps": payload["counters"]["total_steps"], "episode_kind": KIND_TEST,
+        "task": cfg.task, "checkpoint_steps": payload["counters"]["total_steps"],
+        "checkpoint": payload["loaded_from"], "episode_kind": KIND_TEST,
         "params": eval_cfg.params, "protocol": protocol, "policy": policy, "task_def": eval_cfg.task_def,
     })
     if best is not None:

@@ -559,14 +559,16 @@ def _rig_unavailable() -> type[BaseException]:
     return RigUnavailableError
 
 
-def load_agent_from_run(run_dir: Path) -> tuple[TrainConfig, Agent, dict[str, Any]]:
-    """The config and the agent of the newest good checkpoint of a run (for `evaluate`)."""
+def load_agent_from_run(run_dir: Path, newest_only: bool = False) -> tuple[TrainConfig, Agent, dict[str, Any]]:
+    """The config and the agent of the newest good checkpoint of a run (for `evaluate`; `newest_only`:
+    checkpoint.pt or an error, never an older one). The payload's "loaded_from" names the file."""
     run_dir = Path(run_dir)
     paths = RunPaths(run_dir)
     if not paths.config.exists():
         raise FileNotFoundError(f"{run_dir} is not a training run (no config.json)")
     cfg = TrainConfig.read(paths.config).resolved()
-    payload, _ = ckpt.load(run_dir, identity_of(cfg))
+    payload, path = ckpt.load(run_dir, identity_of(cfg), newest_only=newest_only)
+    payload["loaded_from"] = path.name
     return cfg, payload_agent(cfg, payload), payload
 
 
