@@ -137,3 +137,31 @@ def test_json_integers_written_as_floats_are_whole_numbers(tmp_path):
     cfg.write_text(json.dumps({"total_steps": 6e4, "hidden_sizes": [64, 64]}))
     got = TrainConfig.read(cfg).resolved()
     assert got.total_steps == 60000 and got.hidden_sizes == (64, 64)
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["train", "--seeds", "10,"], "an empty seed in '10,'"),
+    (["train", "--seeds", "-1,2"], "seeds >= 0, got '-1,2'"),  # not argparse's "expected one argument"
+])
+def test_seed_lists_are_checked_whole(capsys, argv, says):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "argument --seeds" in err and says in err
+
+
+def test_folders_and_empty_files_as_settings_are_named(tmp_path, capsys):
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    for flag, what in (("--params", "parameter overlay"), ("--randomize", "randomisation file")):
+        code, err = run_cli(["train", flag, tmp_path, "--run-dir", tmp_path / "r"], capsys)
+        assert code == 2 and f"{what} {tmp_path} is a folder, not a file" in err
+        code, err = run_cli(["train", flag, empty, "--run-dir", tmp_path / "r"], capsys)
+        assert code == 2 and f"{what} {empty} is empty" in err
+    assert not (tmp_path / "r" / "config.json").exists()
+
+
+def test_a_ray_address_with_an_impossible_port_is_named(capsys, tmp_path):
+    code, err = run_cli(["benchmark", "--executor", "ray", "--address", "127.0.0.1:99999", "--out", tmp_path,
+                         "--algos", "td3", "--tasks", "90", "--seeds", "1"], capsys)
+    assert code == 2 and "a port is 1..65535, got 99999" in err and "ray start --port 99999" not in err

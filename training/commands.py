@@ -69,8 +69,11 @@ def _count(minimum: int) -> Any:
 
 def _seed_list(text: str) -> tuple[int, ...]:
     """An argparse type: comma-separated whole numbers >= 0, each once."""
+    parts = [x.strip() for x in text.split(",")]
+    if "" in parts:
+        raise argparse.ArgumentTypeError(f"an empty seed in {text!r}: give comma-separated whole numbers, e.g. 10,11,12")
     try:
-        seeds = tuple(int(x) for x in text.split(",") if x.strip())
+        seeds = tuple(int(x) for x in parts)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers, got {text!r}") from None
     if not seeds or min(seeds) < 0:

@@ -218,6 +218,9 @@ def check_reachable(address: str, timeout_s: float = 5.0) -> None:
     host, sep, port = address.rpartition(":")
     if not sep or not host or not port.isdigit():
         raise ValueError(f"--address must be auto or HOST:PORT (the head's `ray start --head --port`), got {address!r}")
+    if not 1 <= int(port) <= 65535:
+        raise ValueError(f"--address {address}: a port is 1..65535, got {port}; give the port `ray start --head "
+                         "--port` printed")
     try:
         socket.create_connection((host, int(port)), timeout=timeout_s).close()
     except OSError as exc:

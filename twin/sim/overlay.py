@@ -149,13 +149,18 @@ class ParamOverlay:
             return source
         if isinstance(source, (str, Path)):
             path = Path(source)
+            hint = "give a TOML file in the schema of models/gripper_params.toml (any subset of its entries)"
+            if path.is_dir():
+                raise ParamError(f"parameter overlay {path} is a folder, not a file; {hint}")
             if not path.is_file():
-                raise FileNotFoundError(f"parameter overlay {path} not found; give a TOML file in the schema of "
-                                        "models/gripper_params.toml (any subset of its entries)")
+                raise FileNotFoundError(f"parameter overlay {path} not found; {hint}")
             try:
                 table = tomllib.loads(path.read_text(encoding="utf-8"))
             except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
                 raise ParamError(f"parameter overlay {path} is not valid TOML: {exc}") from exc
+            if not table:
+                raise ParamError(f"parameter overlay {path} is empty: it would change nothing; {hint}, or "
+                                 "leave --params out for the nominal twin")
             return cls.from_table(table, str(path), nominal)
         if isinstance(source, Mapping):
             return cls.from_table(source, "parameter overlay", nominal)

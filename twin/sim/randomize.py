@@ -107,12 +107,17 @@ class Randomization:
             source = DEFAULT_RANDOMIZE_TOML
         if isinstance(source, (str, Path)):
             path = Path(source)
+            if path.is_dir():
+                raise ParamError(f"randomisation file {path} is a folder, not a file; start from {DEFAULT_RANDOMIZE_TOML}")
             if not path.is_file():
                 raise FileNotFoundError(f"randomisation file {path} not found; start from {DEFAULT_RANDOMIZE_TOML}")
             try:
                 table = tomllib.loads(path.read_text(encoding="utf-8"))
             except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
                 raise ParamError(f"randomisation file {path} is not valid TOML: {exc}") from exc
+            if not table:
+                raise ParamError(f"randomisation file {path} is empty: it would randomise nothing; start from "
+                                 f"{DEFAULT_RANDOMIZE_TOML}, or leave --randomize out")
             return cls.from_table(table, str(path))
         if isinstance(source, Mapping):
             return cls.from_table(source, "randomization")
