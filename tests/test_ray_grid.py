@@ -197,3 +197,30 @@ def test_an_address_where_no_cluster_listens_is_one_clear_line(tmp_path: Path, c
     assert "must be auto or HOST:PORT" in capsys.readouterr().err
     assert main(["benchmark", "--address", "auto", "--out", str(tmp_path)]) == 2  # --address without ray
     assert "add --executor ray" in capsys.readouterr().err
+
+
+def test_a_job_no_node_can_hold_is_an_error_naming_the_resource(tmp_path: Path) -> None:
+    from training.reports.ray_grid import RayJob, check_feasible
+
+    nodes = [{"Alive": True, "Resources": {"CPU": 2.0, "memory": 8 * 2**30}},
+             {"Alive": False, "Resources": {"CPU": 64.0, "memory": 512 * 2**30}}]  # a dead node holds nothing
+    job = RayJob("td3-90-seeds10-11", [], {"td3-90-seed10": tmp_path / "a", "td3-90-seed11": tmp_path / "b"})
+    check_feasible(nodes, [job], RayOptions(cpus_per_run=2, memory_per_run_gb=2.0))  # fits: no error
+    with pytest.raises(ValueError, match=r"needs 64 CPUs \(--cpus-per-run; the largest node has 2\)"):
+        check_feasible(nodes, [job], RayOptions(cpus_per_run=64))
+    with pytest.raises(ValueError, match=r"needs 10.0 GB of memory \(--memory-per-run-gb x 2 seeds; the largest node has 8.0 GB\)"):
+        check_feasible(nodes, [job], RayOptions(memory_per_run_gb=5.0))
+    split = [{"Alive": True, "Resources": {"CPU": 8.0, "memory": 1 * 2**30}},
+             {"Alive": True, "Resources": {"CPU": 1.0, "memory": 64 * 2**30}}]
+    with pytest.raises(ValueError, match="no node has both"):
+        check_feasible(split, [job], RayOptions(cpus_per_run=4, memory_per_run_gb=4.0))
+
+
+@pytest.mark.heavy
+def test_a_grid_asking_more_than_the_cluster_has_stops_at_submit(tmp_path: Path, capsys) -> None:
+    from training.cli import main
+
+    code = main(["benchmark", "--executor", "ray", "--cpus-per-run", "64", "--algos", "td3", "--tasks", "90",
+                 "--seeds", "1", "--steps", "10", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "no node of the Ray cluster can hold job" in err and "64 CPUs" in err

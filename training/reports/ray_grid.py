@@ -282,6 +282,7 @@ def run_on_ray(jobs: list[RayJob], config_file: tuple[str, str] | None, opts: Ra
         stats.submitted.append(job.name)
 
     try:
+        check_feasible(ray.nodes(), jobs, opts)
         for job in jobs:
             submit(job)
         while active:
@@ -339,6 +340,33 @@ def run_on_ray(jobs: list[RayJob], config_file: tuple[str, str] | None, opts: Ra
         if started_here:
             ray.shutdown()
     return stats
+
+
+def job_needs(job: RayJob, opts: RayOptions) -> tuple[float, float]:
+    """(CPUs, bytes of memory) a job asks Ray for: `cpus_per_run`, and `memory_per_run_gb` per seed."""
+    return float(opts.cpus_per_run), float(opts.memory_per_run_gb * len(job.run_dirs) * 2**30)
+
+
+def check_feasible(nodes: list[dict[str, Any]], jobs: list[RayJob], opts: RayOptions) -> None:
+    """A ValueError naming the resource when no live node of the cluster could ever hold a job (Ray
+    would keep such a task pending for ever, the grid showing 0 jobs done without a word)."""
+    alive = [n.get("Resources", {}) for n in nodes if n.get("Alive")]
+    for job in jobs:
+        cpus, memory = job_needs(job, opts)
+        if any(r.get("CPU", 0) >= cpus and r.get("memory", 0) >= memory for r in alive):
+            continue
+        most_cpus = max((r.get("CPU", 0) for r in alive), default=0)
+        most_gb = max((r.get("memory", 0) for r in alive), default=0) / 2**30
+        short = []
+        if most_cpus < cpus:
+            short.append(f"{cpus:g} CPUs (--cpus-per-run; the largest node has {most_cpus:g})")
+        if most_gb * 2**30 < memory:
+            short.append(f"{memory / 2**30:.1f} GB of memory (--memory-per-run-gb x {len(job.run_dirs)} seeds; "
+                         f"the largest node has {most_gb:.1f} GB)")
+        if not short:
+            short.append(f"{cpus:g} CPUs and {memory / 2**30:.1f} GB on one node (no node has both)")
+        raise ValueError(f"no node of the Ray cluster can hold job {job.name}: it needs {' and '.join(short)}; "
+                         "lower the request (or --seeds-per-job), or add a larger node")
 
 
 def _tick(bar: Any, stats: RayGridStats) -> None:
