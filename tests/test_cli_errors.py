@@ -165,3 +165,18 @@ def test_a_ray_address_with_an_impossible_port_is_named(capsys, tmp_path):
     code, err = run_cli(["benchmark", "--executor", "ray", "--address", "127.0.0.1:99999", "--out", tmp_path,
                          "--algos", "td3", "--tasks", "90", "--seeds", "1"], capsys)
     assert code == 2 and "a port is 1..65535, got 99999" in err and "ray start --port 99999" not in err
+
+
+@pytest.mark.heavy  # three valve resets that time out in the twin
+def test_a_twin_that_cannot_run_says_so_and_not_that_a_rig_is_unpowered(tmp_path, capsys):
+    stuck = tmp_path / "stuck.toml"  # the top of the allowed range: more than the XL330 can turn
+    stuck.write_text('[valve]\nfrictionloss = { value = 0.5, unit = "N m" }\n')
+    code, err = run_cli(["train", "--params", stuck, "--steps", "50", "--run-dir", tmp_path / "r", "--no-progress"], capsys)
+    last = err.strip().splitlines()[-1]
+    assert code == 2 and "the twin could not start an episode" in last and "--params" in last
+    assert "powered" not in err and "unavailable" not in err
+    wide = tmp_path / "wide.toml"
+    wide.write_text('[ranges."valve.frictionloss"]\nscale = [1, 1000]\n')
+    code, err = run_cli(["train", "--randomize", wide, "--steps", "50", "--run-dir", tmp_path / "r2", "--no-progress"], capsys)
+    assert code == 2 and 'ranges."valve.frictionloss"' in err and "narrow the range" in err
+    assert not (tmp_path / "r2" / "train.csv").exists()  # refused at start, before any training

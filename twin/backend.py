@@ -273,10 +273,11 @@ class ServoBackend(Backend):
             self._set_valve_torque(False)
         reading = self.read_valve_deg()
         if angular_distance_deg(reading, target) > tol:
+            why = ("in the twin, the XL330's torque cannot turn the valve against its parameters (valve friction, "
+                   "damping; the XL330's stall torque): check --params / --randomize" if self.simulates else
+                   f"is a finger blocking the valve, or is the XL330 (ID {self.rig.valve_id}) powered?")
             raise BackendFault(
-                f"valve reset to {target:.1f} deg ended at {reading:.1f} deg (tolerance {tol} deg): "
-                "is a finger blocking the valve, or is the XL330 (ID "
-                f"{self.rig.valve_id}) powered?"
+                f"valve reset to {target:.1f} deg ended at {reading:.1f} deg (tolerance {tol} deg): {why}"
             )
         return reading
 

@@ -23,6 +23,11 @@ from twin.tasks import Task, get_task
 log = logging.getLogger(__name__)
 
 DEFAULT_MAX_EPISODE_STEPS = 50
+
+
+class TwinCannotRunError(ValueError):
+    """The simulated rig cannot do what an episode needs (its parameters make it impossible): bad
+    input, not an unavailable rig (a ValueError: the command line prints it alone, exit 2)."""
 RESET_ATTEMPTS = 3  # resets that hit a fault are retried this often before the rig is given up
 
 
@@ -132,6 +137,10 @@ class ValveEpisode:
             except BackendFault as fault:
                 log.warning("episode reset failed (attempt %d of %d): %s", attempt, RESET_ATTEMPTS, fault)
                 if attempt == RESET_ATTEMPTS:
+                    if self.backend.simulates:  # no rig to wait for: the twin itself cannot do this
+                        raise TwinCannotRunError(
+                            f"the twin could not start an episode in {RESET_ATTEMPTS} attempts: {fault}"
+                        ) from fault
                     raise RigUnavailableError(
                         f"could not reset the episode after {RESET_ATTEMPTS} attempts: {fault}"
                     ) from fault

@@ -55,6 +55,7 @@ class SimBackend(ServoBackend):
         self._model_path = model_path
         self.params = ParamOverlay.load(options.get("params"))
         self.randomization = Randomization.load(options.get("randomize"))
+        self.randomization.check(self.params)  # every draw a build the twin can have, or an error now
         self.draw: Draw | None = None  # the present episode's randomisation (set by seed())
         self._seed: int | None = None
         self._build(self.params, None)

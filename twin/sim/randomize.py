@@ -67,6 +67,10 @@ class Range:
             u = math.exp(rng.uniform(math.log(lo), math.log(hi))) if hi > lo else lo
         else:
             u = rng.uniform(lo, hi) if hi > lo else lo
+        return self.value_si(u, in_force_si)
+
+    def value_si(self, u: float, in_force_si: float) -> float:
+        """The value, SI, that a drawn `u` (in the range's own terms) sets."""
         if self.kind == "scale":
             return in_force_si * u
         if self.kind == "offset":
@@ -91,7 +95,7 @@ class Randomization:
     joint_noise_step: int = 0
     valve_noise_step: int = 0
     latency_polls: tuple[int, ...] = (0,)
-    origin: str = "randomization"
+    origin: str = "the randomisation (--randomize)"
 
     def __bool__(self) -> bool:
         return bool(self.ranges) or self.joint_noise_step > 0 or self.valve_noise_step > 0 or any(self.latency_polls)
@@ -120,7 +124,7 @@ class Randomization:
                                  f"{DEFAULT_RANDOMIZE_TOML}, or leave --randomize out")
             return cls.from_table(table, str(path))
         if isinstance(source, Mapping):
-            return cls.from_table(source, "randomization")
+            return cls.from_table(source, "the randomisation (--randomize)")
         raise TypeError(f"a randomisation is a TOML path or a mapping, got {type(source).__name__}")
 
     @classmethod
@@ -159,6 +163,22 @@ class Randomization:
                 "observation": {"joint_noise_step": self.joint_noise_step, "valve_noise_step": self.valve_noise_step},
                 "action": {"latency_polls": list(self.latency_polls)}}
 
+    def check(self, base: ParamOverlay, nominal: GripperParams | None = None) -> None:
+        """Every draw must be a build the twin can have (RUNTIME_KEYS' bounds) around `base`, the
+        overlay in force: a ParamError naming the range and the bounds at start, not a clamp later."""
+        nominal = nominal or GripperParams.load()
+        for r in self.ranges:
+            rule = RUNTIME_KEYS[r.key]
+            in_force = base.si(r.key, nominal)
+            ends = (r.value_si(r.lo, in_force), r.value_si(r.hi, in_force))
+            if min(ends) < rule.lo_si or max(ends) > rule.hi_si:
+                f = UNIT_TO_SI[nominal.entries[r.key.split(".")[0]][r.key.split(".")[1]].unit]
+                raise ParamError(
+                    f"{self.origin}: [ranges.\"{r.key}\"] {r.kind} = [{r.lo:g}, {r.hi:g}] draws "
+                    f"{min(ends) / f:g} .. {max(ends) / f:g} around the value in force {in_force / f:g}, outside what "
+                    f"a build can have ({rule.why}): {rule.lo_si / f:g} .. {rule.hi_si / f:g}; narrow the range"
+                )
+
     def draw(self, rng: np.random.Generator, base: ParamOverlay, nominal: GripperParams | None = None) -> Draw:
         """One episode: every range drawn around the value `base` (the run's overlay) puts in force."""
         nominal = nominal or GripperParams.load()
@@ -166,7 +186,7 @@ class Randomization:
         for r in self.ranges:
             section, name = r.key.split(".")
             rule = RUNTIME_KEYS[r.key]
-            si = min(max(r.draw(rng, base.si(r.key, nominal)), rule.lo_si), rule.hi_si)
+            si = r.draw(rng, base.si(r.key, nominal))  # within the rule's bounds: check() refused any other range
             unit = nominal.entries[section][name].unit
             table.setdefault(section, {})[name] = {"value": si / UNIT_TO_SI[unit], "unit": unit}
         latency = int(self.latency_polls[int(rng.integers(len(self.latency_polls)))])
