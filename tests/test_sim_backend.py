@@ -135,7 +135,7 @@ def test_a_valve_that_cannot_reach_its_start_angle_is_a_fault(backend: SimBacken
     friction = model.dof_frictionloss[dof]
     model.dof_frictionloss[dof] = 0.3  # N m, above the XL330's 0.215 N m stall torque
     try:
-        with pytest.raises(BackendFault, match="blocking"):
+        with pytest.raises(BackendFault, match="cannot turn the valve against its parameters"):
             backend.reset_valve(200.0)
     finally:
         model.dof_frictionloss[dof] = friction

@@ -23,6 +23,7 @@ height, which is fitted as an offset in millimetres.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import logging
@@ -35,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from twin.modelgen.params import UNIT_TO_SI, GripperParams
-from twin.recording import Recording, replay, replay_error
+from twin.recording import POLLS_NAME, Recording, replay, replay_error
 from twin.sim.overlay import RUNTIME_KEYS, ParamOverlay
 from twin.units import xl330_step_to_deg
 
@@ -47,6 +48,11 @@ DEFAULT_FIT = ("valve.frictionloss", "valve.damping", "xl320.stall_torque", "xl3
                "finger.plate_height_above_prongs")
 ADDITIVE_MM = ("finger.plate_height_above_prongs",)  # fitted as an offset in mm, not a ratio
 RATIO_BOUNDS = (0.2, 5.0)
+# A fit whose replay error stays above these is kept with a warning: a good fit of a rig the twin can
+# follow replays to ~0.3 steps / ~0.3 deg RMS (docs/results/calibration/), one it cannot follow (a
+# wall-clock recording replayed on simulated time) to tens of steps and degrees.
+REPLAY_WARN_JOINT_STEP = 5.0
+REPLAY_WARN_VALVE_DEG = 10.0
 OFFSET_BOUNDS_MM = (-15.0, 15.0)
 VALVE_SIGMA_DEG = 1.0  # one degree of valve weighs as much as one XL-320 step (0.29 deg) of a joint
 FD_STEP = 1e-3  # finite-difference step in the fitted (ratio / mm) units
@@ -91,6 +97,7 @@ class CalibrationResult:
     seconds: float
     iterations: int
     traces: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # doubts about the fit, also in the report (.json)
 
     def overlay(self) -> ParamOverlay:
         table: dict[str, dict[str, dict[str, Any]]] = {}
@@ -113,6 +120,7 @@ class CalibrationResult:
             "replay_error_after": self.error_after,
             "seconds": round(self.seconds, 1),
             "iterations": self.iterations,
+            "warnings": list(self.warnings),
         }
 
     def report(self) -> str:
@@ -125,6 +133,7 @@ class CalibrationResult:
             lines.append(f"replay error of {name}: joints {before['joints_rms_step']} -> {after['joints_rms_step']} "
                          f"steps RMS, valve {before['valve_rms_deg']} -> {after['valve_rms_deg']} deg RMS")
         lines.append(f"{self.iterations} iterations, {self.seconds:.1f} s")
+        lines.extend(f"WARNING: {w}" for w in self.warnings)
         return "\n".join(lines)
 
     def write(self, out: Path) -> list[Path]:
@@ -175,10 +184,15 @@ def _worker_residual(z: np.ndarray) -> np.ndarray:
 
 
 def calibrate(recording_dirs: list[Path], keys: list[str], max_iters: int = 30,
-              nominal: GripperParams | None = None, workers: int | None = None) -> CalibrationResult:
+              nominal: GripperParams | None = None, workers: int | None = None,
+              pool_different_rigs: bool = False) -> CalibrationResult:
     """Fit `keys` (entries of RUNTIME_KEYS) to the recordings; see the module docstring.
 
-    `workers`: processes for the replays of one Jacobian (default: the cores this process may use)."""
+    `workers`: processes for the replays of one Jacobian (default: the cores this process may use).
+    The same recording twice is refused (it would narrow the intervals for nothing), and so are
+    recordings of different rigs (their meta.json: backend, rig settings, twin parameters) unless
+    `pool_different_rigs`. A fit that still replays badly is kept, with a warning in the log and in
+    the report (REPLAY_WARN_*)."""
     sysid = _require_sysid()
     nominal = nominal or GripperParams.load()
     unknown = [k for k in keys if k not in RUNTIME_KEYS]
@@ -193,6 +207,7 @@ def calibrate(recording_dirs: list[Path], keys: list[str], max_iters: int = 30,
     for d, rec in zip(recording_dirs, recs):
         if len(rec.joint_t) < 10:
             raise ValueError(f"{d} holds only {len(rec.joint_t)} polls; record longer (gripper-twin record --duration)")
+    _check_pool(recording_dirs, recs, pool_different_rigs)
     t0 = time.perf_counter()
     params = sysid.ParameterDict()
     for key in keys:
@@ -228,10 +243,39 @@ def calibrate(recording_dirs: list[Path], keys: list[str], max_iters: int = 30,
         return [stacked if x.ndim == 2 else stacked[:, 0]], None, None
 
     try:
-        return _fit(sysid, params, residual_fn, recs, recording_dirs, keys, nominal, max_iters, t0)
+        result = _fit(sysid, params, residual_fn, recs, recording_dirs, keys, nominal, max_iters, t0)
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
+    for name, err in zip(result.recordings, result.error_after):
+        if err["joints_rms_step"] > REPLAY_WARN_JOINT_STEP or err["valve_rms_deg"] > REPLAY_WARN_VALVE_DEG:
+            result.warnings.append(
+                f"{name} still replays badly after the fit (joints {err['joints_rms_step']} steps, valve "
+                f"{err['valve_rms_deg']} deg RMS; above {REPLAY_WARN_JOINT_STEP:g} / {REPLAY_WARN_VALVE_DEG:g}): the "
+                "twin cannot follow it with these parameters (a wall-clock recording of a virtual rig, another "
+                "build, a fault during recording?): check the figure before using the overlay")
+    for w in result.warnings:
+        log.warning("%s", w)
+    return result
+
+
+def _check_pool(recording_dirs: list[Path], recs: list[Recording], pool_different_rigs: bool) -> None:
+    """The same recording twice, or recordings of different rigs, are errors naming the folders."""
+    seen: dict[str, Path] = {}
+    for d in recording_dirs:
+        digest = hashlib.sha256((Path(d) / POLLS_NAME).read_bytes()).hexdigest()
+        if digest in seen:
+            raise ValueError(f"{d} is the same recording as {seen[digest]}: give each recording once (twice "
+                             "would narrow the intervals without adding information)")
+        seen[digest] = Path(d)
+    identities = [{k: rec.meta.get(k) for k in ("backend", "rig", "params")} for rec in recs]
+    if not pool_different_rigs:
+        for d, ident in zip(recording_dirs[1:], identities[1:]):
+            if ident != identities[0]:
+                differ = sorted(k for k in ident if ident[k] != identities[0][k])
+                raise ValueError(f"{d} is a recording of another rig than {recording_dirs[0]} (its meta.json differs "
+                                 f"in {', '.join(differ)}): calibrate one rig at a time, or add "
+                                 "--pool-different-rigs to fit one twin to both")
 
 
 def _available_cores() -> int:

@@ -34,6 +34,7 @@ import logging
 import math
 import platform
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -94,19 +95,45 @@ class Recording:
 
     @classmethod
     def load(cls, path: Path) -> "Recording":
+        """Read a recording folder; anything damaged or doubtful is a ValueError naming the file and
+        what is wrong (truncated, an array missing or of the wrong shape, NaN or inf, no meta.json)."""
         path = Path(path)
         folder = path if path.is_dir() else path.parent
-        polls = folder / POLLS_NAME
+        polls, meta_path = folder / POLLS_NAME, folder / META_NAME
         if not polls.is_file():
             raise FileNotFoundError(f"{folder} holds no recording ({POLLS_NAME}); make one with `gripper-twin record`")
         try:
             with np.load(polls) as data:
-                arrays = {name: data[name] for name in cls.ARRAYS if name in data.files}
-            arrays.setdefault("load_t", np.zeros(0))  # loads are optional (a backend that cannot read them)
-            arrays.setdefault("joint_load", np.zeros((0, N_JOINTS), dtype=np.int64))
-            meta = json.loads((folder / META_NAME).read_text()) if (folder / META_NAME).is_file() else {}
-        except (OSError, KeyError, ValueError) as exc:
-            raise ValueError(f"{polls} is not a readable gripper-twin recording ({exc}); record it again") from exc
+                arrays = {name: np.asarray(data[name]) for name in cls.ARRAYS if name in data.files}
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{polls} is not a readable gripper-twin recording ({type(exc).__name__}: {exc}); "
+                             "it is truncated or damaged: record it again") from exc
+        arrays.setdefault("load_t", np.zeros(0))  # loads are optional (a backend that cannot read them)
+        arrays.setdefault("joint_load", np.zeros((0, N_JOINTS), dtype=np.int64))
+        missing = [name for name in cls.ARRAYS if name not in arrays]
+        if missing:
+            raise ValueError(f"{polls} lacks the array(s) {', '.join(missing)}: not a complete gripper-twin "
+                             "recording; record it again")
+        for name, a in arrays.items():
+            if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+                raise ValueError(f"{polls}: array {name} holds NaN or inf: the recording is damaged; record it again")
+        for t_name, v_name, cols in (("goal_t", "goal_step", N_JOINTS), ("joint_t", "joint_step", N_JOINTS),
+                                     ("load_t", "joint_load", N_JOINTS), ("valve_t", "valve_step", None),
+                                     ("torque_t", "torque_on", None)):
+            t, v = arrays[t_name], arrays[v_name]
+            shape_ok = t.ndim == 1 and len(v) == len(t) and (v.ndim == 2 and v.shape[1] == cols if cols else v.ndim == 1)
+            if not shape_ok:
+                raise ValueError(f"{polls}: {v_name} has shape {v.shape} for {t.shape[0] if t.ndim else t.shape} times "
+                                 f"in {t_name}: the recording is damaged; record it again")
+        if not meta_path.is_file():
+            raise ValueError(f"{folder} has no {META_NAME} (which rig, which clock, which twin): without it the "
+                             "recording cannot be replayed faithfully; record it again with `gripper-twin record`")
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{meta_path} is not valid JSON ({exc}); record it again") from exc
+        if not isinstance(meta, dict):
+            raise ValueError(f"{meta_path} must hold a JSON object, not a {type(meta).__name__}")
         return cls(**arrays, meta=meta)
 
 
