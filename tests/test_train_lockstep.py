@@ -10,8 +10,12 @@ What "a seed in a group trains as it does alone" means, and what is checked of i
   bounds one update), a policy's action then differs in its last bits, and a servo goal that
   rounds the other way sends the physics elsewhere. Over this file's horizon (240 steps, 180 of
   them learning), the final networks stay within NETWORK_RTOL relative L2 of the lone run's
-  (measured: up to 0.02 on an AMD EPYC; seeds that are not the same are ~1 apart, checked below).
-  Which CPU rounds which way is not fixed, so the episodes themselves are not compared bit for bit.
+  (seeds that are not the same are ~1 apart, checked below). Since the flat parameters are padded
+  (training.algorithms.fused.PAD_FLOATS: no element of an Adam or soft-update step takes the
+  scalar tail) a TD3 or SAC seed's batched matrix products are the only K-dependent kernels left,
+  and on an AMD EPYC (AVX2) the group's seed equals the lone run bit for bit; before the padding it
+  was 2 % apart there. Whether a CPU's batched kernels give each matrix the same bits for any batch
+  count is not guaranteed, so the episodes themselves are not compared bit for bit here.
 The physics of a lane is the lone run's env (the same code in the worker process, seeded per
 episode from the lane's own seed).
 """

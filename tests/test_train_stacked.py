@@ -132,3 +132,35 @@ def test_stack_refuses_what_it_cannot_stack() -> None:
     stack = StackedTD3(_agents("td3", [1, 2]))
     with pytest.raises(ValueError, match="2 seeds"):
         stack.update(torch.zeros(3, G, B, 2 * OBS + ACT + 2))
+
+
+def test_the_elementwise_steps_of_a_seed_do_not_depend_on_how_many_share_its_tensor() -> None:
+    """Fused Adam and the soft update's lerp finish a tensor's last numel % vector-width elements
+    with scalar code that rounds differently; flat parameters are padded (fused.PAD_FLOATS) so that
+    every element takes the vector path, whatever K. Seed 1's part of a K = 3 tensor then steps
+    bit for bit as the same values alone; without the padding it does not (checked with
+    PAD_FLOATS = 1: 12,351 floats leave 63 for the scalar code alone, none in the stack)."""
+    from training.algorithms.fused import FlatAdam, padded_zeros
+
+    n = 12_351  # 63 past a multiple of 64
+    gen = torch.Generator().manual_seed(0)
+    lanes = [torch.randn(n, generator=gen) for _ in range(3)]
+    grads = [[torch.randn(n, generator=gen) * 10.0 ** -float(torch.randint(1, 6, (), generator=gen))
+              for _ in range(3)] for _ in range(20)]
+
+    def run(ks: list[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        p, g = padded_zeros(len(ks) * n), padded_zeros(len(ks) * n)
+        target = padded_zeros(len(ks) * n)
+        for j, k in enumerate(ks):
+            p[j * n : (j + 1) * n] = lanes[k]
+        opt = FlatAdam(p, g, 1e-3, numel=len(ks) * n)
+        for step in grads:
+            for j, k in enumerate(ks):
+                g[j * n : (j + 1) * n] = step[k]
+            opt.step()
+            target.lerp_(p, 0.005)
+        j = ks.index(1)
+        return p[j * n : (j + 1) * n], opt.exp_avg_sq[j * n : (j + 1) * n], target[j * n : (j + 1) * n]
+
+    for alone, in_stack in zip(run([1]), run([0, 1, 2])):
+        assert torch.equal(alone, in_stack)

@@ -61,14 +61,32 @@ def flush_denormals() -> Iterator[None]:
 
 
 # --- flat parameters and their optimiser ------------------------------------------------------------
+# Flat parameter tensors are allocated in whole multiples of this many floats (the rest zeros). The
+# elementwise kernels (fused Adam, the soft update's lerp) run a vector loop and finish the last
+# numel % vector-width elements with scalar code that rounds differently, so without the padding
+# which elements take the scalar path would depend on the tensor's length: on how many seeds share
+# a stack (training.algorithms.stacked). Padded, every element takes the vector path (64 floats:
+# a whole number of AVX2 and AVX-512 vectors), and seed k's update is bit for bit the same in a
+# stack of any K as alone.
+PAD_FLOATS = 64
+
+
+def padded_zeros(n: int) -> torch.Tensor:
+    """Zeros of at least `n` floats, in whole multiples of PAD_FLOATS (use [:n] for the values)."""
+    return torch.zeros(max(PAD_FLOATS, -(-n // PAD_FLOATS) * PAD_FLOATS))
+
+
 class FlatParams:
-    """Named tensors that are views into one flat data tensor, with a matching flat gradient."""
+    """Named tensors that are views into one flat data tensor, with a matching flat gradient.
+    `data` and `grad` hold the values; `storage` and `grad_storage` are the padded tensors they are
+    the start of (PAD_FLOATS), for the elementwise kernels."""
 
     def __init__(self, shapes: dict[str, tuple[int, ...]]) -> None:
         self.shapes = dict(shapes)
         n = sum(math.prod(s) for s in self.shapes.values())
-        self.data = torch.zeros(n)
-        self.grad = torch.zeros(n)
+        self.storage, self.grad_storage = padded_zeros(n), padded_zeros(n)
+        self.data = self.storage[:n]
+        self.grad = self.grad_storage[:n]
         self.p = self.views(self.data)
         self.g = self.views(self.grad)
 
@@ -97,16 +115,24 @@ class FlatAdam:
     """
 
     def __init__(self, params: torch.Tensor, grad: torch.Tensor, lr: float,
-                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8, numel: int | None = None,
+                 shape: tuple[int, ...] | None = None) -> None:
+        """`params`, `grad`: padded storages (FlatParams.storage, PAD_FLOATS) whose first `numel`
+        floats are the values (of `shape`, default flat); the padding has zero gradient, so Adam
+        leaves it at zero, and the state (exp_avg, exp_avg_sq) is the values' part only."""
         self.params, self.grad = params, grad
+        self.numel = params.numel() if numel is None else int(numel)
         self.lr, self.betas, self.eps = float(lr), betas, float(eps)
-        self.exp_avg = torch.zeros_like(params)
-        self.exp_avg_sq = torch.zeros_like(params)
+        self.exp_avg_storage = torch.zeros_like(params)
+        self.exp_avg_sq_storage = torch.zeros_like(params)
+        shape = (self.numel,) if shape is None else tuple(shape)
+        self.exp_avg = self.exp_avg_storage[: self.numel].view(shape)
+        self.exp_avg_sq = self.exp_avg_sq_storage[: self.numel].view(shape)
         self.step_t = torch.zeros((), dtype=torch.float32)
 
     def step(self) -> None:
         functional_adam(  # increments step_t, then one fused kernel over the flat tensor
-            [self.params], [self.grad], [self.exp_avg], [self.exp_avg_sq], [], [self.step_t], fused=True,
+            [self.params], [self.grad], [self.exp_avg_storage], [self.exp_avg_sq_storage], [], [self.step_t], fused=True,
             foreach=False, capturable=False, differentiable=False, grad_scale=None, found_inf=None,
             has_complex=False, amsgrad=False, beta1=self.betas[0], beta2=self.betas[1], lr=self.lr,
             weight_decay=0.0, eps=self.eps, maximize=False,
@@ -281,12 +307,15 @@ class FusedAgent:
         # Initialised like TorchRL's modules built from nn.Linear: actor first, then the critics.
         self.actor_spec.init_(self.actor.p)
         self.critic_spec.init_(self.critic.p)
-        self.actor_target = self.actor.data.clone() if cfg.target_actor else None
-        self.critic_target = self.critic.data.clone()
+        # the targets as padded storages too (the soft update's lerp runs over them whole)
+        self._actor_target_storage = self.actor.storage.clone() if cfg.target_actor else None
+        self._critic_target_storage = self.critic.storage.clone()
+        self.actor_target = self._actor_target_storage[: self.actor.numel()] if cfg.target_actor else None
+        self.critic_target = self._critic_target_storage[: self.critic.numel()]
         self.actor_target_p = self.actor.views(self.actor_target) if cfg.target_actor else None
         self.critic_target_p = self.critic.views(self.critic_target)
-        self.actor_opt = FlatAdam(self.actor.data, self.actor.grad, cfg.actor_lr)
-        self.critic_opt = FlatAdam(self.critic.data, self.critic.grad, cfg.critic_lr)
+        self.actor_opt = FlatAdam(self.actor.storage, self.actor.grad_storage, cfg.actor_lr, numel=self.actor.numel())
+        self.critic_opt = FlatAdam(self.critic.storage, self.critic.grad_storage, cfg.critic_lr, numel=self.critic.numel())
         self.n_updates = 0
         self.timer = Timer()
         self.last_losses: dict[str, torch.Tensor] = {}
@@ -325,9 +354,9 @@ class FusedAgent:
     # updates --------------------------------------------------------------------------------
     def soft_update(self, actor: bool) -> None:
         tau = self.cfg.tau
-        self.critic_target.lerp_(self.critic.data, tau)
-        if actor and self.actor_target is not None:
-            self.actor_target.lerp_(self.actor.data, tau)
+        self._critic_target_storage.lerp_(self.critic.storage, tau)
+        if actor and self._actor_target_storage is not None:
+            self._actor_target_storage.lerp_(self.actor.storage, tau)
 
     @torch.no_grad()
     def update(self, rows: torch.Tensor) -> None:
@@ -501,9 +530,10 @@ class FusedSAC(FusedAgent):
         super().__init__(cfg, obs_dim, act_dim, generator)
         if _safetanh is None:  # pragma: no cover
             raise ImportError("torchrl.modules.distributions.utils.safetanh_noeps is missing")
-        self.log_alpha = torch.tensor(math.log(cfg.alpha_init))
-        self.log_alpha_grad = torch.zeros(())
-        self.alpha_opt = FlatAdam(self.log_alpha, self.log_alpha_grad, cfg.alpha_lr)
+        self._log_alpha_storage, self._log_alpha_grad_storage = padded_zeros(1), padded_zeros(1)
+        self.log_alpha, self.log_alpha_grad = self._log_alpha_storage[0], self._log_alpha_grad_storage[0]
+        self.log_alpha.fill_(math.log(cfg.alpha_init))
+        self.alpha_opt = FlatAdam(self._log_alpha_storage, self._log_alpha_grad_storage, cfg.alpha_lr, numel=1, shape=())
         from tensordict.nn.utils import biased_softplus, mappings
 
         self._scale_map = mappings(cfg.sac_scale_mapping)

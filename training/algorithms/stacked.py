@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 
-from training.algorithms.fused import FlatAdam, FusedAgent, FusedSAC, FusedTD3, _loss_grad, flush_denormals
+from training.algorithms.fused import FlatAdam, FusedAgent, FusedSAC, FusedTD3, _loss_grad, flush_denormals, padded_zeros
 
 
 class _StackedParams:
@@ -36,8 +36,10 @@ class _StackedParams:
 
     def __init__(self, shapes: dict[str, tuple[int, ...]]) -> None:
         self.shapes = dict(shapes)
-        self.data = torch.zeros(sum(math.prod(s) for s in self.shapes.values()))
-        self.grad = torch.zeros_like(self.data)
+        n = sum(math.prod(s) for s in self.shapes.values())
+        # padded as FlatParams is (PAD_FLOATS): every element takes the kernels' vector path
+        self.storage, self.grad_storage = padded_zeros(n), padded_zeros(n)
+        self.data, self.grad = self.storage[:n], self.grad_storage[:n]
         self.p = self.views(self.data)
         self.g = self.views(self.grad)
 
@@ -131,13 +133,18 @@ class _Stack:
         self.actor_sizes, self.critic_sizes = first.actor_spec.sizes, first.critic_spec.sizes
         self.actor = _StackedParams(_shapes(self.actor_sizes, self.k, 1))
         self.critic = _StackedParams(_shapes(self.critic_sizes, self.k, self.n))
-        self.actor_target = self.actor.data.clone() if first.actor_target is not None else None
-        self.critic_target = self.critic.data.clone()
+        self._actor_target_storage = self.actor.storage.clone() if first.actor_target is not None else None
+        self._critic_target_storage = self.critic.storage.clone()
+        self.actor_target = (self._actor_target_storage[: self.actor.data.numel()]
+                             if self._actor_target_storage is not None else None)
+        self.critic_target = self._critic_target_storage[: self.critic.data.numel()]
         # per-layer views of the targets, made once (the updates read them every call)
         self.actor_target_p = self.actor.views(self.actor_target) if self.actor_target is not None else None
         self.critic_target_p = self.critic.views(self.critic_target)
-        self.actor_opt = FlatAdam(self.actor.data, self.actor.grad, self.cfg.actor_lr)
-        self.critic_opt = FlatAdam(self.critic.data, self.critic.grad, self.cfg.critic_lr)
+        self.actor_opt = FlatAdam(self.actor.storage, self.actor.grad_storage, self.cfg.actor_lr,
+                                  numel=self.actor.data.numel())
+        self.critic_opt = FlatAdam(self.critic.storage, self.critic.grad_storage, self.cfg.critic_lr,
+                                   numel=self.critic.data.numel())
         self.n_updates = first.n_updates
         self._load_from_agents()
 
@@ -263,9 +270,9 @@ class StackedTD3(_Stack):
 
     def _soft_update(self) -> None:
         tau = self.cfg.tau
-        self.critic_target.lerp_(self.critic.data, tau)
+        self._critic_target_storage.lerp_(self.critic.storage, tau)
         if self.actor_target is not None:
-            self.actor_target.lerp_(self.actor.data, tau)
+            self._actor_target_storage.lerp_(self.actor.storage, tau)
 
     def _update(self, rows: torch.Tensor) -> None:
         o, a = self.obs_dim, self.act_dim
@@ -311,9 +318,10 @@ class StackedSAC(_Stack):
 
     def __init__(self, agents: list[FusedSAC]) -> None:
         super().__init__(agents)
-        self.log_alpha = torch.zeros(self.k)  # filled from the agents by _load_alpha
-        self.log_alpha_grad = torch.zeros(self.k)
-        self.alpha_opt = FlatAdam(self.log_alpha, self.log_alpha_grad, self.cfg.alpha_lr)
+        self._log_alpha_storage, self._log_alpha_grad_storage = padded_zeros(self.k), padded_zeros(self.k)
+        self.log_alpha = self._log_alpha_storage[: self.k]  # filled from the agents by _load_alpha
+        self.log_alpha_grad = self._log_alpha_grad_storage[: self.k]
+        self.alpha_opt = FlatAdam(self._log_alpha_storage, self._log_alpha_grad_storage, self.cfg.alpha_lr, numel=self.k)
         self._load_alpha()
 
     def _load_alpha(self) -> None:
@@ -373,7 +381,7 @@ class StackedSAC(_Stack):
             self.critic_opt.step()
             self.actor_opt.step()
             self.alpha_opt.step()
-            self.critic_target.lerp_(self.critic.data, self.cfg.tau)
+            self._critic_target_storage.lerp_(self.critic.storage, self.cfg.tau)
             self.n_updates += 1
 
 
