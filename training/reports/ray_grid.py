@@ -275,8 +275,9 @@ def run_on_ray(jobs: list[RayJob], config_file: tuple[str, str] | None, opts: Ra
 
     def submit(job: RayJob) -> None:
         files = {name: read_snapshot(d) for name, d in job.run_dirs.items()}
+        _, memory = job_needs(job, opts)  # the request check_feasible held against the nodes
         gen = task.options(
-            num_cpus=opts.cpus_per_run, memory=int(opts.memory_per_run_gb * len(job.run_dirs) * 2**30), max_retries=0,
+            num_cpus=opts.cpus_per_run, memory=int(memory), max_retries=0,
         ).remote(job.name, job.argv, files, config_file, opts.sync_every_s)
         active[gen] = job
         stats.submitted.append(job.name)
