@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from training.config import ALGOS, IMPLS, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, load_overrides
+from training.config import ALGOS, IMPLS, PROFILES, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, load_overrides
 from twin.task_def import TASK_DEFINITIONS, legacy_task_def
 
 log = logging.getLogger(__name__)
@@ -17,7 +17,7 @@ log = logging.getLogger(__name__)
 # `gripper-twin train` flags that set a TrainConfig field directly: (argparse dest, field)
 TRAIN_FLAGS = (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("steps", "total_steps"),
                ("seed", "seed"), ("threads", "num_threads"), ("impl", "impl"), ("overlap", "overlap_env"),
-               ("log_polls", "log_polls"), ("task_def", "task_def"))
+               ("log_polls", "log_polls"), ("task_def", "task_def"), ("profile", "profile"))
 
 FULL_BENCHMARK_HINT = (
     "Full benchmark (the paper's grid, 60,000 steps per run, resumable):\n"
@@ -126,6 +126,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
                         "one core less, which the env worker steps on)")
     p.add_argument("--impl", choices=IMPLS, default=None, help="update path: fused (default) or torchrl")
+    p.add_argument("--profile", choices=list(PROFILES), default=None,
+                   help="learner settings: standard (default: the algorithms' reference defaults) or lab (the paper's "
+                        "lab's 1024x1024 BatchNorm networks, TD3 actor loss -min(Q1,Q2), SAC alpha 0.01, DDPG "
+                        "without noise; TorchRL update path); flags and --config override single values")
     p.add_argument("--no-overlap", dest="overlap", action="store_const", const=False, default=None,
                    help="run each env step and its updates one after the other (the results are the same; "
                         "slower in sim)")
@@ -165,6 +169,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--tasks", default=",".join(tasks))
     p.add_argument("--seeds", default="10,11,12")
     p.add_argument("--steps", type=_count(1), default=None, help="training steps per run (default 60000)")
+    p.add_argument("--profile", choices=list(PROFILES), default=None, help="learner settings of every run (train --profile)")
     p.add_argument("--jobs", type=_count(1), default=None, help="runs at a time (default: the number of CPU cores)")
     p.add_argument("--seeds-per-job", type=_count(1), default=1,
                    help="each job (a local process or a Ray task) trains up to this many seeds of a cell in "
@@ -238,7 +243,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         # a resumed run keeps its own settings; only what the command line names explicitly is checked
         saved = TrainConfig.read(run_dir / "config.json")
         values = saved.to_dict()
-        for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("seed", "seed")):
+        for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("seed", "seed"),
+                         ("profile", "profile")):
             asked = getattr(args, arg, None)
             if asked is not None and asked != values[key]:
                 raise ValueError(
@@ -330,7 +336,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     from training.reports.grid import GridSpec, run_grid
 
     spec = GridSpec.parse(args.algos, args.tasks, args.seeds, steps=args.steps, backend=args.backend,
-                          config=args.config, seeds_per_job=args.seeds_per_job)
+                          config=args.config, seeds_per_job=args.seeds_per_job, profile=args.profile)
     ray_options = None
     if args.executor == "ray":
         from training.reports.ray_grid import RayOptions

@@ -44,6 +44,35 @@ CRITIC_LOSSES = ("l2", "smooth_l1")
 # gamma 0.99, tau 0.005, automatic entropy tuning with target entropy -|A| = -9, alpha lr 3e-4,
 # initial alpha 1 (TorchRL's SACLoss default), MSE critic loss, target critics only, tanh-squashed
 # Gaussian with TorchRL's default scale mapping (NormalParamExtractor: biased softplus, bias 1.0).
+# Learner profiles: "standard" is the defaults above; "lab" the learners of the paper's lab's code
+# (UoA-CARES/gripper_gym b379990 scripts/networks/, cares_reinforcement_learning 4e7fdcd
+# algorithm/policy/; quoted in docs/sources.md). A profile's values sit under the ones a config file
+# or flag gives (TrainConfig.from_dict), and config.json records them all with the profile's name.
+PROFILES: dict[str, dict[str, dict[str, Any]]] = {
+    "standard": {"all": {}},
+    "lab": {
+        # 1024x1024, Linear -> ReLU -> BatchNorm1d (training/algorithms/networks.py); BatchNorm nets
+        # train on the TorchRL path
+        "all": {"hidden_sizes": (1024, 1024), "network": "lab-bn", "impl": "torchrl"},
+        # TD3: orthogonal weights, zero biases (weight_bias_init.py); actor loss -min(Q1, Q2)
+        "td3": {"weight_init": "orthogonal", "td3_actor_loss": "min"},
+        # DDPG: select_action_from_policy adds no noise
+        "ddpg": {"exploration_noise": 0.0},
+        # SAC: init_temperature 0.01, Adam([log_alpha], lr=1e-3), log_std clamped to [-20, 2],
+        # the critics step before the actor's loss is taken
+        "sac": {"alpha_init": 0.01, "alpha_lr": 1e-3, "sac_scale_mapping": "clamp_exp", "sac_update": "critic-first"},
+    },
+}
+SAC_UPDATES = ("joint", "critic-first")
+
+
+def profile_values(profile: str, algo: str) -> dict[str, Any]:
+    """The settings `profile` gives `algo` (a ValueError naming the valid profiles)."""
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
+    return {**PROFILES[profile]["all"], **PROFILES[profile].get(algo, {})}
+
+
 MAX_DEFAULT_THREADS = 2  # 256-wide layers at batch 32 gain little beyond two (benchmarks/train_speed.py)
 
 
@@ -124,6 +153,12 @@ SOURCES: dict[str, str] = {
     "alpha_lr": "SAC paper (3e-4)",
     "target_entropy": "SAC paper: -|A|",
     "sac_scale_mapping": "TorchRL NormalParamExtractor default",
+    "profile": "standard: the defaults of this file's algorithm sources; lab: the paper's lab's learners "
+               "(PROFILES; docs/sources.md, \"The paper's code\")",
+    "network": "mlp: the references' plain MLPs; lab-bn: the lab's BatchNorm networks (training/algorithms/networks.py)",
+    "weight_init": "torch: nn.Linear's default; orthogonal: the lab's TD3 (weight_bias_init.py)",
+    "td3_actor_loss": "q1: -Q1 (TD3 paper, TorchRL TD3Loss); min: -min(Q1, Q2), the lab's TD3 until 2023-10-31",
+    "sac_update": "joint: TorchRL SACLoss's one backward of all losses; critic-first: the lab's SAC.train_policy order",
     "impl": "'fused': lean update path proven equal to TorchRL's loss modules (tests/test_train_agents.py)",
     "num_threads": "the cores available, at most 2 (benchmarks/train_speed.py --threads 1,2 on 2 cores); "
                    "with the env beside the updates, one core less (summary.json: update_threads)",
@@ -174,6 +209,11 @@ class TrainConfig:
     target_entropy: float | None = None
     sac_scale_mapping: str = "biased_softplus_1.0"
     sac_scale_lb: float = 1e-4
+    profile: str = "standard"  # PROFILES: what from_dict fills in beneath the given settings
+    network: str = "mlp"  # training.algorithms.networks.NETWORKS
+    weight_init: str = "torch"
+    td3_actor_loss: str = "q1"
+    sac_update: str = "joint"
     impl: str = "fused"
     num_threads: int = field(default_factory=default_num_threads)
     overlap_env: bool = True
@@ -228,6 +268,7 @@ class TrainConfig:
         if self.impl not in IMPLS:
             raise ValueError(f"unknown impl {self.impl!r}; valid: {', '.join(IMPLS)}")
         get_task_def(self.task_def)  # a ValueError naming the valid definitions
+        self._validate_learner()
         if self.critic_loss not in CRITIC_LOSSES:
             raise ValueError(f"unknown critic_loss {self.critic_loss!r}; valid: {', '.join(CRITIC_LOSSES)}")
         positive = ("total_steps", "max_episode_steps", "batch_size", "buffer_size", "updates_per_step",
@@ -276,6 +317,28 @@ class TrainConfig:
         if self.buffer_size < self.batch_size:
             raise ValueError(f"buffer_size ({self.buffer_size}) must hold at least one batch ({self.batch_size})")
 
+    def _validate_learner(self) -> None:
+        from training.algorithms.losses import TD3_ACTOR_LOSSES
+        from training.algorithms.networks import CLAMPED_EXP, WEIGHT_INITS, check_network
+
+        profile_values(self.profile, self.algo)
+        check_network(self.network)
+        choices = (("weight_init", WEIGHT_INITS), ("td3_actor_loss", TD3_ACTOR_LOSSES), ("sac_update", SAC_UPDATES))
+        for name, valid in choices:
+            if getattr(self, name) not in valid:
+                raise ValueError(f"unknown {name} {getattr(self, name)!r}; valid: {', '.join(valid)}")
+        if self.td3_actor_loss != "q1" and self.algo != "td3":
+            raise ValueError(f"td3_actor_loss is TD3's; leave it out for {self.algo}")
+        if self.sac_update != "joint" and self.algo != "sac":
+            raise ValueError(f"sac_update is SAC's; leave it out for {self.algo}")
+        fused_has = {"network": "mlp", "weight_init": "torch", "td3_actor_loss": "q1", "sac_update": "joint"}
+        needs = [f"{k} = {getattr(self, k)!r}" for k, v in fused_has.items() if getattr(self, k) != v]
+        if self.sac_scale_mapping == CLAMPED_EXP:
+            needs.append(f"sac_scale_mapping = {CLAMPED_EXP!r}")
+        if needs and self.impl != "torchrl":
+            raise ValueError(f"{', '.join(needs)} trains on the TorchRL update path only: add impl = \"torchrl\" "
+                             "(--impl torchrl; --profile lab sets it), or leave those settings out")
+
     # --- files --------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -298,6 +361,11 @@ class TrainConfig:
             raise ValueError(
                 f"{origin}: unknown setting(s) {', '.join(unknown)}; valid settings: {', '.join(sorted(names))}"
             )
+        try:
+            beneath = profile_values(str(values.get("profile", "standard")), str(values.get("algo", cls.algo)))
+        except ValueError as exc:
+            raise ValueError(f"{origin}: {exc}") from None
+        values = {**beneath, **values}
         values = {k: _normalise(v, _FIELD_TYPES[k]) for k, v in values.items()}
         cfg = cls(**values)
         cfg.check_types(origin)

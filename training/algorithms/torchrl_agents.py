@@ -8,6 +8,8 @@ from the same weights.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import torch
@@ -20,34 +22,10 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import DDPGLoss, SACLoss, SoftUpdate, TD3Loss, ValueEstimators
 
 from training.algorithms.fused import MLPSpec, check_policy_size
+from training.algorithms.losses import MinQTD3Loss
+from training.algorithms.networks import CLAMPED_EXP, ClampedExpScale, QNet, actor_body, critic_body, initialise, linears
 from training.algorithms.replay import split_rows
 from training.timing import Timer
-
-
-def make_mlp(sizes: tuple[int, ...], tail: nn.Module | None = None) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
-    if tail is not None:
-        layers.append(tail)
-    return nn.Sequential(*layers)
-
-
-class QNet(nn.Module):
-    """Q(s, a) = MLP(cat(s, a)), as in the TD3 reference."""
-
-    def __init__(self, sizes: tuple[int, ...]) -> None:
-        super().__init__()
-        self.net = make_mlp(sizes)
-
-    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat((observation, action), -1))
-
-
-def linears(module: nn.Module) -> list[nn.Linear]:
-    return [m for m in module.modules() if isinstance(m, nn.Linear)]
 
 
 def copy_plain_into_linears(p: dict[str, torch.Tensor], layers: list[nn.Linear]) -> None:
@@ -76,31 +54,37 @@ class TorchRLAgent:
         hidden = tuple(cfg.hidden_sizes)
         n_critics = 1 if cfg.algo == "ddpg" else 2
         spec = Bounded(-1.0, 1.0, shape=(act_dim,))
+        net = cfg.network
         if cfg.algo == "sac":
-            body = make_mlp((obs_dim, *hidden, 2 * act_dim),
-                            NormalParamExtractor(scale_mapping=cfg.sac_scale_mapping, scale_lb=cfg.sac_scale_lb))
+            head = ClampedExpScale() if cfg.sac_scale_mapping == CLAMPED_EXP else \
+                NormalParamExtractor(scale_mapping=cfg.sac_scale_mapping, scale_lb=cfg.sac_scale_lb)
+            body = actor_body(net, (obs_dim, *hidden, 2 * act_dim), head)
             module = TensorDictModule(body, in_keys=["observation"], out_keys=["loc", "scale"])
             self.actor = ProbabilisticActor(
                 module, in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal,
                 distribution_kwargs={"low": -1.0, "high": 1.0}, return_log_prob=False,
             )
         else:
-            self.actor = TensorDictModule(make_mlp((obs_dim, *hidden, act_dim), nn.Tanh()),
+            self.actor = TensorDictModule(actor_body(net, (obs_dim, *hidden, act_dim), nn.Tanh()),
                                           in_keys=["observation"], out_keys=["action"])
         self.critics = [
-            TensorDictModule(QNet((obs_dim + act_dim, *hidden, 1)), in_keys=["observation", "action"],
-                             out_keys=["state_action_value"])
+            TensorDictModule(QNet(critic_body(net, (obs_dim + act_dim, *hidden, 1))),
+                             in_keys=["observation", "action"], out_keys=["state_action_value"])
             for _ in range(n_critics)
         ]
+        for module in (self.actor, *self.critics):
+            initialise(module, cfg.weight_init)
         self.actor_spec = MLPSpec((obs_dim, *hidden, 2 * act_dim if cfg.algo == "sac" else act_dim))
         self.critic_spec = MLPSpec((obs_dim + act_dim, *hidden, 1), stack=n_critics)
         self.loss = self._make_loss(spec)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
         self.updater = SoftUpdate(self.loss, tau=cfg.tau)
-        self.actor_opt = torch.optim.Adam(list(self.loss.actor_network_params.values(True, True)), lr=cfg.actor_lr)
+        # torch's fused Adam, and the critics evaluated one after the other (deactivate_vmap): the same
+        # losses, ~1.8x faster at 1024 wide than the foreach Adam and vmapped critics (benchmarks/train_speed.py)
+        self.actor_opt = torch.optim.Adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr, fused=True)
         critic_params = self.loss.qvalue_network_params if cfg.algo != "ddpg" else self.loss.value_network_params
-        self.critic_opt = torch.optim.Adam(list(critic_params.values(True, True)), lr=cfg.critic_lr)
-        self.alpha_opt = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr) if cfg.algo == "sac" else None
+        self.critic_opt = torch.optim.Adam(_trainable(critic_params), lr=cfg.critic_lr, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr, fused=True) if cfg.algo == "sac" else None
         self.n_updates = 0
         self.timer = Timer()
         self.last_losses: dict[str, torch.Tensor] = {}
@@ -108,15 +92,16 @@ class TorchRLAgent:
     def _make_loss(self, spec: Bounded):
         c = self.cfg
         if c.algo == "td3":
-            return TD3Loss(self.actor, self.critics, action_spec=spec, num_qvalue_nets=2,
-                           policy_noise=c.policy_noise, noise_clip=c.noise_clip, loss_function=c.critic_loss,
-                           delay_actor=True, delay_qvalue=True)
+            loss_class = MinQTD3Loss if c.td3_actor_loss == "min" else TD3Loss
+            return loss_class(self.actor, self.critics, action_spec=spec, num_qvalue_nets=2,
+                              policy_noise=c.policy_noise, noise_clip=c.noise_clip, loss_function=c.critic_loss,
+                              delay_actor=True, delay_qvalue=True, deactivate_vmap=True)
         if c.algo == "ddpg":
             return DDPGLoss(self.actor, self.critics[0], loss_function=c.critic_loss,
                             delay_actor=bool(c.target_actor), delay_value=True)
         return SACLoss(self.actor, self.critics, num_qvalue_nets=2, loss_function=c.critic_loss,
                        alpha_init=c.alpha_init, target_entropy=c.target_entropy, action_spec=spec,
-                       delay_actor=False, delay_qvalue=True)
+                       delay_actor=False, delay_qvalue=True, deactivate_vmap=True)
 
     # parameter access (for equivalence tests and conversions) ----------------------------------
     def _critic_params(self, target: bool):
@@ -146,10 +131,21 @@ class TorchRLAgent:
                 copy_plain_into_linears(self.critic_spec.net(critic_p, k), linears(self.critics[0]))
 
     # acting ----------------------------------------------------------------------------------
+    @contextmanager
+    def _acting(self) -> Iterator[None]:
+        """The online actor's weights, in eval mode: BatchNorm layers use their running statistics,
+        as the lab's `select_action_from_policy` (`self.actor_net.eval()` ... `self.actor_net.train()`)."""
+        self.actor.eval()
+        try:
+            with self.loss.actor_network_params.to_module(self.actor):
+                yield
+        finally:
+            self.actor.train()
+
     @torch.no_grad()
     def policy(self, obs: torch.Tensor) -> torch.Tensor:
         td = TensorDict({"observation": obs}, obs.shape[:-1])
-        with self.loss.actor_network_params.to_module(self.actor):
+        with self._acting():
             if self.algo == "sac":
                 with set_exploration_type(ExplorationType.DETERMINISTIC):
                     loc = self.actor[0](td)["loc"]
@@ -162,7 +158,7 @@ class TorchRLAgent:
             from training.algorithms.fused import _safetanh
 
             td = TensorDict({"observation": obs.reshape(1, -1)}, [1])
-            with self.loss.actor_network_params.to_module(self.actor):
+            with self._acting():
                 out = self.actor[0](td)
             eps = torch.randn(1, self.act_dim, generator=self.gen)
             return _safetanh(out["loc"] + eps * out["scale"])[0]
@@ -187,6 +183,8 @@ class TorchRLAgent:
         t = self.timer
         c = self.cfg
         t0 = t.now()
+        if self.algo == "sac" and c.sac_update == "critic-first":
+            return self._sac_critic_first(batch)
         if self.algo == "sac":
             out = self.loss(batch)
             total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
@@ -230,6 +228,29 @@ class TorchRLAgent:
             losses["loss_actor"] = la.detach()
         return losses
 
+    def _sac_critic_first(self, batch: TensorDict) -> dict[str, torch.Tensor]:
+        """The lab's SAC order (cares_reinforcement_learning 4e7fdcd, SAC.train_policy): the critics
+        step first, the actor's loss is then taken against the stepped critics, then the temperature
+        steps on that loss's log-probabilities, then the targets follow."""
+        t = self.timer
+        t0 = t.now()
+        lq, _ = self.loss.qvalue_v2_loss(batch)
+        self.critic_opt.zero_grad()
+        lq.backward()
+        self.critic_opt.step()
+        la, meta = self.loss.actor_loss(batch)
+        self.actor_opt.zero_grad()
+        la.backward()
+        self.actor_opt.step()
+        lalpha = self.loss.alpha_loss(meta["log_prob"]).mean()
+        self.alpha_opt.zero_grad()
+        lalpha.backward()
+        self.alpha_opt.step()
+        self.updater.step()
+        self.n_updates += 1
+        t.add("losses", t.now() - t0)  # losses and steps interleave: all counted as losses
+        return {"loss_actor": la.detach(), "loss_qvalue": lq.detach(), "loss_alpha": lalpha.detach()}
+
     def update(self, rows: torch.Tensor) -> None:
         td = self.batch_td(rows, self.obs_dim, self.act_dim)
         for i in range(rows.shape[0]):
@@ -272,3 +293,8 @@ class TorchRLAgent:
         for p in params:
             p.copy_(flat[offset : offset + p.numel()].view_as(p))
             offset += p.numel()
+
+
+def _trainable(params) -> list[torch.Tensor]:
+    """The parameters an optimiser steps: not BatchNorm's running statistics (buffers)."""
+    return [p for p in params.values(True, True) if p.requires_grad]

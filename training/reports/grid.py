@@ -40,11 +40,12 @@ class GridSpec:
     backend: str = "sim"
     config: Path | None = None
     seeds_per_job: int = 1  # >1: a job trains up to this many seeds of a cell in lockstep (train --seeds)
+    profile: str | None = None  # training.config.PROFILES; None: the runs' own (standard, or a --config's)
 
     @classmethod
     def parse(cls, algos: str, tasks: str, seeds: str, steps: int | None = None, backend: str = "sim",
-              config: Path | None = None, seeds_per_job: int = 1) -> "GridSpec":
-        from training.config import ALGOS
+              config: Path | None = None, seeds_per_job: int = 1, profile: str | None = None) -> "GridSpec":
+        from training.config import ALGOS, profile_values
         from twin.tasks import TASKS
 
         a = tuple(x.strip() for x in algos.split(",") if x.strip())
@@ -68,7 +69,9 @@ class GridSpec:
         if backend != "sim":
             raise ValueError("the grid runs in sim only (one rig cannot run parallel jobs); "
                              "train on the rig with `gripper-twin train --backend real`")
-        return cls(a, t, s, steps, backend, config, seeds_per_job)
+        if profile is not None:
+            profile_values(profile, a[0])  # a ValueError naming the valid profiles
+        return cls(a, t, s, steps, backend, config, seeds_per_job, profile)
 
     def runs(self) -> list[tuple[str, str, int]]:
         return [(a, t, s) for a in self.algos for t in self.tasks for s in self.seeds]
@@ -108,6 +111,8 @@ def train_args(spec: GridSpec, algo: str, task: str, seed: int, threads: int) ->
             "--no-progress", "--threads", str(threads)]
     if spec.steps is not None:
         args += ["--steps", str(spec.steps)]
+    if spec.profile is not None:
+        args += ["--profile", spec.profile]
     return args
 
 
