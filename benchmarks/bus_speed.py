@@ -79,9 +79,9 @@ def measure(realtime: bool, n: int, faults: str | None = None) -> dict[str, floa
         for k in tqdm(range(n), desc=f"round trips ({'realtime' if realtime else 'lockstep'} rig)", leave=False):
             goal = home + (wobble if k % 2 else -wobble)
             t0 = time.perf_counter()
-            be._write_goal_steps(goal)
-            be._read_joint_steps()
-            be._read_valve_step()
+            be.io.write_goal_steps(goal)
+            be.io.read_joint_steps()
+            be.io.read_valve_step()
             times.append(time.perf_counter() - t0)
         retries = sum(be.bus.stats.retries.values())
         faults_seen = be.fault_count

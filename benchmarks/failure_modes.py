@@ -34,6 +34,7 @@ import torch
 from training.reports.grid import finished_policies, why_skipped
 from training.run.env_factory import default_env_factory
 from training.run.loop import KIND_TEST, episode_seed, load_agent_from_run
+from twin.servo_io import ServoIOWrapper
 from twin.units import angular_distance_deg
 from twin.task_def import get_task_def
 
@@ -43,40 +44,47 @@ def q_value(agent, obs: torch.Tensor) -> float:
     return float(agent.q_of_policy(obs.reshape(1, -1))[0])
 
 
-class MoveLog:
-    """Wraps a ServoBackend's move and reads: per move its duration, and at a timeout whether the
-    joint farthest from its goal kept travelling over the last 0.5 s (net motion >= 80 % of its
-    path length there, more than 10 raw steps)."""
+class MoveLog(ServoIOWrapper):
+    """Around a ServoBackend's I/O (add_io_wrapper): per move (a goal write and the polls until the
+    next) its duration, and at a timeout whether the joint farthest from its goal kept travelling
+    over the last 0.5 s (net motion >= 80 % of its path length there, more than 10 raw steps)."""
 
-    def __init__(self, backend) -> None:
+    def __init__(self, inner, backend) -> None:
+        super().__init__(inner)
         self.backend, self.polls, self.moves, self.timeouts, self.travelling = backend, [], 0, 0, 0
-        self._read, self._move = backend._read_joint_steps, backend._move_to_steps
-        backend._read_joint_steps, backend._move_to_steps = self.read, self.move
+        self._goal, self._t0 = None, 0.0
 
-    def read(self):
-        steps = self._read()
-        self.polls.append(steps.copy())
+    def write_goal_steps(self, goal_step) -> None:
+        self.finish()
+        self.inner.write_goal_steps(goal_step)
+        self._goal, self._t0, self.polls = np.asarray(goal_step), self.inner.now_s(), []
+        self.moves += 1
+
+    def read_joint_steps(self):
+        steps = self.inner.read_joint_steps()
+        self.polls.append((self.inner.now_s(), steps.copy()))
         return steps
 
-    def move(self, goal):
-        self.polls.clear()
-        report = self._move(goal)
-        self.moves += 1
-        if report.duration_s >= self.backend.step_rule.step_timeout_s - 1e-6 and len(self.polls) > 2:
+    def finish(self) -> None:
+        """Account for the move in flight (the next goal write does this too)."""
+        goal, self._goal = self._goal, None
+        if goal is None or len(self.polls) <= 2:
+            return
+        if self.polls[-1][0] - self._t0 >= self.backend.step_rule.step_timeout_s - 1e-6:
             self.timeouts += 1
-            arr = np.array(self.polls)
+            arr = np.array([steps for _, steps in self.polls])
             j = int(np.abs(goal - arr[-1]).argmax())
             window = max(2, int(0.5 / self.backend.rig.poll_interval_s))
             tail = arr[-window:, j].astype(float)
             path = float(np.abs(np.diff(tail)).sum())
             self.travelling += int(path > 10 and abs(tail[-1] - tail[0]) >= 0.8 * path)
-        return report
 
 
 def trace_run(run_dir: Path, episodes: int) -> dict:
     cfg, agent, _ = load_agent_from_run(run_dir)
     env = default_env_factory(cfg, None)
-    moves = MoveLog(env.backend)
+    logs: list[MoveLog] = []
+    env.backend.add_io_wrapper(lambda io: logs.append(MoveLog(io, env.backend)) or logs[-1])
     definition = get_task_def(cfg.task_def)
     near_deg = 2.0 * definition.success_tolerance_deg
     kinds = {"success": 0, "stalled near the goal": 0, "near, then lost": 0, "never near": 0}
@@ -111,12 +119,16 @@ def trace_run(run_dir: Path, episodes: int) -> dict:
                 kinds["near, then lost"] += 1
     finally:
         env.close()
+    for log in logs:
+        log.finish()
+    n_moves, n_timeouts = sum(log.moves for log in logs), sum(log.timeouts for log in logs)
+    n_travelling = sum(log.travelling for log in logs)
     return {"run": run_dir.name, "algo": cfg.algo, "task_def": cfg.task_def,
             "episodes": episodes, **kinds, "q_first_mean": float(np.mean(q_first)),
             "q_visited_min": float(np.min(q_all)), "q_visited_max": float(np.max(q_all)),
-            "mean_length": float(np.mean(lengths)), "moves": moves.moves,
-            "timeout_share": moves.timeouts / max(1, moves.moves),
-            "timeouts_still_travelling": moves.travelling / max(1, moves.timeouts)}
+            "mean_length": float(np.mean(lengths)), "moves": n_moves,
+            "timeout_share": n_timeouts / max(1, n_moves),
+            "timeouts_still_travelling": n_travelling / max(1, n_timeouts)}
 
 
 def main() -> None:

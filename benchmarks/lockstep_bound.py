@@ -30,6 +30,8 @@ import time
 import numpy as np
 import torch
 
+from twin.servo_io import AfterWait
+
 from training.algorithms.agents import make_agent
 from training.algorithms.replay import Layout
 from training.algorithms.stacked import stack_class
@@ -84,16 +86,13 @@ def env_step_s(steps: int) -> tuple[float, float]:
     rng = np.random.default_rng(0)
     calls = [0]
     sim = env.backend.sim
-    advance = sim.advance
 
     def counting(duration_s: float) -> None:  # every wait of the step rule: one control tick here
         calls[0] += round(duration_s / sim.control_dt_s) or 1
-        advance(duration_s)
 
     try:
         td = env.reset()
-        env.backend._wait_s = counting  # the env's own hook, wrapped: a few % of overhead on top
-        sim.advance = counting
+        env.backend.add_io_wrapper(lambda io: AfterWait(io, counting))  # a few % of overhead on top
         calls[0] = 0
         t0 = time.perf_counter()
         for _ in range(steps):

@@ -91,12 +91,12 @@ def push_deg(overlay: dict | None) -> float:
     be.reset_valve(45.0)  # prongs at +-45 deg either side of finger 1
     rig = be.rig
     lowered = lowered_pose(rig, 0)
-    be._move_to_steps(lowered)
+    be.move_to_steps(lowered)
     start = be.read_valve_deg()
     for base_deg in (10.0, 20.0, 30.0):
         goal = lowered.copy()
         goal[0] = int(xl320_deg_to_step(base_deg))
-        be._move_to_steps(rig.clamp_steps(goal))
+        be.move_to_steps(rig.clamp_steps(goal))
     turned = (be.read_valve_deg() - start + 180.0) % 360.0 - 180.0
     be.close()
     return float(turned)

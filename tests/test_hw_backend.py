@@ -90,7 +90,7 @@ def test_goals_are_clamped_to_the_joint_limits_whatever_is_asked(rig, backend):
     report = backend.move_joints(np.full(9, -1000.0))
     assert report.goal_step == r.joint_min_step
     # Even the raw hook clamps: nothing outside the limits ever goes on the wire.
-    backend._write_goal_steps(np.array([0, 1023, 5, 1023, 0, 1023, 0, 1023, 3]))
+    backend.io.write_goal_steps(np.array([0, 1023, 5, 1023, 0, 1023, 0, 1023, 3]))
     backend.bus.ping(1)  # a round trip: the rig has handled the (unanswered) Sync Write before it
     goals = [rig.servo(sid).peek("goal_position") for sid in r.joint_ids]
     assert all(lo <= g <= hi for g, lo, hi in zip(goals, r.joint_min_step, r.joint_max_step))
@@ -144,7 +144,7 @@ def test_sync_read_matches_per_servo_reads_and_single_mode_works(rig):
     be = DynamixelBackend(port=rig.port, joint_read="single", **FAST_RECOVERY)
     try:
         be.home()
-        single = be._read_joint_steps()
+        single = be.io.read_joint_steps()
         values = be.bus.sync_read("present_position", be.rig.joint_ids)
         assert np.array_equal(single, [values[sid] for sid in be.rig.joint_ids])
         before = rig.stats.instructions["SYNC_READ"]

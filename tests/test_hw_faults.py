@@ -200,11 +200,11 @@ def test_encoder_delay_makes_the_reading_lag_the_valve(make):
     rig, be = make("encoder-delay=0.5")
     be.home()
     true_angle = lambda: rig.world.valve_step() * 360.0 / 4096  # noqa: E731
-    be._set_valve_torque(True)
-    be._write_valve_goal_deg(180.0)
+    be.io.set_valve_torque(True)
+    be.io.write_valve_goal_deg(180.0)
     reading = be.read_valve_deg()  # one poll later: the encoder still shows the old angle
     assert angular_distance_deg(reading, true_angle()) > 10.0
-    be._set_valve_torque(False)
+    be.io.set_valve_torque(False)
     assert angular_distance_deg(be.reset_valve(90.0), 90.0) <= be.rig.valve_reset_tolerance_deg
 
 

@@ -53,17 +53,17 @@ def test_reading_noise_and_action_latency():
     quiet = SimBackend()
     noisy = SimBackend(randomize={"observation": {"joint_noise_step": 1, "valve_noise_step": 2}})
     noisy.seed(3), quiet.seed(3)
-    diffs = np.array([noisy._read_joint_steps() - quiet._read_joint_steps() for _ in range(50)])
+    diffs = np.array([noisy.io.read_joint_steps() - quiet.io.read_joint_steps() for _ in range(50)])
     assert np.abs(diffs).max() == 1 and (diffs != 0).mean() > 0.3  # +-1 step, most readings off
     late = SimBackend(randomize={"action": {"latency_polls": [1]}})
     late.seed(3)
     goal = np.asarray(late.rig.home_step) + 40
     for be in (late, quiet):
-        be._write_goal_steps(goal)
-        be._wait_s(be.rig.poll_interval_s)
+        be.io.write_goal_steps(goal)
+        be.io.wait_s(be.rig.poll_interval_s)
     assert late.sim._setpoint[0] == pytest.approx(late.sim._home_rad[0])  # not yet moving: one poll late
     assert quiet.sim._setpoint[0] != pytest.approx(quiet.sim._home_rad[0])
-    late._wait_s(late.rig.poll_interval_s)
+    late.io.wait_s(late.rig.poll_interval_s)
     assert late.sim._setpoint[0] != pytest.approx(late.sim._home_rad[0])  # now it is
     for be in (quiet, noisy, late):
         be.close()

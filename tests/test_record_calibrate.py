@@ -115,7 +115,7 @@ def test_the_rig_recording_has_what_the_sim_recording_has(tmp_path):
     assert len(recording.goal_t) == 2 and len(recording.joint_t) >= 2 and len(recording.valve_t) > len(recording.joint_t)
     assert recording.joint_load.shape == (len(recording.joint_t), 9)  # Present Load by Sync Read at each poll
     assert np.all(np.diff(recording.joint_t) > 0)
-    assert "_read_joint_steps" not in be.__dict__  # detach put the backend back as it was
+    assert be.io is be.rig_io  # detach took the recorder off the I/O again
     with pytest.raises(BackendClosedError):
         be.home()
 

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from twin.rig import JOINTS_PER_FINGER, N_JOINTS, N_FINGERS, RigConfig
+from twin.servo_io import IOWrapperFactory, ServoIO
 from twin.task_def import DEFAULT_TASK_DEF, StepRule, get_task_def
 from twin.units import angular_distance_deg, xl320_step_to_deg, xl330_step_to_deg
 
@@ -122,56 +123,43 @@ class Backend(abc.ABC):
 
 
 class ServoBackend(Backend):
-    """The rig's step semantics on top of raw servo I/O; subclassed by the sim and the real rig."""
+    """The rig's step semantics over a `twin.servo_io.ServoIO`, which the sim and the real rig each
+    hand in (`set_io`): the one step rule both backends run."""
 
     def __init__(self, rig: RigConfig | None = None) -> None:
         self.rig = rig or RigConfig()
         self.step_rule: StepRule = get_task_def(DEFAULT_TASK_DEF).step_rule
         self._goal_step = np.asarray(self.rig.home_step, dtype=np.int64)
+        self._own_io: ServoIO | None = None
+        self._io_wrappers: list[IOWrapperFactory] = []
+        self.io: ServoIO  # the backend's own I/O (set_io), inside the wrappers added to it
 
     def set_step_rule(self, rule: StepRule) -> None:
         self.step_rule = rule
 
-    # --- raw I/O a backend provides -------------------------------------------------------------
-    @abc.abstractmethod
-    def _write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
-        """Send 9 raw goal positions (already clamped) in one write."""
+    # --- the servo I/O and what wraps it --------------------------------------------------------
+    def set_io(self, io: ServoIO) -> None:
+        """The backend's own I/O (the twin's servo emulation, the Dynamixel bus, with the backend's
+        own wrappers such as a randomised episode's reading noise). The wrappers added with
+        `add_io_wrapper` go around it in the order they were added, each time it is set: a twin
+        rebuilt for a randomised episode keeps its poll recorder."""
+        self._own_io = io
+        for wrap in self._io_wrappers:
+            io = wrap(io)
+        self.io = io
 
-    @abc.abstractmethod
-    def _read_joint_steps(self) -> NDArray[np.int64]:
-        """Read the 9 present raw positions."""
+    def add_io_wrapper(self, wrap: IOWrapperFactory) -> IOWrapperFactory:
+        """Wrap the I/O (outermost) with `wrap(io) -> io` until `remove_io_wrapper(wrap)`."""
+        if self._own_io is None:
+            raise RuntimeError("this backend has no servo I/O yet (set_io first)")
+        self._io_wrappers.append(wrap)
+        self.set_io(self._own_io)
+        return wrap
 
-    @abc.abstractmethod
-    def _set_valve_torque(self, enabled: bool) -> None:
-        """Torque on (the XL330 holds and drives the valve) or off (the valve turns freely)."""
-
-    @abc.abstractmethod
-    def _write_valve_goal_deg(self, angle_deg: float) -> None:
-        """Command the XL330 to an absolute angle in [0, 360)."""
-
-    @abc.abstractmethod
-    def _read_valve_step(self) -> int:
-        """The XL330 encoder's present position (any integer; multi-turn values are wrapped)."""
-
-    @abc.abstractmethod
-    def _now_s(self) -> float:
-        """The backend's clock: wall time on the rig, simulated time in the twin."""
-
-    @abc.abstractmethod
-    def _wait_s(self, duration_s: float) -> None:
-        """Let `duration_s` pass: sleep on the rig, integrate the physics in the twin."""
-
-    def _read_joint_loads(self) -> NDArray[np.int64] | None:
-        """The 9 joints' present load, signed XL-320 load units (twin.units.xl320_load_to_signed),
-        where the backend reads it (for recordings; not part of a step). None: not available."""
-        return None
-
-    def _at_rest(self) -> bool:
-        """True when waiting longer cannot change anything (the sim knows; the rig says False).
-
-        Only a shortcut: the stall rule below ends such a step on both backends a few polls later.
-        """
-        return False
+    def remove_io_wrapper(self, wrap: IOWrapperFactory) -> None:
+        self._io_wrappers.remove(wrap)
+        if self._own_io is not None:
+            self.set_io(self._own_io)
 
     @property
     def stall_window_polls(self) -> int:
@@ -191,18 +179,22 @@ class ServoBackend(Backend):
     # --- the shared step semantics --------------------------------------------------------------
     def move_joints(self, targets_deg: ArrayLike) -> StepReport:
         goal = self.rig.targets_deg_to_steps(targets_deg)
-        return self._move_to_steps(goal)
+        return self.move_to_steps(goal)
 
-    def _move_to_steps(self, goal: NDArray[np.int64]) -> StepReport:
+    def move_to_steps(self, goal: NDArray[np.int64], recover: bool = True) -> StepReport:
+        """One move to 9 raw goals (clamped by the caller) under the step rule; the report of it.
+        A fault is recovered (`_recover`) and reported in `StepReport.fault`; with `recover=False`
+        (a recovery's own homing, the move on close) it is raised instead."""
         rig = self.rig
         lo, hi = goal - rig.goal_tolerance_step, goal + rig.goal_tolerance_step
         stall_polls = self.stall_window_polls
         # The loop runs every poll (~150 per environment step): its calls are bound once here.
-        read, now, wait, at_rest = self._read_joint_steps, self._now_s, self._wait_s, self._at_rest
+        io = self.io
+        read, now, wait, at_rest = io.read_joint_steps, io.now_s, io.wait_s, io.at_rest
         timeout_s, poll_s = self.step_rule.step_timeout_s, rig.poll_interval_s
         t0 = now()
         try:
-            self._write_goal_steps(goal)
+            io.write_goal_steps(goal)
             self._goal_step = goal
             converged = False
             polls = 0
@@ -222,56 +214,59 @@ class ServoBackend(Backend):
                 polls += 1
                 wait(poll_s)
         except BackendFault as fault:
+            if not recover:
+                raise
             log.warning("fault during a step: %s", fault)
             self._recover(fault)
-            return StepReport(self._now_s() - t0, False, tuple(int(g) for g in goal), str(fault))
-        return StepReport(self._now_s() - t0, converged, tuple(int(g) for g in goal))
+            return StepReport(now() - t0, False, tuple(int(g) for g in goal), str(fault))
+        return StepReport(now() - t0, converged, tuple(int(g) for g in goal))
 
     def home(self) -> StepReport:
         """Lift the fingers clear of the valve (middle and tip joints home, base joints where they
         are), then swing the base joints home: a finger between the prongs is never dragged across
         them. One report covers both moves."""
         home = np.asarray(self.rig.home_step, dtype=np.int64)
-        t0 = self._now_s()
+        t0 = self.io.now_s()
         try:
-            present = self._read_joint_steps()
+            present = self.io.read_joint_steps()
         except BackendFault as fault:
             self._recover(fault)
-            return StepReport(self._now_s() - t0, False, tuple(int(g) for g in home), str(fault))
-        lift = self._move_to_steps(self.rig.clamp_steps(np.where(FLEXION_JOINTS, home, present)))
+            return StepReport(self.io.now_s() - t0, False, tuple(int(g) for g in home), str(fault))
+        lift = self.move_to_steps(self.rig.clamp_steps(np.where(FLEXION_JOINTS, home, present)))
         if lift.fault is not None:
             return lift
-        swing = self._move_to_steps(home)
-        return StepReport(self._now_s() - t0, swing.converged, swing.goal_step, swing.fault)
+        swing = self.move_to_steps(home)
+        return StepReport(self.io.now_s() - t0, swing.converged, swing.goal_step, swing.fault)
 
     def read_joints_deg(self) -> NDArray[np.float64]:
-        return xl320_step_to_deg(self._read_joint_steps())
+        return xl320_step_to_deg(self.io.read_joint_steps())
 
     def read_valve_deg(self) -> float:
-        return float(xl330_step_to_deg(self._read_valve_step()))
+        return float(xl330_step_to_deg(self.io.read_valve_step()))
 
     def reset_valve(self, angle_deg: float) -> float:
         """Torque on, drive the valve to `angle_deg`, torque off, check the reading (rig procedure)."""
         target = float(np.mod(angle_deg, 360.0))
         tol = self.rig.valve_reset_tolerance_deg
-        self._set_valve_torque(True)
+        io = self.io
+        io.set_valve_torque(True)
         try:
-            self._write_valve_goal_deg(target)
-            t0 = self._now_s()
+            io.write_valve_goal_deg(target)
+            t0 = io.now_s()
             previous = None
             while True:
-                step = self._read_valve_step()
+                step = io.read_valve_step()
                 # Release only once the valve is inside the window AND has stopped (two equal
                 # readings): released while still moving, it would coast on past the target.
                 if step == previous and angular_distance_deg(xl330_step_to_deg(step), target) <= tol:
                     break
-                if self._now_s() - t0 >= self.rig.valve_reset_timeout_s:
+                if io.now_s() - t0 >= self.rig.valve_reset_timeout_s:
                     break
                 previous = step
-                self._wait_s(self.rig.poll_interval_s)
+                io.wait_s(self.rig.poll_interval_s)
         finally:
-            self._set_valve_torque(False)
-        reading = self.read_valve_deg()
+            io.set_valve_torque(False)
+        reading = float(xl330_step_to_deg(io.read_valve_step()))
         if angular_distance_deg(reading, target) > tol:
             why = ("in the twin, the XL330's torque cannot turn the valve against its parameters (valve friction, "
                    "damping; the XL330's stall torque): check --params / --randomize" if self.simulates else

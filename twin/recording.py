@@ -1,6 +1,6 @@
 """Recording a rig (or the twin) poll by poll, and replaying a recording in the twin.
 
-A `PollRecorder` attaches to any `twin.backend.ServoBackend` and logs every raw call of the rig's
+A `PollRecorder` wraps the I/O of any `twin.backend.ServoBackend` and logs every raw call of the rig's
 step semantics with the backend's clock (wall time on the rig, simulated time in the twin): the 9
 goals written, every position poll (and, while recording, the valve encoder at each poll too),
 the XL330's torque on/off and its goals. The same log comes from the real backend and from the
@@ -43,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from twin.backend import ServoBackend
+from twin.servo_io import ServoIO, ServoIOWrapper
 from twin.rig import JOINTS_PER_FINGER, N_FINGERS, N_JOINTS, RigConfig
 from twin.units import angular_distance_deg, xl320_deg_to_step, xl330_step_to_deg
 
@@ -51,7 +52,6 @@ log = logging.getLogger(__name__)
 POLLS_NAME = "polls.npz"
 META_NAME = "meta.json"
 FORMAT = "gripper-twin poll log v1"
-RAW_HOOKS = ("_write_goal_steps", "_read_joint_steps", "_set_valve_torque", "_write_valve_goal_deg", "_read_valve_step")
 
 
 @dataclass
@@ -137,72 +137,73 @@ class Recording:
         return cls(**arrays, meta=meta)
 
 
+class RecordingIO(ServoIOWrapper):
+    """Logs every raw call it passes on into `rows` (Recording.ARRAYS), on the inner I/O's clock."""
+
+    def __init__(self, inner: ServoIO, rows: dict[str, list], rig: RigConfig, read_valve_each_poll: bool,
+                 read_loads: bool) -> None:
+        super().__init__(inner)
+        self.rows, self.rig = rows, rig
+        self.read_valve_each_poll, self.read_loads = read_valve_each_poll, read_loads
+
+    def write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
+        self.inner.write_goal_steps(goal_step)
+        self.rows["goal_t"].append(self.inner.now_s())
+        self.rows["goal_step"].append(self.rig.clamp_steps(goal_step))
+
+    def read_joint_steps(self) -> NDArray[np.int64]:
+        rows, inner = self.rows, self.inner
+        steps = inner.read_joint_steps()
+        rows["joint_t"].append(inner.now_s())
+        rows["joint_step"].append(np.asarray(steps, dtype=np.int64))
+        if self.read_valve_each_poll:
+            self.read_valve_step()
+        loads = inner.read_joint_loads() if self.read_loads else None
+        if loads is not None:
+            rows["load_t"].append(inner.now_s())
+            rows["joint_load"].append(np.asarray(loads, dtype=np.int64))
+        return steps
+
+    def read_valve_step(self) -> int:
+        step = self.inner.read_valve_step()
+        self.rows["valve_t"].append(self.inner.now_s())
+        self.rows["valve_step"].append(int(step))
+        return step
+
+    def set_valve_torque(self, enabled: bool) -> None:
+        self.inner.set_valve_torque(enabled)
+        self.rows["torque_t"].append(self.inner.now_s())
+        self.rows["torque_on"].append(int(bool(enabled)))
+
+    def write_valve_goal_deg(self, angle_deg: float) -> None:
+        self.inner.write_valve_goal_deg(angle_deg)
+        self.rows["vgoal_t"].append(self.inner.now_s())
+        self.rows["vgoal_deg"].append(float(angle_deg))
+
+
 class PollRecorder:
-    """Logs every raw call of a ServoBackend (see the module docstring). `attach` / `detach`."""
+    """Logs every raw call of a ServoBackend (see the module docstring): `attach` wraps the
+    backend's I/O in a RecordingIO (outermost), `detach` takes it off again."""
 
     def __init__(self, read_valve_each_poll: bool = True, read_loads: bool = True) -> None:
         self.read_valve_each_poll = read_valve_each_poll
         self.read_loads = read_loads  # the joints' present load at every poll, where the backend reads it
         self.rows: dict[str, list] = {name: [] for name in Recording.ARRAYS}
         self._backend: ServoBackend | None = None
-        self._saved: dict[str, Any] = {}
+        self._wrap: Any = None
 
     def attach(self, backend: ServoBackend) -> "PollRecorder":
         if self._backend is not None:
             raise RuntimeError("this recorder is attached already")
         self._backend = backend
-        self._saved = {name: backend.__dict__.get(name) for name in RAW_HOOKS}
-        raw = {name: getattr(backend, name) for name in RAW_HOOKS}
-        now, rows = backend._now_s, self.rows
-
-        def write_goals(goal: NDArray[np.int64]) -> None:
-            raw["_write_goal_steps"](goal)
-            rows["goal_t"].append(now())
-            rows["goal_step"].append(backend.rig.clamp_steps(goal))
-
-        read_loads = backend._read_joint_loads if self.read_loads else (lambda: None)
-
-        def read_joints() -> NDArray[np.int64]:
-            steps = raw["_read_joint_steps"]()
-            rows["joint_t"].append(now())
-            rows["joint_step"].append(np.asarray(steps, dtype=np.int64))
-            if self.read_valve_each_poll:
-                read_valve()
-            loads = read_loads()
-            if loads is not None:
-                rows["load_t"].append(now())
-                rows["joint_load"].append(np.asarray(loads, dtype=np.int64))
-            return steps
-
-        def read_valve() -> int:
-            step = raw["_read_valve_step"]()
-            rows["valve_t"].append(now())
-            rows["valve_step"].append(int(step))
-            return step
-
-        def valve_torque(enabled: bool) -> None:
-            raw["_set_valve_torque"](enabled)
-            rows["torque_t"].append(now())
-            rows["torque_on"].append(int(bool(enabled)))
-
-        def valve_goal(angle_deg: float) -> None:
-            raw["_write_valve_goal_deg"](angle_deg)
-            rows["vgoal_t"].append(now())
-            rows["vgoal_deg"].append(float(angle_deg))
-
-        for name, fn in zip(RAW_HOOKS, (write_goals, read_joints, valve_torque, valve_goal, read_valve)):
-            setattr(backend, name, fn)
+        self._wrap = backend.add_io_wrapper(
+            lambda io: RecordingIO(io, self.rows, backend.rig, self.read_valve_each_poll, self.read_loads))
         return self
 
     def detach(self) -> None:
         backend, self._backend = self._backend, None
-        if backend is None:
-            return
-        for name, saved in self._saved.items():
-            if saved is None:
-                backend.__dict__.pop(name, None)
-            else:
-                setattr(backend, name, saved)
+        if backend is not None:
+            backend.remove_io_wrapper(self._wrap)
 
     def recording(self, meta: dict[str, Any] | None = None) -> Recording:
         shapes = {"goal_step": (0, N_JOINTS), "joint_step": (0, N_JOINTS), "joint_load": (0, N_JOINTS)}
@@ -260,14 +261,14 @@ def excitation_blocks(rig: RigConfig) -> list[tuple[str, Any]]:
 def excite(backend: ServoBackend, duration_s: float, progress: Any = None) -> int:
     """Run the excitation script until `duration_s` of backend time has passed; rounds done."""
     rig = backend.rig
-    t0 = backend._now_s()
+    t0 = backend.io.now_s()
     rounds = 0
-    while backend._now_s() - t0 < duration_s:
+    while backend.io.now_s() - t0 < duration_s:
         for kind, arg in excitation_blocks(rig):
             if kind == "home":
                 backend.home()
             elif kind == "move":
-                backend._move_to_steps(np.asarray(arg, dtype=np.int64))
+                backend.move_to_steps(np.asarray(arg, dtype=np.int64))
             elif kind == "valve":
                 backend.reset_valve(float(arg))
             elif kind == "spin":
@@ -275,8 +276,8 @@ def excite(backend: ServoBackend, duration_s: float, progress: Any = None) -> in
             elif kind == "probe":
                 probe(backend, int(arg))
             if progress is not None:
-                progress(min(backend._now_s() - t0, duration_s))
-            if backend._now_s() - t0 >= duration_s:
+                progress(min(backend.io.now_s() - t0, duration_s))
+            if backend.io.now_s() - t0 >= duration_s:
                 break
         rounds += 1
     return rounds
@@ -285,32 +286,32 @@ def excite(backend: ServoBackend, duration_s: float, progress: Any = None) -> in
 def probe(backend: ServoBackend, finger: int) -> None:
     """The XL330 holds the valve (a prong under `finger`) while that fingertip is lowered onto
     the prong's top and lifted again: where it stops tells how high the prong is."""
-    backend._set_valve_torque(True)
+    backend.io.set_valve_torque(True)
     try:
-        backend._move_to_steps(lowered_pose(backend.rig, finger))
+        backend.move_to_steps(lowered_pose(backend.rig, finger))
         backend.home()
     finally:
-        backend._set_valve_torque(False)
+        backend.io.set_valve_torque(False)
 
 
 def spin_down(backend: ServoBackend, by_deg: float, drive_s: float = 0.06, coast_s: float = 1.0) -> None:
     """The XL330 flings the valve towards `by_deg` away, lets go after `drive_s`, and the valve
     coasts to a stop on its gearbox friction and damping while the encoder is polled."""
     rig = backend.rig
-    start = float(xl330_step_to_deg(backend._read_valve_step()))
-    backend._set_valve_torque(True)
+    start = float(xl330_step_to_deg(backend.io.read_valve_step()))
+    backend.io.set_valve_torque(True)
     try:
-        backend._write_valve_goal_deg(float(np.mod(start + by_deg, 360.0)))
-        t0 = backend._now_s()
-        while backend._now_s() - t0 < drive_s:
-            backend._wait_s(rig.poll_interval_s)
-            backend._read_valve_step()
+        backend.io.write_valve_goal_deg(float(np.mod(start + by_deg, 360.0)))
+        t0 = backend.io.now_s()
+        while backend.io.now_s() - t0 < drive_s:
+            backend.io.wait_s(rig.poll_interval_s)
+            backend.io.read_valve_step()
     finally:
-        backend._set_valve_torque(False)
-    t0 = backend._now_s()
-    while backend._now_s() - t0 < coast_s:
-        backend._wait_s(rig.poll_interval_s)
-        backend._read_valve_step()
+        backend.io.set_valve_torque(False)
+    t0 = backend.io.now_s()
+    while backend.io.now_s() - t0 < coast_s:
+        backend.io.wait_s(rig.poll_interval_s)
+        backend.io.read_valve_step()
 
 
 def recording_meta(backend: ServoBackend, backend_name: str, ended: str, params: Any = None) -> dict[str, Any]:
@@ -376,11 +377,11 @@ def replay(rec: Recording, params: Any = None, rig: RigConfig | None = None,
             sim.advance(tick)
             on_tick(sim)
         if kind == 0:
-            be._write_goal_steps(rec.goal_step[i])
+            be.io.write_goal_steps(rec.goal_step[i])
         elif kind == 1:
-            be._set_valve_torque(bool(rec.torque_on[i]))
+            be.io.set_valve_torque(bool(rec.torque_on[i]))
         elif kind == 2:
-            be._write_valve_goal_deg(float(rec.vgoal_deg[i]))
+            be.io.write_valve_goal_deg(float(rec.vgoal_deg[i]))
         elif kind == 3:
             joints[i] = sim.data.qpos[qadr] * k + c
         else:

@@ -142,22 +142,19 @@ def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
     if video is not None:
         from twin.recording import PollRecorder, VideoWriter
 
+        from twin.servo_io import AfterWait
+
         backend = trainer.env.backend
         if backend.simulates:
             frames = VideoWriter(video, max_s=video_s)
-            wait, sim = backend._wait_s, backend.sim
-
-            def wait_and_film(duration_s: float) -> None:
-                wait(duration_s)
-                frames.tick(sim)
-
-            backend._wait_s = wait_and_film
+            film = backend.add_io_wrapper(lambda io: AfterWait(io, lambda _s: frames.tick(backend.sim)))
         else:
             recorder = PollRecorder().attach(backend)
     try:
         result = run_test(trainer, n, run_dir / f"{name}.csv")
     finally:
         if frames is not None:
+            backend.remove_io_wrapper(film)
             frames.close()
         if recorder is not None:
             recorder.detach()

@@ -2,13 +2,12 @@
 
 The step semantics (write goals, poll every `rig.poll_interval_s` until within tolerance or the
 timeout, end early once everything is at rest) and the valve-reset procedure are the shared
-code in `twin.backend.ServoBackend`; this class supplies raw servo I/O and simulated time.
-Readings are quantised exactly as the servos report them (XL-320 and XL330 steps).
+code in `twin.backend.ServoBackend`; this class builds the twin and hands it the twin's servo
+I/O (twin.sim.io) with simulated time.
 """
 
 from __future__ import annotations
 
-import functools
 import logging
 from pathlib import Path
 from typing import Any
@@ -17,11 +16,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from twin.backend import ServoBackend
-from twin.rig import N_JOINTS, RigConfig
+from twin.rig import RigConfig
+from twin.servo_io import ServoIO
+from twin.sim.io import ActionLatency, ReadingNoise, SimServoIO
 from twin.sim.overlay import ParamOverlay
-from twin.sim.physics import VALVE_INDEX, ServoSim
+from twin.sim.physics import ServoSim
 from twin.sim.randomize import Draw, Randomization
-from twin.units import XL320_STEP_MAX, XL320_STEP_MIN, XL330_STEPS_PER_REV, xl330_deg_to_step
 
 log = logging.getLogger(__name__)
 
@@ -62,98 +62,24 @@ class SimBackend(ServoBackend):
         self.reset_state()
 
     def _build(self, params: ParamOverlay | dict, draw: Draw | None) -> None:
-        """A ServoSim with `params`, and the hooks ServoBackend polls every 10 ms bound straight to
-        it: the step loop runs ~150 polls per environment step, so each saved call matters
-        (benchmarks/env_speed.py). A randomised episode's reading noise and action latency wrap them."""
+        """A ServoSim with `params`, and its I/O composed in this order: the servos' emulation, a
+        randomised episode's reading noise, its action latency (then whatever was added with
+        add_io_wrapper, outermost)."""
         old = getattr(self, "sim", None)
         self.sim = ServoSim(model_path=self._model_path, rig=self.rig, params=params)
         if old is not None:
             old.close()
-        sim = self.sim
-        self._read_joint_steps = sim.joint_steps  # type: ignore[method-assign]
-        self._read_valve_step = sim.valve_step  # type: ignore[method-assign]
-        self._write_goal_steps = sim.set_goal_steps  # type: ignore[method-assign]
-        self._now_s = functools.partial(getattr, sim.data, "time")  # type: ignore[method-assign]
-        self._wait_s = sim.advance  # type: ignore[method-assign]
-        self._at_rest = sim.at_rest  # type: ignore[method-assign]
-        if draw is None:
-            return
-        noise = np.random.default_rng(draw.noise_seed)
-        if draw.joint_noise_step:
-            n = draw.joint_noise_step
-
-            def noisy_joints() -> NDArray[np.int64]:
-                return np.clip(sim.joint_steps() + noise.integers(-n, n + 1, size=9), XL320_STEP_MIN, XL320_STEP_MAX)
-
-            self._read_joint_steps = noisy_joints  # type: ignore[method-assign]
-        if draw.valve_noise_step:
-            nv = draw.valve_noise_step
-
-            def noisy_valve() -> int:
-                return int((sim.valve_step() + int(noise.integers(-nv, nv + 1))) % XL330_STEPS_PER_REV)
-
-            self._read_valve_step = noisy_valve  # type: ignore[method-assign]
-        if draw.latency_polls:
-            self._delay_goals(draw.latency_polls)
-
-    def _delay_goals(self, polls: int) -> None:
-        """Goals take effect `polls` control ticks after they are written (an action latency)."""
-        sim, tick = self.sim, self.sim.control_dt_s
-        pending: list[tuple[int, NDArray[np.int64]]] = []
-        clock = [0]
-
-        def write(goal: NDArray[np.int64]) -> None:
-            pending.append((clock[0] + polls, np.array(goal)))
-
-        def wait(duration_s: float) -> None:
-            for _ in range(round(duration_s / tick) or 1):
-                sim.advance(tick)
-                clock[0] += 1
-                while pending and pending[0][0] <= clock[0]:
-                    sim.set_goal_steps(pending.pop(0)[1])
-
-        def at_rest() -> bool:
-            return not pending and sim.at_rest()
-
-        self._write_goal_steps = write  # type: ignore[method-assign]
-        self._wait_s = wait  # type: ignore[method-assign]
-        self._at_rest = at_rest  # type: ignore[method-assign]
+        io: ServoIO = SimServoIO(self.sim)
+        if draw is not None and (draw.joint_noise_step or draw.valve_noise_step):
+            io = ReadingNoise(io, np.random.default_rng(draw.noise_seed), draw.joint_noise_step, draw.valve_noise_step)
+        if draw is not None and draw.latency_polls:
+            io = ActionLatency(io, draw.latency_polls, self.sim.control_dt_s)
+        self.set_io(io)
 
     def reset_state(self, valve_angle_deg: float = 0.0) -> None:
         """Back to the state after connecting (simulated clock at 0, joints home, valve free)."""
         self.sim.reset(valve_angle_rad=float(np.deg2rad(valve_angle_deg)))
         self._goal_step = np.asarray(self.rig.home_step, dtype=np.int64)
-
-    # --- raw I/O for ServoBackend ----------------------------------------------------------------
-    def _write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
-        self.sim.set_goal_steps(goal_step)
-
-    def _read_joint_steps(self) -> NDArray[np.int64]:
-        return self.sim.joint_steps()
-
-    def _set_valve_torque(self, enabled: bool) -> None:
-        self.sim.set_torque_enabled(VALVE_INDEX, enabled)
-
-    def _write_valve_goal_deg(self, angle_deg: float) -> None:
-        self.sim.set_goal_step(VALVE_INDEX, int(xl330_deg_to_step(angle_deg)))
-
-    def _read_valve_step(self) -> int:
-        return self.sim.valve_step()
-
-    def _read_joint_loads(self) -> NDArray[np.int64]:
-        """What the XL-320s' Present Load reports: the actuator torque over the stall torque x 1023."""
-        stall = self.sim._stall_nm[:N_JOINTS]
-        tau = self.sim.torques_nm()[:N_JOINTS]
-        return np.clip(np.rint(tau / stall * 1023), -1023, 1023).astype(np.int64)
-
-    def _now_s(self) -> float:
-        return self.sim.time_s
-
-    def _wait_s(self, duration_s: float) -> None:
-        self.sim.advance(duration_s)
-
-    def _at_rest(self) -> bool:
-        return self.sim.at_rest()
 
     # --- Backend ---------------------------------------------------------------------------------
     def seed(self, seed: int | None) -> None:

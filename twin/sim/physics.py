@@ -34,8 +34,17 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models import SCENE_XML
 from twin.rig import JOINT_NAMES, N_JOINTS, RigConfig
+from twin.sim.model import (
+    ACTUATOR_NAMES,
+    N_SERVOS,
+    VALVE_ACTUATOR,
+    VALVE_INDEX,
+    VALVE_JOINT,
+    load_model,
+    numeric,
+)
+from twin.sim.render import Camera
 from twin.units import (
     XL320_CENTER_STEP,
     XL320_STEP_MAX,
@@ -56,11 +65,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-N_SERVOS = N_JOINTS + 1
-VALVE_INDEX = N_JOINTS
-VALVE_JOINT = "valve"
-VALVE_ACTUATOR = "valve_servo"
-ACTUATOR_NAMES = (*JOINT_NAMES, VALVE_ACTUATOR)
 
 # at_rest(): below these, nothing visible changes any more (0.01 rad/s is 0.6 deg/s; a position
 # servo that slow is within a fraction of a raw step of its equilibrium).
@@ -101,16 +105,11 @@ class ServoSim:
         parameter file's schema) applied to the model in memory; None is the nominal twin."""
         from twin.sim.overlay import ParamOverlay
 
-        path = Path(model_path) if model_path is not None else SCENE_XML
-        if not path.is_file():
-            raise FileNotFoundError(f"MJCF model {path} not found (the default is {SCENE_XML})")
         self.rig = rig or RigConfig()
         self.params = ParamOverlay.load(params)
-        self.model = mujoco.MjModel.from_xml_path(str(path))
-        self.params.apply(self.model)
+        self.model = load_model(model_path, self.params)
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self._check_contract()
         jids = [m.joint(n).id for n in (*JOINT_NAMES, VALVE_JOINT)]
         self._qadr = np.array([m.jnt_qposadr[j] for j in jids])
         self._vadr = np.array([m.jnt_dofadr[j] for j in jids])
@@ -134,45 +133,21 @@ class ServoSim:
             or XL320_STEP_MAX - max(self.rig.joint_max_step) < CLIP_MARGIN_STEPS
         )
 
-        self._stall_nm = self._numeric("servo_stall_torque", N_SERVOS)
-        self._no_load_rad_s = self._numeric("servo_no_load_speed", N_SERVOS)
-        self._damping_passive = self._numeric("servo_damping_passive", N_SERVOS)
-        self._damping_emf = self._numeric("servo_damping_emf", N_SERVOS)
-        self._substeps = int(self._numeric("control_interval_steps", 1)[0])
+        self._stall_nm = numeric(m, "servo_stall_torque", N_SERVOS)
+        self._no_load_rad_s = numeric(m, "servo_no_load_speed", N_SERVOS)
+        self._damping_passive = numeric(m, "servo_damping_passive", N_SERVOS)
+        self._damping_emf = numeric(m, "servo_damping_emf", N_SERVOS)
+        self._substeps = int(numeric(m, "control_interval_steps", 1)[0])
         self.control_dt_s = self._substeps * m.opt.timestep
         # Nominal actuator gains (kv already resolved from dampratio by the compiler).
         self._gain0 = m.actuator_gainprm[:N_SERVOS, 0].copy()
         self._bias0 = m.actuator_biasprm[:N_SERVOS, :3].copy()
-        self._renderer: mujoco.Renderer | None = None
+        self.camera = Camera(m)
         # Readings that lag the motion (bus.reading_delay): the positions of that many control
         # ticks ago. The default, no lag, keeps the per-poll methods as they are.
         self._delay_ticks = round(self.params.reading_delay_s() / self.control_dt_s) if self.params else 0
         self._history: collections.deque[NDArray[np.float64]] = collections.deque(maxlen=self._delay_ticks + 1)
-        if self._delay_ticks:
-            self.joint_steps = self._delayed_joint_steps  # type: ignore[method-assign]
-            self.valve_step = self._delayed_valve_step  # type: ignore[method-assign]
         self.reset()
-
-    # --- set-up ----------------------------------------------------------------------------------
-    def _check_contract(self) -> None:
-        m = self.model
-        names = tuple(m.actuator(i).name for i in range(m.nu))
-        if names[:N_SERVOS] != ACTUATOR_NAMES:
-            raise ValueError(
-                f"model actuators must be {ACTUATOR_NAMES} in this order (servo-ID order), got {names}; "
-                "regenerate the model with `python -m twin.modelgen`"
-            )
-        for name in (*JOINT_NAMES, VALVE_JOINT):
-            if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name) < 0:
-                raise ValueError(f"model has no joint {name!r}; regenerate it with `python -m twin.modelgen`")
-
-    def _numeric(self, name: str, size: int) -> NDArray[np.float64]:
-        m = self.model
-        i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, name)
-        if i < 0 or m.numeric_size[i] != size:
-            raise ValueError(f"model lacks <custom><numeric name={name!r}> with {size} values; regenerate it")
-        adr = m.numeric_adr[i]
-        return m.numeric_data[adr : adr + size].astype(np.float64)
 
     # --- state -----------------------------------------------------------------------------------
     @property
@@ -318,26 +293,24 @@ class ServoSim:
     # --- readings --------------------------------------------------------------------------------
     def joint_steps(self) -> NDArray[np.int64]:
         """Present positions of the 9 joints, XL-320 raw steps (quantised like the servos:
-        `twin.units.xl320_rad_to_step`, evaluated without its per-call overhead)."""
+        `twin.units.xl320_rad_to_step`, evaluated without its per-call overhead); with a reading
+        delay (`bus.reading_delay`), as they were that many whole control ticks ago."""
+        if self._delay_ticks:
+            return np.asarray(xl320_rad_to_step(self._history[0][:N_JOINTS]), dtype=np.int64)
         k, c = _DEG_PER_RAD, XL320_CENTER_STEP
         steps = [round(x * k * XL320_STEPS_PER_DEG + c) for x in self._joint_q.tolist()]  # round half even = rint
         if self._clip_steps:
             steps = [min(max(v, XL320_STEP_MIN), XL320_STEP_MAX) for v in steps]
         return np.array(steps, dtype=np.int64)
 
-    def _delayed_joint_steps(self) -> NDArray[np.int64]:
-        """`joint_steps()` as it was `bus.reading_delay` ago (whole control ticks)."""
-        return np.asarray(xl320_rad_to_step(self._history[0][:N_JOINTS]), dtype=np.int64)
-
-    def _delayed_valve_step(self) -> int:
-        return int(xl330_deg_to_step(math.degrees(float(self._history[0][VALVE_INDEX]))))
-
     def joint_angles_rad(self) -> NDArray[np.float64]:
         """Exact joint angles (rad), for tests and analysis; a servo reports `joint_steps()`."""
         return self.data.qpos[self._joint_qadr].copy()
 
     def valve_step(self) -> int:
-        """Present position of the XL330 encoder, 0..4095 (12 bit, one turn)."""
+        """Present position of the XL330 encoder, 0..4095 (12 bit, one turn); delayed as joint_steps()."""
+        if self._delay_ticks:
+            return int(xl330_deg_to_step(math.degrees(float(self._history[0][VALVE_INDEX]))))
         return int(xl330_deg_to_step(math.degrees(float(self.data.qpos[self._valve_qadr]))))
 
     def valve_angle_rad(self) -> float:
@@ -348,6 +321,11 @@ class ServoSim:
         """Present speeds of the 10 servos (rad/s)."""
         return self.data.qvel[self._vadr].copy()
 
+    @property
+    def stall_torque_nm(self) -> NDArray[np.float64]:
+        """The 10 servos' stall torques (N m), as the model gives them."""
+        return self._stall_nm
+
     def torques_nm(self) -> NDArray[np.float64]:
         """Actuator torques of the 10 servos (N m): what the present-load registers report."""
         return self.data.actuator_force[:N_SERVOS].copy()
@@ -356,6 +334,13 @@ class ServoSim:
         return bool(self._torque_on[self._index(index)])
 
     # --- time --------------------------------------------------------------------------------------
+    def render(self, width: int = 640, height: int = 480, camera: str = "overview") -> NDArray[np.uint8]:
+        """An RGB picture of the present state (needs an OpenGL context: MUJOCO_GL=egl headless)."""
+        return self.camera.render(self.data, width, height, camera)
+
+    def close(self) -> None:
+        self.camera.close()
+
     def advance(self, duration_s: float) -> None:
         """Integrate the physics for `duration_s` (rounded to whole 10 ms control ticks, at least
         one), the firmware moving each setpoint towards its goal once per tick."""
@@ -389,30 +374,6 @@ class ServoSim:
         if np.dot(v, v) > REST_SPEED_RAD_S**2:
             return False
         return bool(np.dot(a, a) <= REST_ACCEL_RAD_S2**2)
-
-    # --- pictures ----------------------------------------------------------------------------------
-    def render(self, width: int = 640, height: int = 480, camera: str = "overview") -> NDArray[np.uint8]:
-        """An RGB picture of the present state (needs an OpenGL context: MUJOCO_GL=egl headless)."""
-        if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
-            cams = [self.model.camera(i).name for i in range(self.model.ncam)]
-            raise ValueError(f"no camera {camera!r} in the model; cameras: {', '.join(cams) or 'none'}")
-        if width < 1 or height < 1:
-            raise ValueError(f"picture size must be positive, got {width} x {height}")
-        r = self._renderer
-        if r is None or (r.width, r.height) != (width, height):
-            if r is not None:
-                r.close()
-            vis = self.model.vis.global_
-            vis.offwidth, vis.offheight = max(vis.offwidth, width), max(vis.offheight, height)
-            r = self._renderer = mujoco.Renderer(self.model, height=height, width=width)
-        r.update_scene(self.data, camera=camera)
-        return r.render()
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
 
 def _view(array: NDArray[np.float64], index: NDArray[np.int64]) -> NDArray[np.float64]:
     """`array[index]` as a live view (the indices must be contiguous)."""

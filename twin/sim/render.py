@@ -1,0 +1,37 @@
+"""Headless pictures of the twin (an OpenGL context: MUJOCO_GL=egl)."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+
+class Camera:
+    """One offscreen renderer of `model`, made on the first picture and remade for another size."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.model = model
+        self._renderer: mujoco.Renderer | None = None
+
+    def render(self, data: mujoco.MjData, width: int, height: int, camera: str) -> NDArray[np.uint8]:
+        """An RGB picture (uint8, H x W x 3) of `data` from the model's camera `camera`."""
+        if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+            cams = [self.model.camera(i).name for i in range(self.model.ncam)]
+            raise ValueError(f"no camera {camera!r} in the model; cameras: {', '.join(cams) or 'none'}")
+        if width < 1 or height < 1:
+            raise ValueError(f"picture size must be positive, got {width} x {height}")
+        r = self._renderer
+        if r is None or (r.width, r.height) != (width, height):
+            if r is not None:
+                r.close()
+            vis = self.model.vis.global_
+            vis.offwidth, vis.offheight = max(vis.offwidth, width), max(vis.offheight, height)
+            r = self._renderer = mujoco.Renderer(self.model, height=height, width=width)
+        r.update_scene(data, camera=camera)
+        return r.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
