@@ -29,7 +29,7 @@ from pathlib import Path
 
 import torch
 
-from training.algorithms.agents import make_agent
+from training.algorithms.agents import AgentWrapper, make_agent
 from training.config import TrainConfig
 from training.run.lockstep import train
 from training.run.loop import Trainer
@@ -42,37 +42,39 @@ def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str,
                buffer_rows: int = 0) -> dict:
     cfg = TrainConfig(algo=algo, task=task, total_steps=exploration + steps, exploration_steps=exploration,
                       final_test_steps=0, num_threads=threads, checkpoint_every_episodes=5, overlap_env=overlap)
-    with tempfile.TemporaryDirectory() as tmp:
-        tr = Trainer(cfg, Path(tmp) / "run", progress=False)
-        # time the training phase only: reset the clocks when exploration ends
-        marks: dict[str, float] = {}
-        real_update = None
+    # time the training phase only: reset the clocks when exploration ends
+    marks: dict[str, float] = {}
 
-        def build(payload):
-            nonlocal real_update
-            Trainer._build(tr, payload)
-            real_update = tr.agent.update
+    class MarksTheFirstUpdate(AgentWrapper):
+        def __init__(self, inner, trainer) -> None:
+            super().__init__(inner)
+            object.__setattr__(self, "trainer", trainer)
+
+        def update(self, rows) -> None:
+            if "t0" not in marks:
+                marks["t0"] = time.perf_counter()
+                # the first update belongs to step exploration + 1 (counted after its updates
+                # when it runs beside them, before them otherwise)
+                marks["steps0"] = exploration
+                self.trainer.timer.reset()
+                self.inner.timer.reset()
+                # the sampling of this first batch happened before the reset: count it again
+            self.inner.update(rows)
+
+    class TimedTrainer(Trainer):
+        def _build(self, payload) -> None:
+            super()._build(payload)
+            self.agent = MarksTheFirstUpdate(self.agent, self)
             # Synthetic rows, so that the share of steps whose batches miss their own new row (and
             # so run beside the env) is a full run's, not that of a buffer of a few hundred rows.
             g = torch.Generator().manual_seed(0)
             for _ in range(buffer_rows):
-                tr.buffer.add(torch.rand(tr.obs_dim, generator=g) * 2 - 1, torch.rand(tr.act_dim, generator=g) * 2 - 1,
-                              -1.0, torch.rand(tr.obs_dim, generator=g) * 2 - 1, False)
+                self.buffer.add(torch.rand(self.obs_dim, generator=g) * 2 - 1,
+                                torch.rand(self.act_dim, generator=g) * 2 - 1,
+                                -1.0, torch.rand(self.obs_dim, generator=g) * 2 - 1, False)
 
-            def update(rows):
-                if "t0" not in marks:
-                    marks["t0"] = time.perf_counter()
-                    # the first update belongs to step exploration + 1 (counted after its updates
-                    # when it runs beside them, before them otherwise)
-                    marks["steps0"] = exploration
-                    tr.timer.reset()
-                    tr.agent.timer.reset()
-                    # the sampling of this first batch happened before the reset: count it again
-                return real_update(rows)
-
-            tr.agent.update = update  # type: ignore[method-assign]
-
-        tr._build = build  # type: ignore[method-assign]
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = TimedTrainer(cfg, Path(tmp) / "run", progress=False)
         train(tr)
         wall = tr.train_end_time - marks["t0"]  # the training loop only, not the plots and summary after it
         n_steps = tr.counters.total_steps - marks["steps0"]

@@ -217,16 +217,15 @@ def test_g_updates_match_torchrl_loop(algo: str) -> None:
     _perturb_targets(fused, ref)
     rows = _rows(5)
     torch.manual_seed(21)
+    given = None  # DDPG draws nothing
     if algo == "td3":  # TorchRL's value_loss draws one (B, 9) noise tensor per update
-        noise = torch.stack([(torch.randn(B, ACT) * 0.2).clamp(-0.5, 0.5) for _ in range(G)])
-        fused._noise = lambda g, b: noise  # type: ignore[method-assign]
+        given = torch.stack([(torch.randn(B, ACT) * 0.2).clamp(-0.5, 0.5) for _ in range(G)])
     if algo == "sac":  # per update: next-state draws, then the actor's
         draws = [torch.empty(B, ACT).normal_() for _ in range(2 * G)]
-        eps = torch.stack([torch.stack(draws[0::2]), torch.stack(draws[1::2])])
-        fused._eps = lambda g, b: eps  # type: ignore[method-assign]
+        given = torch.stack([torch.stack(draws[0::2]), torch.stack(draws[1::2])])
     torch.manual_seed(21)
     ref.update(rows)
-    fused.update(rows)
+    fused.update(rows, draws=given)
     assert fused.n_updates == ref.n_updates == G
     a = {k: torch.empty_like(v) for k, v in fused.actor.p.items()}
     c = {k: torch.empty_like(v) for k, v in fused.critic.p.items()}
@@ -275,14 +274,11 @@ def test_grouped_targets_equal_one_update_at_a_time(algo: str, phase: int) -> No
     for agent in (grouped, single):
         agent.critic_target.add_(0.05)
         for _ in range(phase):
-            agent._noise = lambda g, b: noise[G:]  # type: ignore[method-assign]
-            agent.update(_rows(8, n=1))
+            agent.update(_rows(8, n=1), draws=noise[G:] if algo == "td3" else None)
     rows = _rows(9)
-    grouped._noise = lambda g, b: noise[:G]  # type: ignore[method-assign]
-    grouped.update(rows)
+    grouped.update(rows, draws=noise[:G] if algo == "td3" else None)
     for i in range(G):
-        single._noise = lambda g, b, i=i: noise[i : i + 1]  # type: ignore[method-assign]
-        single.update(rows[i : i + 1])
+        single.update(rows[i : i + 1], draws=noise[i : i + 1] if algo == "td3" else None)
     assert grouped.n_updates == single.n_updates == G + phase
     for name in ("actor", "critic"):
         torch.testing.assert_close(getattr(grouped, name).data, getattr(single, name).data, rtol=1e-5, atol=1e-7)
@@ -315,7 +311,7 @@ def test_denormal_optimiser_state_leaves_parameters_unchanged(algo: str) -> None
     rows = _rows(11)
     a.update(rows)  # flushed
     with torch.no_grad():
-        b._update(rows)  # IEEE denormals
+        b._update(rows, None)  # IEEE denormals
     assert torch.equal(a.actor.data, b.actor.data) and torch.equal(a.critic.data, b.critic.data)
     assert not torch.equal(a.critic_opt.exp_avg, b.critic_opt.exp_avg), "the flush did not happen"
 

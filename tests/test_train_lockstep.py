@@ -122,24 +122,25 @@ def test_a_killed_group_resumes_to_the_uninterrupted_outputs(tmp_path: Path) -> 
     seeds = (10, 11)
     ref = [Trainer(lane_cfg(s), tmp_path / "ref" / f"seed{s}", progress=False) for s in seeds]
     assert run_seeds(ref, progress=False) == 0
-    victims = [Trainer(lane_cfg(s), tmp_path / "run" / f"seed{s}", progress=False) for s in seeds]
-    calls = [0]
-    start = victims[1].start
+    class DiesAtItsSixthEpisode(Trainer):
+        """Seed 11's 6th episode after the start: after its checkpoint at episode 4, mid-run for both."""
 
-    def start_and_arm() -> bool:
-        started = start()
-        reset = victims[1]._reset
+        resets = None  # counted from start() on
 
-        def reset_then_die(kind: int, index: int):
-            calls[0] += 1
-            if calls[0] == 6:  # seed 11's 6th episode: after its checkpoint at episode 4, mid-run for both
-                raise Killed
-            return reset(kind, index)
+        def start(self) -> bool:
+            started = super().start()
+            self.resets = 0
+            return started
 
-        victims[1]._reset = reset_then_die  # type: ignore[method-assign]
-        return started
+        def _reset(self, kind: int, index: int):
+            if self.resets is not None:
+                self.resets += 1
+                if self.resets == 6:
+                    raise Killed
+            return super()._reset(kind, index)
 
-    victims[1].start = start_and_arm  # type: ignore[method-assign]
+    victims = [Trainer(lane_cfg(10), tmp_path / "run" / "seed10", progress=False),
+               DiesAtItsSixthEpisode(lane_cfg(11), tmp_path / "run" / "seed11", progress=False)]
     with pytest.raises(Killed):
         run_seeds(victims, progress=False)
     at_kill = [ckpt.load(tmp_path / "run" / f"seed{s}", {})[0]["counters"] for s in seeds]

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from training.algorithms.agents import AgentWrapper
 from training.algorithms.replay import ReplayBuffer
 from training.config import TrainConfig
 from training.io import CsvLog, read_csv
@@ -317,24 +318,21 @@ def test_killed_then_resumed_equals_uninterrupted(tmp_path: Path, kill_at_update
     ref = Trainer(cfg, tmp_path / "ref", progress=False, env_factory=toy_factory())
     assert train(ref) == 0
 
-    victim = Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory())
-    original = None
-    calls = [0]
+    class KilledOnUpdate(AgentWrapper):
+        calls = 0
 
-    def build_and_arm(payload):
-        nonlocal original
-        Trainer._build(victim, payload)
-        original = victim.agent.update
-
-        def update(rows):
-            calls[0] += 1
-            if calls[0] == kill_at_update_call:
+        def update(self, rows):
+            type(self).calls += 1
+            if type(self).calls == kill_at_update_call:
                 raise Killed
-            return original(rows)
+            self.inner.update(rows)
 
-        victim.agent.update = update  # type: ignore[method-assign]
+    class DyingTrainer(Trainer):
+        def _build(self, payload):
+            super()._build(payload)
+            self.agent = KilledOnUpdate(self.agent)
 
-    victim._build = build_and_arm  # type: ignore[method-assign]
+    victim = DyingTrainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory())
     with pytest.raises(Killed):
         train(victim)
     victim.close()

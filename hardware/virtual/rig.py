@@ -12,15 +12,15 @@ stays silent to them as it would on the bus. Unknown instructions to one servo g
 Error status; an instruction with a bad CRC gets a CRC Error status. Status Return Level and the
 Return Delay Time register are honoured (the delay only where bus timing is emulated).
 
-Clock. The rig's own timeouts (the backend's 2 s step timeout, the SDK's packet timeouts) are wall
+Clock. The rig's own timeouts (the step rule's timeout, the SDK's packet timeouts) are wall
 time; the simulation's time is decoupled from it so that tests are fast:
 
 - default, "lockstep": the world advances by `sim_dt_per_poll_s` (0.1 s) of simulated time each
   time the host polls positions, i.e. at every SYNC_READ and every READ that covers a Present
   Position register (a Sync Read of another register, such as the loads, does not count), and not
   at all in between. The host's `poll_interval_s` sleep (10 ms) thus
-  stands for 100 ms of servo motion: a 2 s move converges in ~20 polls, ~0.3 s of wall time, and
-  a 50-step episode takes seconds. The same packet sequence gives the same trajectory, so seeded
+  stands for 100 ms of servo motion: a 2 s move converges in ~20 polls, and a 50-step episode
+  takes seconds. The same packet sequence gives the same trajectory, so seeded
   fault runs reproduce. (Coarser polls only make a step end up to one poll later than on the
   rig; the physics still integrates at its own time step.)
 - `realtime=True` (`--realtime`): before each packet the world catches up with the wall time

@@ -54,3 +54,21 @@ def make_agent(cfg: TrainConfig, obs_dim: int, act_dim: int, generator: torch.Ge
     from training.algorithms.fused import FUSED_AGENTS
 
     return FUSED_AGENTS[cfg.algo](cfg, obs_dim, act_dim, generator)
+
+
+class AgentWrapper:
+    """An Agent that is `inner` with one or more of its methods wrapped (a subclass overrides them),
+    as a Gymnasium wrapper wraps an env: every other attribute, read or set, is the inner agent's.
+    A wrapped agent updates alone, never in a stack of seeds (training.algorithms.stacked)."""
+
+    def __init__(self, inner: Agent) -> None:
+        object.__setattr__(self, "inner", inner)
+
+    def update(self, rows: torch.Tensor) -> None:
+        self.inner.update(rows)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self.inner, name, value)

@@ -107,11 +107,8 @@ class FlatAdam:
 
     It calls torch's functional `torch.optim.adam.adam(fused=True)` (public: in torch.optim.adam's
     __all__), the function behind `torch.optim.Adam(fused=True)`; tests/test_train_agents.py checks
-    the two agree bit for bit. One step on the TD3 critics' ~140,000 floats took 121-157 us with
-    the private kernel `torch._fused_adam_` called directly, 141-192 us with this call and 163-238
-    us with the optimiser class (benchmarks/adam_speed.py, four runs on 2 shared cores): on a whole
-    gradient update (~1.2-1.4 ms, 1.5 Adam steps) the public call costs a few per cent, less than
-    this machine's run-to-run noise.
+    the two agree bit for bit. The public call costs little over torch's private kernel and less
+    than the optimiser class (benchmarks/adam_speed.py compares the three).
     """
 
     def __init__(self, params: torch.Tensor, grad: torch.Tensor, lr: float,
@@ -359,11 +356,14 @@ class FusedAgent:
             self._actor_target_storage.lerp_(self.actor.storage, tau)
 
     @torch.no_grad()
-    def update(self, rows: torch.Tensor) -> None:
+    def update(self, rows: torch.Tensor, draws: torch.Tensor | None = None) -> None:
+        """G updates on rows (G, B, width). `draws`: the updates' random draws given instead of
+        taken from the agent's generator (TD3: the clipped target-policy noise (G, B, A); SAC: the
+        standard normals (2, G, B, A)), for tests against another implementation's draws."""
         with flush_denormals():
-            self._update(rows)
+            self._update(rows, draws)
 
-    def _update(self, rows: torch.Tensor) -> None:
+    def _update(self, rows: torch.Tensor, draws: torch.Tensor | None) -> None:
         raise NotImplementedError
 
     # state ----------------------------------------------------------------------------------
@@ -479,14 +479,14 @@ class FusedTD3(FusedAgent):
                          None if noise is None else noise[i : i + k].reshape(k * b, -1))
         return y.view(k, b, 1)
 
-    def _update(self, rows: torch.Tensor) -> None:
+    def _update(self, rows: torch.Tensor, draws: torch.Tensor | None) -> None:
         o, a = self.obs_dim, self.act_dim
         n_batches, b = rows.shape[0], rows.shape[1]
         sa = rows[..., : o + a]  # observation | action: the critic's input, as stored
         r = rows[..., o + a : o + a + 1]
         s2 = rows[..., o + a + 1 : 2 * o + a + 1]
         notdone = 1.0 - rows[..., 2 * o + a + 1 : 2 * o + a + 2]
-        noise = self._noise(n_batches, b) if self.cfg.policy_noise else None
+        noise = draws if draws is not None else self._noise(n_batches, b) if self.cfg.policy_noise else None
         t = self.timer
         delay = self.cfg.policy_delay
         y, y_start = None, 0
@@ -633,12 +633,12 @@ class FusedSAC(FusedAgent):
         """Standard normal draws: [0] for the next-state actions, [1] for the actor loss's actions."""
         return torch.randn(2, g, b, self.act_dim, generator=self.gen)
 
-    def _update(self, rows: torch.Tensor) -> None:
+    def _update(self, rows: torch.Tensor, draws: torch.Tensor | None) -> None:
         from training.algorithms.replay import split_rows
 
         s, a, r, s2, term = split_rows(rows, self.obs_dim, self.act_dim)
         n_batches, b = rows.shape[0], rows.shape[1]
-        eps = self._eps(n_batches, b)
+        eps = draws if draws is not None else self._eps(n_batches, b)
         t = self.timer
         for i in range(n_batches):
             t0 = t.now()

@@ -7,7 +7,7 @@ follow it. Sampling is uniform with replacement over the filled part (as the TD3
 all G x B indices in one call from the buffer's own seeded generator. Storage grows by doubling up
 to the capacity, so a 1e6-row buffer costs only what it holds; a checkpoint saves only the filled
 rows. TorchRL's ReplayBuffer (used by the plain TorchRL loop in benchmarks/train_speed.py) cannot
-withdraw an episode and costs ~0.3 ms per add+sample here against ~0.02 ms.
+withdraw an episode, and costs more per add and sample than this buffer (the same benchmark).
 """
 
 from __future__ import annotations

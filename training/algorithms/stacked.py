@@ -1,4 +1,4 @@
-"""K seeds' TD3, DDPG or SAC updates as one batched computation (issue 11, part 1: the update half).
+"""K seeds' TD3, DDPG or SAC updates as one batched computation.
 
 `StackedTD3` takes K `training.algorithms.fused.FusedTD3` (or `FusedDDPG`) agents of one config, `StackedSAC`
 K `FusedSAC` agents, each built with its own seed as a single-seed run builds it, and runs their
@@ -386,9 +386,9 @@ class StackedSAC(_Stack):
 
 
 def stack_class(agent: Any) -> type[_Stack] | None:
-    """The stack that can update `agent` with others of its kind, or None (it updates alone):
-    a fused agent whose update is its class's own (not one wrapped by a test)."""
-    if type(agent).update is not FusedAgent.update:
+    """The stack that can update `agent` with others of its kind, or None (it updates alone): a
+    fused agent (not one wrapped, training.algorithms.agents.AgentWrapper)."""
+    if not isinstance(agent, FusedAgent):
         return None
     return next((cls for cls in (StackedTD3, StackedSAC) if cls.why_not(agent) is None), None)
 

@@ -1,7 +1,8 @@
 """The reference update path: TorchRL's TD3Loss, DDPGLoss and SACLoss, torch.optim.Adam and SoftUpdate.
 
 This is the definition the fused path (training/algorithms/fused.py) is tested against, and `impl = "torchrl"`
-trains with it directly (slower: ~2.5-4x, see benchmarks/train_speed.py). Networks are built from
+trains with it directly (slower: benchmarks/train_speed.py), as do the lab's BatchNorm networks
+(training/algorithms/networks.py). Networks are built from
 nn.Linear in the order actor, critic 1, critic 2, so that from the same global seed both paths start
 from the same weights.
 """
@@ -80,7 +81,8 @@ class TorchRLAgent:
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
         self.updater = SoftUpdate(self.loss, tau=cfg.tau)
         # torch's fused Adam, and the critics evaluated one after the other (deactivate_vmap): the same
-        # losses, ~1.8x faster at 1024 wide than the foreach Adam and vmapped critics (benchmarks/train_speed.py)
+        # losses, faster at the lab's 1024 wide than the foreach Adam and vmapped critics
+        # (benchmarks/lab_update_cost.py)
         self.actor_opt = torch.optim.Adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr, fused=True)
         critic_params = self.loss.qvalue_network_params if cfg.algo != "ddpg" else self.loss.value_network_params
         self.critic_opt = torch.optim.Adam(_trainable(critic_params), lr=cfg.critic_lr, fused=True)

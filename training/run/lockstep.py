@@ -21,10 +21,9 @@ its one lane updates with its own agent, as before.
 Why the K twins are K `twin.make_env` envs stepped one after the other in the worker, and not one
 `mujoco.batch.Batch`: the firmware emulation and the step rule run in Python between every 10 ms
 control tick, and the step rule is the rig's own code (`twin/backend.py`, shared line for line
-with the real backend), so a batch would step one tick of K simulations at a time. Measured on
-that pattern (`benchmarks/batch_physics.py`): on one thread the batch steps as fast as the loop
-(1.01-1.03x), its gain comes from a second thread (1.3-2.0x), and on two cores the second core is
-the updates'. Vectorising the step rule over K lanes would be a second, sim-only implementation of
+with the real backend), so a batch would step one tick of K simulations at a time; on that
+pattern a batch gains only from a second thread (`benchmarks/batch_physics.py`), and on two cores
+the second core is the updates'. Vectorising the step rule over K lanes would be a second, sim-only implementation of
 the rig's step semantics; the env is not the bottleneck here anyway (the updates are).
 """
 
@@ -120,7 +119,7 @@ def _stack_key(lane: _Lane) -> tuple | None:
 
     agent = lane.tr.agent
     if stack_class(agent) is None:
-        return None  # impl torchrl, or an update wrapped by a test: lane by lane
+        return None  # impl torchrl, or a wrapped agent: lane by lane
     return (type(agent).__name__, agent.n_updates)
 
 

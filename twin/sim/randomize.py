@@ -21,9 +21,8 @@
 
 Anchors: ROBEL's D'Claw randomises damping, friction loss, kp, friction (x0.8-1.2) and the mount
 (+-1 cm) per episode; MuJoCo Playground's randomisers draw per world from uniform ranges. Here a
-draw is a parameter overlay (twin.sim.overlay) applied to a freshly loaded model (a ServoSim
-costs ~15 ms to build, against ~0.4 s of an episode), so every entry an overlay can set can be
-randomised, on top of the run's own overlay (a calibrated twin randomised around its fit).
+draw is a parameter overlay (twin.sim.overlay) applied to a freshly loaded model (building a
+ServoSim is cheap next to an episode), so every entry an overlay can set can be randomised, on top of the run's own overlay (a calibrated twin randomised around its fit).
 
 Seeded: `SimBackend.seed(s)` draws the episode's parameters, noise and latency from `s` alone, so
 a seeded run repeats and an episode does not depend on the ones before it. `models/randomize.toml`
