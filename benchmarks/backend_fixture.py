@@ -40,11 +40,17 @@ def _csv_digest(path: Path, drop: tuple[str, ...] = ("wall_s",)) -> str:
 
 
 def _tree_digest(root: Path) -> str:
+    """Every file under `root`; a poll log's meta.json less the wall-clock time it was written."""
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")) if root.is_dir() else []:
         if p.is_file():
             h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
+            if p.name == "meta.json":
+                meta = json.loads(p.read_text())
+                meta.pop("recorded_utc", None)
+                h.update(json.dumps(meta, sort_keys=True).encode())
+            else:
+                h.update(p.read_bytes())
     return h.hexdigest()[:16]
 
 

@@ -242,7 +242,7 @@ class DynamixelBackend(ServoBackend):
             return
         self.closed = True
         try:
-            if self.connected and self.bus.is_open and self.config.relax_on_close and not self.recovery.active:
+            if self.connected and self.bus.is_open and self.config.relax_on_close:
                 self._relax()
         finally:
             self.bus_health.end_episode()

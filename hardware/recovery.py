@@ -48,12 +48,10 @@ class Recovery:
                  operator: Operator, home: Callable[[], StepReport], step_timeout_s: Callable[[], float]) -> None:
         self.rig, self.config, self.health, self.events = rig, config, health, events
         self.operator, self.home, self.step_timeout_s = operator, home, step_timeout_s
-        self.active = False  # a recovery is under way (close() then leaves the rig as it is)
 
     def recover(self, fault: BackendFault) -> None:
-        if self.active:
-            raise fault  # nothing inside a recovery recovers: the attempt fails instead
-        self.active = True
+        """Nothing inside recovers again: its stages raise their faults, and `home` is a move that
+        raises, so a fault fails the attempt it happens in."""
         self.rig.io.invalidate()
         self.health.faults += 1
         kind, sid = fault_kind(fault), getattr(fault, "servo_id", None)
@@ -71,7 +69,6 @@ class Recovery:
                 return
             self.manual(fault)
         finally:
-            self.active = False
             self.rig.io.invalidate()
 
     def attempt(self, fault: BackendFault, attempt: int | str) -> None:

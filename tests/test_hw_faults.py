@@ -96,8 +96,7 @@ def test_a_servo_silent_past_its_retries_is_a_fault_rebooted_and_the_port_reopen
     assert log_rows[0]["kind"] == "lost" and log_rows[0]["servo_id"] == "3"
     assert "reopen-port" in actions(log_rows) and "reboot" in actions(log_rows, 3)
     assert actions(log_rows)[-1] == "recovered"
-    # at least the injected losses were retried (on a loaded machine a late answer is a loss too)
-    assert rig.servo(3).reboots_received == 1 and be.bus.stats.retries["lost"] >= retries
+    assert rig.servo(3).reboots_received == 1 and be.bus.stats.retries["lost"] == retries
     assert be.move_joints(TARGET).fault is None
 
 
