@@ -64,6 +64,10 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 SAC_UPDATES = ("joint", "critic-first")
+NETWORKS = ("mlp", "lab-bn")  # training.algorithms.networks builds them
+WEIGHT_INITS = ("torch", "orthogonal")
+TD3_ACTOR_LOSSES = ("q1", "min")  # min: training.algorithms.losses.MinQTD3Loss
+CLAMPED_EXP = "clamp_exp"  # sac_scale_mapping: scale = exp(clamp(x)), the lab's SAC head
 
 
 def profile_values(profile: str, algo: str) -> dict[str, Any]:
@@ -318,12 +322,9 @@ class TrainConfig:
             raise ValueError(f"buffer_size ({self.buffer_size}) must hold at least one batch ({self.batch_size})")
 
     def _validate_learner(self) -> None:
-        from training.algorithms.losses import TD3_ACTOR_LOSSES
-        from training.algorithms.networks import CLAMPED_EXP, WEIGHT_INITS, check_network
-
         profile_values(self.profile, self.algo)
-        check_network(self.network)
-        choices = (("weight_init", WEIGHT_INITS), ("td3_actor_loss", TD3_ACTOR_LOSSES), ("sac_update", SAC_UPDATES))
+        choices = (("network", NETWORKS), ("weight_init", WEIGHT_INITS), ("td3_actor_loss", TD3_ACTOR_LOSSES),
+                   ("sac_update", SAC_UPDATES))
         for name, valid in choices:
             if getattr(self, name) not in valid:
                 raise ValueError(f"unknown {name} {getattr(self, name)!r}; valid: {', '.join(valid)}")

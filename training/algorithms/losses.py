@@ -12,8 +12,6 @@ from __future__ import annotations
 import torch
 from torchrl.objectives import TD3Loss
 
-TD3_ACTOR_LOSSES = ("q1", "min")
-
 
 class MinQTD3Loss(TD3Loss):
     """TD3Loss whose actor loss is -min(Q1, Q2) (per sample, then TorchRL's reduction)."""

@@ -21,11 +21,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-NETWORKS = ("mlp", "lab-bn")
-WEIGHT_INITS = ("torch", "orthogonal")
+from training.config import CLAMPED_EXP, NETWORKS, WEIGHT_INITS
+
 # The lab's SAC actor clamps log_std to [log_sig_min, log_sig_max] before exp (networks/SAC/Actor.py)
 LAB_LOG_STD_MIN, LAB_LOG_STD_MAX = -20.0, 2.0
-CLAMPED_EXP = "clamp_exp"  # sac_scale_mapping value: scale = exp(clamp(x, LAB_LOG_STD_MIN, LAB_LOG_STD_MAX))
 
 
 def make_mlp(sizes: tuple[int, ...], tail: nn.Module | None = None, batch_norm_layers: int = 0,
