@@ -1,6 +1,6 @@
 """The fused path's Adam step: the three ways torch 2.13 offers to run its fused CPU Adam kernel.
 
-training.algorithms.fused.FlatAdam calls the functional `torch.optim.adam.adam(fused=True)` on one flat
+training.algorithms.flat.FlatAdam calls the functional `torch.optim.adam.adam(fused=True)` on one flat
 parameter tensor. The optimiser class `torch.optim.Adam(fused=True)` runs the same function with
 more Python around it, the private `torch._fused_adam_` is the kernel with less (all three
 bit-identical: tests/test_train_agents.py).
@@ -28,8 +28,8 @@ class PublicAdam(fused.FlatAdam):
     """FlatAdam on `torch.optim.Adam(fused=True)` (the state kept by the optimiser)."""
 
     def __init__(self, params: torch.Tensor, grad: torch.Tensor, lr: float,
-                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
-        super().__init__(params, grad, lr, betas, eps)
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8, **layout) -> None:
+        super().__init__(params, grad, lr, betas, eps, **layout)
         params.grad = grad
         self.opt = torch.optim.Adam([params], lr=lr, betas=betas, eps=eps, fused=True)
 
@@ -43,7 +43,7 @@ class PrivateAdam(fused.FlatAdam):
     def step(self) -> None:
         self.step_t += 1
         torch._fused_adam_(
-            [self.params], [self.grad], [self.exp_avg], [self.exp_avg_sq], [], [self.step_t],
+            [self.params], [self.grad], [self.exp_avg_storage], [self.exp_avg_sq_storage], [], [self.step_t],
             lr=self.lr, beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0, eps=self.eps,
             amsgrad=False, maximize=False,
         )
@@ -74,7 +74,7 @@ def main() -> None:
     update_best = dict(step_best)
     for _ in range(args.rounds):
         for name, agent in agents.items():
-            opt = agent.critic_opt
+            opt = agent.learner.critic_opt
             t0 = time.perf_counter()
             for _ in range(200):
                 opt.step()

@@ -6,7 +6,7 @@ on one torch thread at the paper's batch 32, G = 7, 256x256, for one algorithm (
 default):
 
   1. per seed, G updates of K separate single-seed agents (training.algorithms.fused: one seed's cost)
-     against the same K seeds in one stacked update (training.algorithms.stacked.StackedTD3 / StackedSAC),
+     against the same K seeds in one stacked update (training.algorithms.fused: one learner of K seeds),
      K = 1, 2, 5, 10; rounds alternate between the two and each figure is the best of its rounds, so a load
      that comes and goes hits both alike;
   2. one env step of the twin under random actions, and the raw MuJoCo physics it contains (the
@@ -34,7 +34,7 @@ from twin.servo_io import AfterWait
 
 from training.algorithms.agents import make_agent
 from training.algorithms.replay import Layout
-from training.algorithms.stacked import stack_class
+from training.algorithms.fused import stack_seeds
 from training.config import TrainConfig
 
 OBS_DIM, ACT_DIM, G, BATCH = 19, 9, 7, 32
@@ -59,8 +59,7 @@ def _rows(k: int) -> torch.Tensor:
 def update_per_seed_s(algo: str, k: int, rounds: int, repeats: int) -> tuple[float, float]:
     """(K separate agents, one stack of K) seconds per seed for one call of G updates: best round."""
     separate = _agents(algo, list(range(k)))
-    stacked_agents = _agents(algo, list(range(k)))
-    stacked = stack_class(stacked_agents[0])(stacked_agents)
+    stacked = stack_seeds(_agents(algo, list(range(k))))
     rows = _rows(k)
     best_sep = best_stk = float("inf")
     for _ in range(rounds):

@@ -99,13 +99,13 @@ def test_a_lane_of_a_stack_keeps_its_actor_from_the_stack() -> None:
     group = _Stacked(lanes)
     rows = torch.randn(2, 7, 16, Layout(OBS, ACT).width, generator=torch.Generator().manual_seed(0))
     rows[..., -1] = 0.0
-    stale = [lane.tr.agent.policy_fingerprint() for lane in lanes]
-    group.update([rows[0], rows[1]])  # the agents' own tensors are stale until a sync
-    _note_best(lanes, [group])
-    group.sync()
-    for lane, old in zip(lanes, stale):
+    before = [lane.tr.agent.policy_fingerprint() for lane in lanes]
+    group.update([rows[0], rows[1]])  # one update of the stack: each lane's agent is a view of its seed
+    _note_best(lanes)
+    for k, (lane, old) in enumerate(zip(lanes, before)):
         kept = lane.tr.best.policy
-        assert torch.equal(kept, lane.tr.agent.policy_fingerprint())
+        assert lane.tr.agent.learner is group.learner and lane.tr.agent.index == k
+        assert torch.equal(kept, group.learner.seed_flat("actor", k))
         assert not torch.equal(kept, old)
         assert (lane.tr.best.steps, lane.tr.best.episode, lane.tr.best.return_) == (100, 5, lane.res.ret)
     assert not torch.equal(lanes[0].tr.best.policy, lanes[1].tr.best.policy)

@@ -1,8 +1,11 @@
-"""The agent factory, and the proof that the fused update path computes what TorchRL's loss modules do.
+"""The agent factory, and the proof that the fused update path computes what TorchRL's loss modules do,
+for each seed of a stack.
 
-Same batch, same parameters, same noise -> same loss values and gradients as TD3Loss / DDPGLoss /
-SACLoss (float tolerance), and the same parameters after G = 7 full updates (Adam, delayed actor,
-soft target updates) as the TorchRL loop with torch.optim.Adam and SoftUpdate.
+Two seeds in one fused learner (training.algorithms.fused), each beside a TorchRL agent built from
+the same seed: per seed, the same batch, parameters and noise give the same loss values and
+gradients as TD3Loss / DDPGLoss / SACLoss (float tolerance), and the same parameters after G = 7
+full updates (Adam, delayed actor, soft target updates) as the TorchRL loop with torch.optim.Adam
+and SoftUpdate.
 """
 
 from __future__ import annotations
@@ -11,13 +14,15 @@ import pytest
 import torch
 
 from training.algorithms.agents import make_agent
-from training.algorithms.fused import FusedAgent, FusedSAC, FusedTD3, flush_denormals
+from training.algorithms.flat import flush_denormals
+from training.algorithms.fused import FusedLearner, SeedAgent, stack_seeds
 from training.algorithms.replay import split_rows
 from training.algorithms.torchrl_agents import TorchRLAgent, linears
 from training.config import TrainConfig
 
 OBS, ACT, B, G = 19, 9, 32, 7
 HIDDEN = (64, 48)  # small but not square: catches transposed layouts
+SEEDS = (3, 4)
 
 
 def _cfg(algo: str, impl: str = "fused", **kw) -> TrainConfig:
@@ -33,42 +38,48 @@ def _rows(seed: int, n: int = G, terminal_every: int = 5) -> torch.Tensor:
     return rows
 
 
-def _pair(algo: str, seed: int = 3, **kw) -> tuple[FusedAgent, TorchRLAgent]:
-    torch.manual_seed(seed)
-    fused = make_agent(_cfg(algo, **kw), OBS, ACT)
-    torch.manual_seed(seed)
-    ref = make_agent(_cfg(algo, "torchrl", **kw), OBS, ACT)
-    return fused, ref
+def _stack(algo: str, **kw) -> tuple[FusedLearner, list[SeedAgent], list[TorchRLAgent]]:
+    """A fused learner of SEEDS, its seeds' agents, and a TorchRL agent per seed (same weights)."""
+    agents, refs = [], []
+    for seed in SEEDS:
+        torch.manual_seed(seed)
+        agents.append(make_agent(_cfg(algo, seed=seed, **kw), OBS, ACT))
+        torch.manual_seed(seed)
+        refs.append(make_agent(_cfg(algo, "torchrl", seed=seed, **kw), OBS, ACT))
+    return stack_seeds(agents), agents, refs
 
 
-def _perturb_targets(fused: FusedAgent, ref: TorchRLAgent) -> None:
+def _perturb_targets(learner: FusedLearner, refs: list[TorchRLAgent]) -> None:
     """Targets different from the online nets, so a swapped network would show."""
     g = torch.Generator().manual_seed(99)
-    fused.critic_target.add_(0.05 * torch.randn(fused.critic_target.shape, generator=g))
-    if fused.actor_target is not None:
-        fused.actor_target.add_(0.05 * torch.randn(fused.actor_target.shape, generator=g))
-        ref.write_fused(fused.actor.views(fused.actor_target), fused.critic_target_p, target=True)
-    else:
-        ref.write_fused(fused.actor.p, fused.critic_target_p, target=True)
+    learner.critic_target.add_(0.05 * torch.randn(learner.critic_target.shape, generator=g))
+    if learner.actor_target is not None:
+        learner.actor_target.add_(0.05 * torch.randn(learner.actor_target.shape, generator=g))
+    for k, ref in enumerate(refs):
+        actor = "actor_target" if learner.actor_target is not None else "actor"
+        ref.write_fused(learner.seed_tensors(actor, k), learner.seed_tensors("critic_target", k), target=True)
 
 
-def _grad_fused_layout(ref: TorchRLAgent, fused: FusedAgent, which: str) -> torch.Tensor:
-    """Gradients held by the reference's parameters, rearranged into the fused flat layout."""
+def _ref_grads(ref: TorchRLAgent, which: str) -> dict[str, torch.Tensor]:
+    """Gradients held by the reference's parameters, in the one-seed layout (MLPSpec)."""
+    spec = ref.actor_spec if which == "actor" else ref.critic_spec
+    out = {name: torch.zeros(shape) for name, shape in spec.shapes().items()}
     if which == "actor":
-        out = torch.zeros_like(fused.actor.grad)
-        views = fused.actor.views(out)
         for i, p in enumerate(_ordered(ref.loss.actor_network_params)):
-            _put(views, i, p.grad)
+            _put(out, i, p.grad)
         return out
-    out = torch.zeros_like(fused.critic.grad)
-    views = fused.critic.views(out)
     params = ref.loss.value_network_params if ref.algo == "ddpg" else ref.loss.qvalue_network_params
     for i, p in enumerate(_ordered(params)):
         grad = p.grad if p.grad.dim() > (1 if i % 2 else 2) else p.grad.unsqueeze(0)
-        for k in range(fused.n_critics):
-            net = fused.critic_spec.net(views, k)
-            _put(net, i, grad[k])
+        for k in range(spec.stack):
+            _put(spec.net(out, k), i, grad[k])
     return out
+
+
+def _assert_views_close(got: dict, want: dict, **tol) -> None:
+    assert got.keys() == want.keys()
+    for name in want:
+        torch.testing.assert_close(got[name], want[name], msg=name, **tol)
 
 
 def _ordered(params) -> list[torch.Tensor]:
@@ -133,130 +144,137 @@ def test_defaults_are_the_papers_and_the_references() -> None:
 
 
 def test_same_seed_same_initial_weights_in_both_paths() -> None:
-    fused, ref = _pair("td3")
-    a = {k: torch.empty_like(v) for k, v in fused.actor.p.items()}
-    c = {k: torch.empty_like(v) for k, v in fused.critic.p.items()}
-    ref.read_fused(a, c)
-    for k in a:
-        assert torch.equal(a[k], fused.actor.p[k]), k
-    for k in c:
-        assert torch.equal(c[k], fused.critic.p[k]), k
-    assert len(linears(ref.actor)) == 3
+    learner, _, refs = _stack("td3")
+    for k, ref in enumerate(refs):
+        a = {n: torch.empty_like(v) for n, v in learner.seed_tensors("actor", k).items()}
+        c = {n: torch.empty_like(v) for n, v in learner.seed_tensors("critic", k).items()}
+        ref.read_fused(a, c)
+        for n, v in learner.seed_tensors("actor", k).items():
+            assert torch.equal(a[n], v), n
+        for n, v in learner.seed_tensors("critic", k).items():
+            assert torch.equal(c[n], v), n
+    assert len(linears(refs[0].actor)) == 3
+    assert not torch.equal(learner.seed_flat("actor", 0), learner.seed_flat("actor", 1))
 
 
-# --- losses and gradients -------------------------------------------------------------------------
-def _batch(seed: int = 1):
-    rows = _rows(seed, n=1)[0]
-    return rows, split_rows(rows, OBS, ACT)
+# --- losses and gradients, per seed of a stack ------------------------------------------------------
+def _batches():
+    """One batch per seed, (K, B, .) each, and the per-seed rows."""
+    rows = [_rows(1 + k, n=1)[0] for k in range(len(SEEDS))]
+    return rows, split_rows(torch.stack(rows), OBS, ACT)
 
 
 @pytest.mark.parametrize("algo", ["td3", "ddpg"])
 def test_td3_ddpg_losses_and_gradients_match_torchrl(algo: str) -> None:
-    fused, ref = _pair(algo)
-    _perturb_targets(fused, ref)
-    rows, (s, a, r, s2, term) = _batch()
-    td = TorchRLAgent.batch_td(rows, OBS, ACT)
-    # critic
-    torch.manual_seed(7)
-    lq_ref = ref.loss.value_loss(td)[0] if algo == "td3" else ref.loss.loss_value(td)[0]
-    ref.critic_opt.zero_grad()
-    lq_ref.backward()
-    noise = None
-    if algo == "td3":
-        torch.manual_seed(7)
-        noise = (torch.randn_like(a) * 0.2).clamp(-0.5, 0.5)
+    learner, _, refs = _stack(algo)
+    _perturb_targets(learner, refs)
+    rows, (s, a, r, s2, term) = _batches()
+    noise, lq_refs, la_refs = [], [], []
+    for k, ref in enumerate(refs):
+        td = TorchRLAgent.batch_td(rows[k], OBS, ACT)
+        torch.manual_seed(7 + k)
+        lq = ref.loss.value_loss(td)[0] if algo == "td3" else ref.loss.loss_value(td)[0]
+        ref.critic_opt.zero_grad()
+        lq.backward()
+        lq_refs.append(lq.detach())
+        torch.manual_seed(7 + k)
+        noise.append((torch.randn(B, ACT) * 0.2).clamp(-0.5, 0.5))
+        la = ref.loss.actor_loss(td)[0] if algo == "td3" else ref.loss.loss_actor(td)[0]
+        ref.actor_opt.zero_grad()
+        la.backward()
+        la_refs.append(la.detach())
     with torch.no_grad():
-        lq = fused.critic_grads(s, a, r, s2, term, noise)
-    torch.testing.assert_close(lq, lq_ref.detach(), rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(fused.critic.grad, _grad_fused_layout(ref, fused, "critic"), rtol=1e-4, atol=1e-6)
-    # actor
-    la_ref = ref.loss.actor_loss(td)[0] if algo == "td3" else ref.loss.loss_actor(td)[0]
-    ref.actor_opt.zero_grad()
-    la_ref.backward()
-    with torch.no_grad():
-        la = -fused.actor_grads(s).mean()
-    torch.testing.assert_close(la, la_ref.detach(), rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(fused.actor.grad, _grad_fused_layout(ref, fused, "actor"), rtol=1e-4, atol=1e-7)
+        lq = learner.critic_grads(s, a, r, s2, term, torch.stack(noise) if algo == "td3" else None)
+        la = -learner.actor_grads(s).mean(dim=(1, 2))
+    for k, ref in enumerate(refs):
+        torch.testing.assert_close(lq[k], lq_refs[k], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(la[k], la_refs[k], rtol=1e-5, atol=1e-6)
+        _assert_views_close(learner.seed_tensors("critic_grad", k), _ref_grads(ref, "critic"), rtol=1e-4, atol=1e-6)
+        _assert_views_close(learner.seed_tensors("actor_grad", k), _ref_grads(ref, "actor"), rtol=1e-4, atol=1e-7)
 
 
 @pytest.mark.parametrize("scale_mapping", ["biased_softplus_1.0", "exp"])
 def test_sac_losses_and_gradients_match_torchrl(scale_mapping: str) -> None:
     """The default scale mapping has a hand-written derivative; others go through autograd."""
-    fused, ref = _pair("sac", sac_scale_mapping=scale_mapping)
-    _perturb_targets(fused, ref)
-    with torch.no_grad():  # alpha != 1 so that a missing alpha factor would show
-        fused.log_alpha.fill_(-0.7)
-        ref.loss.log_alpha.fill_(-0.7)
-    rows, (s, a, r, s2, term) = _batch()
-    td = TorchRLAgent.batch_td(rows, OBS, ACT)
-    torch.manual_seed(11)
-    out = ref.loss(td)
-    for opt in (ref.actor_opt, ref.critic_opt, ref.alpha_opt):
-        opt.zero_grad()
-    (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-    torch.manual_seed(11)  # TorchRL draws the next-state actions first, then the actor's
-    eps_next = torch.empty(B, ACT).normal_()
-    eps_actor = torch.empty(B, ACT).normal_()
+    learner, _, refs = _stack("sac", sac_scale_mapping=scale_mapping)
+    _perturb_targets(learner, refs)
+    with torch.no_grad():  # alpha != 1 (and apart per seed) so that a missing alpha factor would show
+        for k, ref in enumerate(refs):
+            learner.log_alpha[k] = -0.7 - 0.2 * k
+            ref.loss.log_alpha.fill_(-0.7 - 0.2 * k)
+    rows, (s, a, r, s2, term) = _batches()
+    outs, eps_next, eps_actor = [], [], []
+    for k, ref in enumerate(refs):
+        td = TorchRLAgent.batch_td(rows[k], OBS, ACT)
+        torch.manual_seed(11 + k)
+        out = ref.loss(td)
+        for opt in (ref.actor_opt, ref.critic_opt, ref.alpha_opt):
+            opt.zero_grad()
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        outs.append(out)
+        torch.manual_seed(11 + k)  # TorchRL draws the next-state actions first, then the actor's
+        eps_next.append(torch.empty(B, ACT).normal_())
+        eps_actor.append(torch.empty(B, ACT).normal_())
     with torch.no_grad():
-        losses = fused.grads(s, a, r, s2, term, eps_next, eps_actor)
-    for key in ("loss_qvalue", "loss_actor", "loss_alpha"):
-        torch.testing.assert_close(losses[key], out[key].detach(), rtol=1e-5, atol=1e-6, msg=key)
-    torch.testing.assert_close(fused.critic.grad, _grad_fused_layout(ref, fused, "critic"), rtol=1e-4, atol=1e-6)
-    torch.testing.assert_close(fused.actor.grad, _grad_fused_layout(ref, fused, "actor"), rtol=1e-4, atol=1e-6)
-    torch.testing.assert_close(fused.log_alpha_grad, ref.loss.log_alpha.grad.reshape(()), rtol=1e-5, atol=1e-7)
+        losses = learner.losses(learner.grads(s, a, r, s2, term, torch.stack(eps_next), torch.stack(eps_actor)))
+    for k, ref in enumerate(refs):
+        for key in ("loss_qvalue", "loss_actor", "loss_alpha"):
+            torch.testing.assert_close(losses[key][k], outs[k][key].detach(), rtol=1e-5, atol=1e-6, msg=key)
+        _assert_views_close(learner.seed_tensors("critic_grad", k), _ref_grads(ref, "critic"), rtol=1e-4, atol=1e-6)
+        _assert_views_close(learner.seed_tensors("actor_grad", k), _ref_grads(ref, "actor"), rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(learner.log_alpha_grad[k], ref.loss.log_alpha.grad.reshape(()), rtol=1e-5, atol=1e-7)
 
 
 # --- whole updates ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
 def test_g_updates_match_torchrl_loop(algo: str) -> None:
-    """7 updates (Adam, policy delay, soft updates) from one state: same parameters afterwards.
-
-    A large tau and targets away from the online nets make a wrong soft update visible.
-    """
-    fused, ref = _pair(algo, tau=0.3)
-    _perturb_targets(fused, ref)
-    rows = _rows(5)
-    torch.manual_seed(21)
-    given = None  # DDPG draws nothing
-    if algo == "td3":  # TorchRL's value_loss draws one (B, 9) noise tensor per update
-        given = torch.stack([(torch.randn(B, ACT) * 0.2).clamp(-0.5, 0.5) for _ in range(G)])
-    if algo == "sac":  # per update: next-state draws, then the actor's
-        draws = [torch.empty(B, ACT).normal_() for _ in range(2 * G)]
-        given = torch.stack([torch.stack(draws[0::2]), torch.stack(draws[1::2])])
-    torch.manual_seed(21)
-    ref.update(rows)
-    fused.update(rows, draws=given)
-    assert fused.n_updates == ref.n_updates == G
-    a = {k: torch.empty_like(v) for k, v in fused.actor.p.items()}
-    c = {k: torch.empty_like(v) for k, v in fused.critic.p.items()}
-    ref.read_fused(a, c)
-    for k in a:
-        torch.testing.assert_close(fused.actor.p[k], a[k], rtol=1e-4, atol=2e-6, msg=f"actor {k}")
-    for k in c:
-        torch.testing.assert_close(fused.critic.p[k], c[k], rtol=1e-4, atol=2e-6, msg=f"critic {k}")
-    ref.read_fused(a, c, target=True)
-    if fused.actor_target is not None:
-        for k, v in fused.actor.views(fused.actor_target).items():
-            torch.testing.assert_close(v, a[k], rtol=1e-4, atol=2e-6, msg=f"target actor {k}")
-    for k, v in fused.critic_target_p.items():
-        torch.testing.assert_close(v, c[k], rtol=1e-4, atol=2e-6, msg=f"target critic {k}")
-    if isinstance(fused, FusedSAC):
-        torch.testing.assert_close(fused.log_alpha, ref.loss.log_alpha.detach().reshape(()), rtol=1e-5, atol=1e-7)
+    """7 updates (Adam, policy delay, soft updates) from one state: each seed of the stack has the
+    parameters its TorchRL agent has afterwards. A large tau and targets away from the online nets
+    make a wrong soft update visible."""
+    learner, agents, refs = _stack(algo, tau=0.3)
+    _perturb_targets(learner, refs)
+    rows, given = [], []
+    for k, ref in enumerate(refs):
+        rows.append(_rows(5 + k))
+        torch.manual_seed(21 + k)
+        if algo == "td3":  # TorchRL's value_loss draws one (B, 9) noise tensor per update
+            given.append(torch.stack([(torch.randn(B, ACT) * 0.2).clamp(-0.5, 0.5) for _ in range(G)]))
+        if algo == "sac":  # per update: next-state draws, then the actor's
+            draws = [torch.empty(B, ACT).normal_() for _ in range(2 * G)]
+            given.append(torch.stack([torch.stack(draws[0::2]), torch.stack(draws[1::2])]))
+        torch.manual_seed(21 + k)
+        ref.update(rows[k])
+    learner.update(torch.stack(rows), draws=torch.stack(given) if given else None)  # DDPG draws nothing
+    tol = {"rtol": 1e-4, "atol": 2e-6}
+    for k, (agent, ref) in enumerate(zip(agents, refs)):
+        assert agent.n_updates == ref.n_updates == G
+        a = {n: torch.empty_like(v) for n, v in agent.tensors("actor").items()}
+        c = {n: torch.empty_like(v) for n, v in agent.tensors("critic").items()}
+        ref.read_fused(a, c)
+        _assert_views_close(agent.tensors("actor"), a, **tol)
+        _assert_views_close(agent.tensors("critic"), c, **tol)
+        ref.read_fused(a, c, target=True)
+        if learner.actor_target is not None:
+            _assert_views_close(agent.tensors("actor_target"), a, **tol)
+        _assert_views_close(agent.tensors("critic_target"), c, **tol)
+        if algo == "sac":
+            torch.testing.assert_close(learner.log_alpha[k], ref.loss.log_alpha.detach().reshape(()), rtol=1e-5, atol=1e-7)
     # the updates really moved things (the comparison above is not between two untouched copies)
-    fresh, _ = _pair(algo, tau=0.3)
-    assert not torch.allclose(fresh.critic.data, fused.critic.data, atol=1e-4)
-    assert not torch.allclose(fresh.critic_target, fused.critic_target, atol=1e-4)
+    fresh, _, _ = _stack(algo, tau=0.3)
+    assert not torch.allclose(fresh.critic.data, learner.critic.data, atol=1e-4)
+    assert not torch.allclose(fresh.critic_target, learner.critic_target, atol=1e-4)
 
 
 def test_td3_actor_is_delayed() -> None:
     torch.manual_seed(0)
     agent = make_agent(_cfg("td3"), OBS, ACT)
-    assert isinstance(agent, FusedTD3)
-    actor0, target0 = agent.actor.data.clone(), agent.critic_target.clone()
+    assert isinstance(agent, SeedAgent) and agent.learner.k == 1  # a single-seed run is K = 1
+    actor0, target0 = agent.policy_fingerprint(), agent.state_dict()["critic_target"]
     agent.update(_rows(2, n=1))  # update 1: critic only, no actor step, no target update
-    assert torch.equal(agent.actor.data, actor0) and torch.equal(agent.critic_target, target0)
+    assert torch.equal(agent.policy_fingerprint(), actor0) and torch.equal(agent.state_dict()["critic_target"], target0)
     agent.update(_rows(3, n=1))  # update 2: actor and targets move
-    assert not torch.equal(agent.actor.data, actor0) and not torch.equal(agent.critic_target, target0)
+    assert not torch.equal(agent.policy_fingerprint(), actor0)
+    assert not torch.equal(agent.state_dict()["critic_target"], target0)
 
 
 # --- how the fused path executes: grouped targets, flushed denormals --------------------------------
@@ -272,7 +290,7 @@ def test_grouped_targets_equal_one_update_at_a_time(algo: str, phase: int) -> No
     single = make_agent(_cfg(algo, tau=0.3), OBS, ACT)
     noise = (torch.randn(G + 1, B, ACT) * 0.2).clamp(-0.5, 0.5)
     for agent in (grouped, single):
-        agent.critic_target.add_(0.05)
+        agent.learner.critic_target.add_(0.05)
         for _ in range(phase):
             agent.update(_rows(8, n=1), draws=noise[G:] if algo == "td3" else None)
     rows = _rows(9)
@@ -280,9 +298,8 @@ def test_grouped_targets_equal_one_update_at_a_time(algo: str, phase: int) -> No
     for i in range(G):
         single.update(rows[i : i + 1], draws=noise[i : i + 1] if algo == "td3" else None)
     assert grouped.n_updates == single.n_updates == G + phase
-    for name in ("actor", "critic"):
-        torch.testing.assert_close(getattr(grouped, name).data, getattr(single, name).data, rtol=1e-5, atol=1e-7)
-    torch.testing.assert_close(grouped.critic_target, single.critic_target, rtol=1e-5, atol=1e-7)
+    for key in ("actor", "critic", "critic_target"):
+        torch.testing.assert_close(grouped.state_dict()[key], single.state_dict()[key], rtol=1e-5, atol=1e-7)
 
 
 def test_flush_denormals_is_scoped() -> None:
@@ -304,22 +321,23 @@ def test_denormal_optimiser_state_leaves_parameters_unchanged(algo: str) -> None
     b = make_agent(_cfg(algo), OBS, ACT)
     b.load_state_dict(a.state_dict())
     for agent in (a, b):
-        for opt in (agent.actor_opt, agent.critic_opt):
+        for opt in (agent.learner.actor_opt, agent.learner.critic_opt):
             half = opt.exp_avg.numel() // 2
             opt.exp_avg[:half] = 3e-39
             opt.exp_avg_sq[:half] = 2e-39
     rows = _rows(11)
     a.update(rows)  # flushed
     with torch.no_grad():
-        b._update(rows, None)  # IEEE denormals
-    assert torch.equal(a.actor.data, b.actor.data) and torch.equal(a.critic.data, b.critic.data)
-    assert not torch.equal(a.critic_opt.exp_avg, b.critic_opt.exp_avg), "the flush did not happen"
+        b.learner._update(rows.unsqueeze(0), None)  # IEEE denormals
+    assert torch.equal(a.policy_fingerprint(), b.policy_fingerprint())
+    assert torch.equal(a.state_dict()["critic"], b.state_dict()["critic"])
+    assert not torch.equal(a.learner.critic_opt.exp_avg, b.learner.critic_opt.exp_avg), "the flush did not happen"
 
 
 def test_flat_adam_is_torch_adam_fused_bit_for_bit() -> None:
     """FlatAdam calls torch's private fused kernel for speed (benchmarks/adam_speed.py); this pins
     it to the public optimiser, so a torch upgrade that changes either fails here."""
-    from training.algorithms.fused import FlatAdam
+    from training.algorithms.flat import FlatAdam
 
     gen = torch.Generator().manual_seed(3)
     mine, theirs = torch.randn(5000, generator=gen), None

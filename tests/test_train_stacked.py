@@ -1,9 +1,10 @@
-"""K seeds' stacked TD3/DDPG/SAC updates (training.algorithms.stacked) against the same K seeds updated one by one.
+"""K seeds' TD3/DDPG/SAC updates in one learner (training.algorithms.fused, K seeds) against the
+same K seeds each in a learner of its own (K = 1).
 
 A seed's result must not depend on which seeds share its stack beyond float rounding: each seed,
-updated in a stack of K, ends where its own single-seed FusedTD3 ends after the same calls (same
-rows, its own generator for the noise), to float tolerance, and its generator has made exactly the
-same draws.
+updated in a stack of K, ends where it ends alone after the same calls (same rows, its own
+generator for the noise), to float tolerance, and its generator has made exactly the same draws.
+Its agent is a view of its seed in the stack: what it acts with and saves is the stack's.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import pytest
 import torch
 
 from training.algorithms.agents import make_agent
-from training.algorithms.stacked import StackedSAC, StackedTD3, stack_class
+from training.algorithms.fused import SeedAgent, stack_seeds, stackable
 from training.config import TrainConfig
 
 OBS, ACT, B, G = 19, 9, 32, 7
@@ -26,7 +27,7 @@ def _agents(algo: str, seeds: list[int], **kw):
         torch.manual_seed(s)  # the initial weights, as Trainer._build draws them
         agent = make_agent(cfg, OBS, ACT, torch.Generator().manual_seed(s))
         if algo == "sac":  # temperatures apart, as seeds are after some training (all start at 1)
-            agent.log_alpha.fill_(-0.5 * (s % 7))
+            agent.learner.log_alpha.fill_(-0.5 * (s % 7))
         out.append(agent)
     return out
 
@@ -55,8 +56,10 @@ def _state(agent) -> dict[str, torch.Tensor]:
     return out
 
 
-def _stack(agents):
-    return stack_class(agents[0])(agents)
+def _stack(agents: list[SeedAgent]) -> list[SeedAgent]:
+    """The agents, now views of their seeds in one learner."""
+    stack_seeds(agents)
+    return agents
 
 
 @pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
@@ -64,12 +67,14 @@ def test_stacked_updates_equal_each_seed_alone(algo: str) -> None:
     seeds = [10, 11, 12]
     alone = _agents(algo, seeds)
     stacked = _stack(_agents(algo, seeds))
+    learner = stacked[0].learner
+    assert all(b.learner is learner and b.index == k for k, b in enumerate(stacked)) and learner.k == 3
     for call in range(3):  # 21 updates: every phase of TD3's delayed actor and target groups
         rows = [_rows(100 * call + s) for s in seeds]
         for agent, r in zip(alone, rows):
             agent.update(r)
-        stacked.update(torch.stack(rows))
-    for a, b in zip(alone, stacked.to_agents()):
+        learner.update(torch.stack(rows))
+    for a, b in zip(alone, stacked):
         assert b.n_updates == a.n_updates == 3 * G
         ref, got = _state(a), _state(b)
         for key in ref:
@@ -77,11 +82,10 @@ def test_stacked_updates_equal_each_seed_alone(algo: str) -> None:
         # the generator made the same draws (TD3's smoothing noise, SAC's actions; DDPG draws none)
         assert torch.equal(a.gen.get_state(), b.gen.get_state())
     # the updates moved the parameters: the comparison is not between two untouched copies
-    fresh = _agents(algo, seeds)
-    assert not torch.allclose(stacked.agents[0].critic.data, fresh[0].critic.data)
-    assert not torch.allclose(stacked.agents[0].actor.data, fresh[0].actor.data)
-    if algo == "sac":
-        assert not torch.allclose(stacked.agents[0].log_alpha, fresh[0].log_alpha)
+    fresh = _state(_agents(algo, seeds)[0])
+    moved = _state(stacked[0])
+    for key in ("actor", "critic", "critic_target") + (("log_alpha",) if algo == "sac" else ()):
+        assert not torch.allclose(moved[key], fresh[key]), key
 
 
 @pytest.mark.parametrize("algo", ["td3", "sac"])
@@ -91,12 +95,12 @@ def test_seed_result_does_not_depend_on_its_stack_mates(algo: str) -> None:
     rows10 = [_rows(7), _rows(8)]
     ends = []
     for mates in ([11, 12], [20, 21]):
-        stack = _stack(_agents(algo, [10, *mates]))
+        agents = _stack(_agents(algo, [10, *mates]))
         for r in rows10:
-            stack.update(torch.stack([r, _rows(50 + mates[0]), _rows(60 + mates[1])]))
-        agent = stack.to_agents()[0]
-        alpha = [agent.log_alpha.view(1)] if algo == "sac" else []
-        ends.append(torch.cat((agent.actor.data, agent.critic.data, *alpha)))
+            agents[0].learner.update(torch.stack([r, _rows(50 + mates[0]), _rows(60 + mates[1])]))
+        state = agents[0].state_dict()
+        alpha = [state["log_alpha"].view(1)] if algo == "sac" else []
+        ends.append(torch.cat((state["actor"], state["critic"], *alpha)))
     assert torch.allclose(ends[0], ends[1], rtol=1e-5, atol=1e-7)
 
 
@@ -107,40 +111,66 @@ def test_stacked_acting_equals_each_seed_alone(algo: str) -> None:
     obs = torch.randn(2, OBS, generator=torch.Generator().manual_seed(5))
     for explore in (False, True):
         want = torch.stack([a.act(o, explore=explore) for a, o in zip(alone, obs)])
-        assert torch.equal(stacked.act(obs, explore=explore), want)
+        assert torch.equal(torch.stack([b.act(o, explore=explore) for b, o in zip(stacked, obs)]), want)
+        assert torch.equal(torch.stack([b.policy(obs) for b in stacked]), torch.stack([a.policy(obs) for a in alone]))
     assert not torch.equal(alone[0].act(obs[0], explore=True), alone[0].act(obs[0], explore=False))
 
 
+def test_a_seed_of_a_stack_is_a_view_not_a_copy() -> None:
+    """Writing a seed's policy writes the stack; the seed's checkpoint state reads it."""
+    agents = _stack(_agents("td3", [1, 2]))
+    other = _agents("td3", [7])[0].policy_fingerprint()
+    agents[1].load_policy(other)
+    assert torch.equal(agents[1].learner.seed_flat("actor", 1), other)
+    assert torch.equal(agents[1].state_dict()["actor"], other)
+    assert not torch.equal(agents[0].policy_fingerprint(), other)
+    with pytest.raises(RuntimeError, match="updates with the stack"):
+        agents[0].update(_rows(1))
+
+
+def test_a_stack_of_another_sac_scale_mapping_equals_its_seeds_alone() -> None:
+    """Scale mappings without a hand-written derivative go through autograd, with the seed axis."""
+    seeds = [1, 2]
+    alone, stacked = _agents("sac", seeds, sac_scale_mapping="exp"), _stack(_agents("sac", seeds, sac_scale_mapping="exp"))
+    rows = [_rows(30 + s) for s in seeds]
+    for a, r in zip(alone, rows):
+        a.update(r)
+    stacked[0].learner.update(torch.stack(rows))
+    for a, b in zip(alone, stacked):
+        ref, got = _state(a), _state(b)
+        for key in ref:
+            assert torch.allclose(got[key], ref[key], rtol=1e-4, atol=1e-6), key
+
+
 def test_stack_refuses_what_it_cannot_stack() -> None:
-    with pytest.raises(ValueError, match="at least one"):
-        StackedTD3([])
-    with pytest.raises(TypeError, match="FusedTD3 or FusedDDPG"):
-        StackedTD3(_agents("sac", [1]))
-    with pytest.raises(TypeError, match="FusedSAC"):
-        StackedSAC(_agents("td3", [1]))
-    other_mapping = _agents("sac", [1], sac_scale_mapping="exp")
-    with pytest.raises(TypeError, match="seed by seed"):
-        StackedSAC(other_mapping)
-    assert stack_class(other_mapping[0]) is None  # the lockstep loop updates such lanes one by one
-    with pytest.raises(TypeError, match="one class"):
-        StackedTD3([*_agents("td3", [1]), *_agents("ddpg", [2])])
+    with pytest.raises(TypeError, match="one-seed fused"):
+        stack_seeds([])
+    with pytest.raises(TypeError, match="one algorithm"):
+        stack_seeds([*_agents("td3", [1]), *_agents("ddpg", [2])])
     a = _agents("td3", [1])[0]
     b = make_agent(TrainConfig(algo="td3", hidden_sizes=HIDDEN, seed=2, actor_lr=3e-4).resolved(), OBS, ACT,
                    torch.Generator().manual_seed(2))
     with pytest.raises(ValueError, match="actor_lr"):
-        StackedTD3([a, b])
-    stack = StackedTD3(_agents("td3", [1, 2]))
+        stack_seeds([a, b])
+    c, d = _agents("td3", [3, 4])
+    c.update(_rows(0))
+    with pytest.raises(ValueError, match="same number of updates"):
+        stack_seeds([c, d])
+    stacked = _stack(_agents("td3", [1, 2]))
+    assert not stackable(stacked[0])  # already a seed of a stack
     with pytest.raises(ValueError, match="2 seeds"):
-        stack.update(torch.zeros(3, G, B, 2 * OBS + ACT + 2))
+        stacked[0].learner.update(torch.zeros(3, G, B, 2 * OBS + ACT + 2))
+    ref = make_agent(TrainConfig(algo="td3", hidden_sizes=HIDDEN, impl="torchrl").resolved(), OBS, ACT)
+    assert not stackable(ref)  # the TorchRL path updates lane by lane
 
 
 def test_the_elementwise_steps_of_a_seed_do_not_depend_on_how_many_share_its_tensor() -> None:
     """Fused Adam and the soft update's lerp finish a tensor's last numel % vector-width elements
-    with scalar code that rounds differently; flat parameters are padded (fused.PAD_FLOATS) so that
+    with scalar code that rounds differently; flat parameters are padded (flat.PAD_FLOATS) so that
     every element takes the vector path, whatever K. Seed 1's part of a K = 3 tensor then steps
     bit for bit as the same values alone; without the padding it does not (checked with
     PAD_FLOATS = 1: 12,351 floats leave 63 for the scalar code alone, none in the stack)."""
-    from training.algorithms.fused import FlatAdam, padded_zeros
+    from training.algorithms.flat import FlatAdam, padded_zeros
 
     n = 12_351  # 63 past a multiple of 64
     gen = torch.Generator().manual_seed(0)

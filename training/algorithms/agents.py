@@ -51,15 +51,15 @@ def make_agent(cfg: TrainConfig, obs_dim: int, act_dim: int, generator: torch.Ge
         from training.algorithms.torchrl_agents import TorchRLAgent
 
         return TorchRLAgent(cfg, obs_dim, act_dim, generator)
-    from training.algorithms.fused import FUSED_AGENTS
+    from training.algorithms.fused import fused_agent
 
-    return FUSED_AGENTS[cfg.algo](cfg, obs_dim, act_dim, generator)
+    return fused_agent(cfg, obs_dim, act_dim, generator)
 
 
 class AgentWrapper:
     """An Agent that is `inner` with one or more of its methods wrapped (a subclass overrides them),
     as a Gymnasium wrapper wraps an env: every other attribute, read or set, is the inner agent's.
-    A wrapped agent updates alone, never in a stack of seeds (training.algorithms.stacked)."""
+    A wrapped agent updates alone, never in a stack of seeds (training.algorithms.fused.stackable)."""
 
     def __init__(self, inner: Agent) -> None:
         object.__setattr__(self, "inner", inner)

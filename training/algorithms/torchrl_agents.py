@@ -22,7 +22,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import DDPGLoss, SACLoss, SoftUpdate, TD3Loss, ValueEstimators
 
-from training.algorithms.fused import MLPSpec, check_policy_size
+from training.algorithms.flat import MLPSpec, check_policy_size
 from training.algorithms.losses import MinQTD3Loss
 from training.algorithms.networks import CLAMPED_EXP, ClampedExpScale, QNet, actor_body, critic_body, initialise, linears
 from training.algorithms.replay import split_rows
@@ -45,7 +45,7 @@ def copy_linears_into_plain(layers: list[nn.Linear], p: dict[str, torch.Tensor])
 
 
 class TorchRLAgent:
-    """Same interface as training.algorithms.fused.FusedAgent, computed by TorchRL's loss modules."""
+    """Same interface as training.algorithms.fused.SeedAgent, computed by TorchRL's loss modules."""
 
     def __init__(self, cfg: Any, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
         self.cfg, self.algo = cfg, cfg.algo

@@ -10,13 +10,13 @@ Lanes start, end, evaluate and checkpoint their episodes on their own: a lane wh
 logs it, runs its evaluation episode when one is due (the other lanes wait; no updates run
 meanwhile) and starts its next episode in the next tick. What the lanes share is the work of a
 tick: their updates run as one stacked computation where the agents allow it
-(training.algorithms.stacked: fused TD3 / DDPG / SAC lanes whose update counts are in phase; any other
-agent updates lane by lane), and their envs step in one worker process, beside the updates, while
+(training.algorithms.fused.stack_seeds: the fused TD3 / DDPG / SAC lanes, once their update counts
+agree, are the seeds of one learner; any other agent updates lane by lane), and their envs step in one worker process, beside the updates, while
 the rows those updates read are none that this tick writes (see `_Overlap`). A lane's results do
 not depend on its companions beyond float rounding: its episodes are seeded from its own seed
 alone, its draws come from its own generators, and stacked updates equal single-seed ones to float
 rounding (tests/test_train_stacked.py, tests/test_train_lockstep.py). One seed is the K = 1 case:
-its one lane updates with its own agent, as before.
+its one lane updates its learner of one seed.
 
 Why the K twins are K `twin.make_env` envs stepped one after the other in the worker, and not one
 `mujoco.batch.Batch`: the firmware emulation and the step rule run in Python between every 10 ms
@@ -62,103 +62,58 @@ class _Lane:
         return self.tr.counters.total_steps >= self.tr.cfg.total_steps and self.res is None
 
 
-# --- the updates of a tick: lanes grouped so that one computation serves a group ----------------------
+# --- the updates of a tick ---------------------------------------------------------------------------------
 class _Separate:
-    """Lanes whose agents update one after the other (one lane; impl torchrl; out of phase)."""
+    """Lanes whose agents update one after the other (one lane; impl torchrl; seeds not yet level)."""
 
     def __init__(self, lanes: list[_Lane]) -> None:
         self.lanes = lanes
-
-    def act(self, obs: list[torch.Tensor]) -> list[torch.Tensor]:
-        return [lane.tr.agent.act(o, explore=True) for lane, o in zip(self.lanes, obs)]
 
     def update(self, rows: list[torch.Tensor]) -> None:
         for lane, r in zip(self.lanes, rows):
             lane.tr.agent.update(r)
 
-    def policy_of(self, lane: _Lane) -> torch.Tensor:
-        return lane.tr.agent.policy_fingerprint()
-
-    def sync(self) -> None:
-        """The agents are up to date (they are the ones updated)."""
-
 
 class _Stacked:
-    """Fused lanes of one algorithm in phase: one stacked update and one stacked policy evaluation."""
+    """Lanes whose seeds are one fused learner (training.algorithms.fused.stack_seeds): one update."""
 
     def __init__(self, lanes: list[_Lane]) -> None:
-        from training.algorithms.stacked import stack_class
+        from training.algorithms.fused import stack_seeds
 
         self.lanes = lanes
-        agents = [lane.tr.agent for lane in lanes]
-        self.stack = stack_class(agents[0])(agents)
-
-    def act(self, obs: list[torch.Tensor]) -> list[torch.Tensor]:
-        return list(self.stack.act(torch.stack(obs), explore=True).unbind(0))
+        self.learner = stack_seeds([lane.tr.agent for lane in lanes])
 
     def update(self, rows: list[torch.Tensor]) -> None:
-        self.stack.update(torch.stack(rows))
+        self.learner.update(torch.stack(rows))
         for lane, r in zip(self.lanes, rows):
             lane.tr.updates_stacked += r.shape[0]
 
-    def policy_of(self, lane: _Lane) -> torch.Tensor:
-        """The lane's actor as it is in the stack (its agent's copy is stale until a sync)."""
-        return self.stack.policy_fingerprint(self.lanes.index(lane))
 
-    def sync(self) -> None:
-        """Write the stack's state back into each lane's agent (for checkpoints and evaluations)."""
-        self.stack.to_agents()
+class _Updates:
+    """Which lanes update together. The fused lanes become one stack, once, at the first tick where
+    all of them learn with the same number of updates done (seeds started together: their first
+    update; seeds resumed from checkpoints made at different steps: when `_level` has brought them
+    level). Until then, and for any other agent (impl torchrl, a wrapped agent), lane by lane."""
 
+    def __init__(self, lanes: list[_Lane]) -> None:
+        from training.algorithms.fused import stackable
 
-def _stack_key(lane: _Lane) -> tuple | None:
-    """Lanes with equal keys (not None) can share a stacked update: fused agents of one class with
-    the same number of updates done, so that their delayed-actor schedules and Adam step counts
-    agree (seeds started together keep equal counts; seeds resumed from checkpoints made at
-    different steps update one by one until `_level` has brought them level)."""
-    from training.algorithms.stacked import stack_class
+        self.fused = [lane for lane in lanes if stackable(lane.tr.agent)] if len(lanes) > 1 else []
+        self.stack: _Stacked | None = None
 
-    agent = lane.tr.agent
-    if stack_class(agent) is None:
-        return None  # impl torchrl, or a wrapped agent: lane by lane
-    return (type(agent).__name__, agent.n_updates)
-
-
-class _Groups:
-    """The lanes that update this tick, in groups; regrouped (after a sync) when they change."""
-
-    def __init__(self) -> None:
-        self.groups: list[_Separate | _Stacked] = []
-        self._members: tuple = ()
-
-    def of(self, lanes: list[_Lane]) -> list[_Separate | _Stacked]:
-        members = tuple(id(lane) for lane in lanes)
-        if members != self._members:
-            self.sync()  # each lane's agent is its truth again while the lanes are regrouped
-            self.groups = _group(lanes)
-            self._members = members
-        return self.groups
-
-    def sync(self) -> None:
-        for group in self.groups:
-            group.sync()
-
-    def drop(self) -> None:
-        self.sync()
-        self.groups, self._members = [], ()
-
-
-def _group(lanes: list[_Lane]) -> list[_Separate | _Stacked]:
-    if len(lanes) == 1:
-        return [_Separate(lanes)]
-    by_key: dict[tuple, list[_Lane]] = {}
-    alone: list[_Lane] = []
-    for lane in lanes:
-        key = _stack_key(lane)
-        (alone.append(lane) if key is None else by_key.setdefault(key, []).append(lane))
-    groups: list[_Separate | _Stacked] = [_Stacked(g) if len(g) > 1 else _Separate(g) for g in by_key.values()]
-    if alone:
-        groups.append(_Separate(alone))
-    return groups
+    def groups(self, learners: list[_Lane]) -> list[_Separate | _Stacked]:
+        learning = {id(lane) for lane in learners}
+        if self.stack is None and len(self.fused) > 1 and all(id(lane) in learning for lane in self.fused) \
+                and len({lane.tr.agent.n_updates for lane in self.fused}) == 1:
+            self.stack = _Stacked(self.fused)
+        if self.stack is None:
+            return [_Separate(learners)]
+        stacked = {id(lane) for lane in self.stack.lanes}
+        if not stacked <= learning:
+            raise RuntimeError("a stacked seed's lane skipped a tick its companions learn in: the lanes of a "
+                               "stack step and update together")
+        rest = [lane for lane in learners if id(lane) not in stacked]
+        return [self.stack] + ([_Separate(rest)] if rest else [])
 
 
 # --- the env steps of a tick ------------------------------------------------------------------------------
@@ -255,7 +210,7 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
     rig gave up (a single-seed run on the real rig)."""
     lanes = [_Lane(tr) for tr in trainers]
     bar = _progress(trainers, progress)
-    groups = _Groups()
+    updates = _Updates(lanes)
     overlap = _Overlap(lanes)
     t_start = time.perf_counter()
     for tr in trainers:
@@ -269,11 +224,11 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
             for lane in active:
                 if lane.res is None:
                     _start_episode(lane)
-            _tick(active, groups, overlap)
+            _tick(active, updates, overlap)
             ended = False
             for lane in active:
                 if lane.res is not None and _episode_over(lane):
-                    _end_episode(lane, groups)
+                    _end_episode(lane)
                     ended = True
             if bar is not None:
                 total = sum(tr.counters.total_steps for tr in trainers)
@@ -283,7 +238,6 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
                     bar.bar.set_postfix(_postfix(trainers, total - bar.start, time.perf_counter() - t_start),
                                         refresh=False)
     except _rig_unavailable() as exc:
-        groups.drop()
         if bar is not None:
             bar.bar.close()
         return max(tr._stop_for_rig(exc, None) for tr in trainers)
@@ -295,7 +249,6 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
     finally:
         if bar is not None:
             bar.bar.close()
-    groups.drop()
     train_wall = time.perf_counter() - t_start
     for tr in trainers:
         code = max(code, tr.finish(train_wall))
@@ -323,7 +276,7 @@ def _start_episode(lane: _Lane) -> None:
     tr.buffer.begin_episode()
 
 
-def _tick(active: list[_Lane], groups: _Groups, overlap: _Overlap) -> None:
+def _tick(active: list[_Lane], updates: _Updates, overlap: _Overlap) -> None:
     """One step of every active lane: act, step, store, update."""
     t0 = time.perf_counter()
     learners = []
@@ -333,13 +286,11 @@ def _tick(active: list[_Lane], groups: _Groups, overlap: _Overlap) -> None:
         lane.idx, lane.fault, lane.beside = None, False, False
         if lane.due:
             tr.agent.exploration_std = tr.cfg.exploration_noise_at(tr.counters.total_steps)
+            lane.action = tr.agent.act(lane.td["observation"], explore=True)
             learners.append(lane)
         else:
             lane.action = tr.agent.random_action()
-    update_groups = groups.of(learners) if learners else []
-    for group in update_groups:
-        for lane, a in zip(group.lanes, group.act([lane.td["observation"] for lane in group.lanes])):
-            lane.action = a
+    update_groups = updates.groups(learners) if learners else []
     acting_s = time.perf_counter() - t0
     for lane in active:
         lane.tr.timer.add("acting", acting_s)
@@ -364,20 +315,17 @@ def _tick(active: list[_Lane], groups: _Groups, overlap: _Overlap) -> None:
         for lane in kept:
             lane.tr.timer.add("sampling", t4 - t3)
             lane.tr.timer.add("updates", t5 - t4)
-    _note_best(active, update_groups)
+    _note_best(active)
 
 
-def _note_best(active: list[_Lane], update_groups: list[_Separate | _Stacked]) -> None:
+def _note_best(active: list[_Lane]) -> None:
     """After the tick's updates: a lane whose episode's return so far beats its run's best keeps
     its actor as the run's best policy (training.run.best, the paper's code's `best_` model)."""
-    group_of = {id(lane): group for group in update_groups for lane in group.lanes}
     for lane in active:
         if lane.fault:  # a faulted step is no transition (every active lane has an episode in flight)
             continue
         tr = lane.tr
-        group = group_of.get(id(lane))
-        tr.best.offer(lane.res.ret, tr.counters.total_steps, tr.counters.episodes + 1,
-                      lambda: group.policy_of(lane) if group is not None else tr.agent.policy_fingerprint())
+        tr.best.offer(lane.res.ret, tr.counters.total_steps, tr.counters.episodes + 1, tr.agent.policy_fingerprint)
 
 
 def _store(lane: _Lane) -> None:
@@ -409,8 +357,8 @@ def _episode_over(lane: _Lane) -> bool:
     return over
 
 
-def _end_episode(lane: _Lane, groups: _Groups) -> None:
-    """Log the lane's episode; its evaluation and checkpoint when due (the stack synced first)."""
+def _end_episode(lane: _Lane) -> None:
+    """Log the lane's episode; its evaluation and checkpoint when due."""
     tr, res, c, cfg = lane.tr, lane.res, lane.tr.counters, lane.tr.cfg
     tr.buffer.end_episode()
     tr._episode_steps_in_flight = None
@@ -427,8 +375,6 @@ def _end_episode(lane: _Lane, groups: _Groups) -> None:
         tr.recent.append((res.ret, res.success))
     eval_due = c.episodes % cfg.eval_every_episodes == 0
     ckpt_due = c.episodes % cfg.checkpoint_every_episodes == 0 or c.total_steps >= cfg.total_steps
-    if eval_due or ckpt_due:
-        groups.sync()
     if eval_due:
         tr.evaluate_now()
     if ckpt_due:

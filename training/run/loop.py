@@ -189,7 +189,7 @@ class Trainer:
         self._commit = "unknown"
         self._commits: list[str] = []  # the commit of every session that trained this run, in order
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
-        self.updates_stacked = 0  # this session's gradient updates run in a stack of seeds (training.algorithms.stacked)
+        self.updates_stacked = 0  # this session's gradient updates run in a stack of seeds (training.algorithms.fused.stack_seeds)
         self.poll_log_dir = self.paths.root / "polls"  # --log-polls: one folder per episode
         self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.run.lockstep)
         self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.run.lockstep)
