@@ -38,7 +38,8 @@ import torch
 
 from training.reports.grid import finished_policies, why_skipped
 from training.run.env_factory import default_env_factory
-from training.run.loop import KIND_TEST, Trainer, load_agent_from_run
+from training.run.episodes import KIND_TEST, run_episode
+from training.run.loop import load_agent_from_run
 from twin.observation import JOINT_ANGLE_SCALE_DEG, JOINTS
 from twin.rig import RigConfig
 
@@ -50,7 +51,7 @@ class NoisyPolicy:
     to [-1, 1] (`on="action"`), on the 9 joint angles it reads, sigma in degrees (`on="joints"`),
     or on the 9 goal angles the action sends, sigma in degrees (`on="goals"`; `rig`'s joint limits
     convert degrees to action units, as `twin.episode.action_to_targets_deg` maps them). What
-    `Trainer.run_episode` acts with here; `reseed` before each episode makes a rerun repeat."""
+    `run_episode` acts with here; `reseed` before each episode makes a rerun repeat."""
 
     def __init__(self, agent, sigma: float, on: str = "action", rig: RigConfig | None = None) -> None:
         if on not in NOISE_ON:
@@ -76,25 +77,24 @@ class NoisyPolicy:
 
 
 def noisy_test(run_dir: Path, sigmas: list[float], episodes: int, on: str = "action") -> dict:
-    """The run's final test episodes (`Trainer.run_episode`, as `gripper-twin evaluate` runs them,
-    in the run's own env) for each noise level, the noise on `on` (see NoisyPolicy)."""
+    """The run's final test episodes (training.run.episodes.run_episode, as `gripper-twin evaluate`
+    runs them, in the run's own env) for each noise level, the noise on `on` (see NoisyPolicy)."""
     cfg, agent, _ = load_agent_from_run(run_dir)
-    trainer = Trainer(cfg, run_dir, resume=True, progress=False)
-    trainer.env = default_env_factory(trainer.cfg, None)
+    env = default_env_factory(cfg, None)
     out: dict = {"run": run_dir.name, "algo": cfg.algo, "task": cfg.task, "seed": cfg.seed, "noise_on": on,
                  "by_sigma": {}}
     try:
         for sigma in sigmas:
-            policy = trainer.agent = NoisyPolicy(agent, sigma, on, trainer.env.backend.rig)
+            policy = NoisyPolicy(agent, sigma, on, env.backend.rig)
             results = []
             for k in range(episodes):
                 policy.reseed(hash((cfg.seed, round(sigma * 1e6), k)) % 2**63)
-                results.append(trainer.run_episode(KIND_TEST, k))
+                results.append(run_episode(env, policy, cfg.seed, KIND_TEST, k, cfg.max_episode_steps))
             out["by_sigma"][sigma] = {"success_rate": sum(r.success for r in results) / episodes,
                                       "mean_length": float(np.mean([r.length for r in results])),
                                       "final_error_deg": [r.final_error_deg for r in results]}
     finally:
-        trainer.close()
+        env.close()
     return out
 
 

@@ -60,6 +60,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1500, help="env steps per seed")
     ap.add_argument("--exploration", type=int, default=100, help="random steps per seed (before any update)")
     ap.add_argument("--ks", default="2,5,10", help="lockstep group sizes")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures to this file")
     args = ap.parse_args()
     ks = [int(k) for k in args.ks.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
@@ -84,6 +85,15 @@ def main() -> None:
               f"{5 * 60_000 / rate / 60:6.1f} min")
     print("A group's updates run beside its env steps only where no seed drew the row its step writes; in a "
           "short run's small buffer that is rare for a group, in a 60,000-step run it is ~90 % of the steps.")
+    figures = {name: {"seed_steps_per_s": rate, "seeds": n, "steps_beside_updates": beside}
+               for name, (rate, n, beside) in results.items()}
+    if "lockstep 2" in results:
+        # K = 2 in one process against two single-seed runs one after the other: time for the same seed-steps
+        figures["k2_time_vs_two_single_runs"] = results["single"][0] / results["lockstep 2"][0]
+        print(f"2 seeds in one process take {figures['k2_time_vs_two_single_runs']:.2f}x the time of two "
+              "single-seed runs one after the other")
+    if args.json is not None:
+        args.json.write_text(json.dumps(figures, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -62,6 +62,12 @@ def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str,
             self.inner.update(rows)
 
     class TimedTrainer(Trainer):
+        train_end_time = float("nan")
+
+        def finish(self, train_wall_s: float) -> int:
+            self.train_end_time = time.perf_counter()  # the training loop ends here: the final test, plots and summary follow
+            return super().finish(train_wall_s)
+
         def _build(self, payload) -> None:
             super()._build(payload)
             self.agent = MarksTheFirstUpdate(self.agent, self)

@@ -132,12 +132,12 @@ def test_a_killed_group_resumes_to_the_uninterrupted_outputs(tmp_path: Path) -> 
             self.resets = 0
             return started
 
-        def _reset(self, kind: int, index: int):
+        def begin_training_episode(self):
             if self.resets is not None:
                 self.resets += 1
                 if self.resets == 6:
                     raise Killed
-            return super()._reset(kind, index)
+            return super().begin_training_episode()
 
     victims = [Trainer(lane_cfg(10), tmp_path / "run" / "seed10", progress=False),
                DiesAtItsSixthEpisode(lane_cfg(11), tmp_path / "run" / "seed11", progress=False)]

@@ -24,7 +24,8 @@ from training.reports.grid import GridSpec, find_runs, run_grid, write_report
 from training.run import checkpoint as ckpt
 from training.run import loop as loop_module
 from training.run.lockstep import train
-from training.run.loop import EVAL_COLUMNS, TEST_COLUMNS, TRAIN_COLUMNS, Trainer
+from training.io import TEST_COLUMNS
+from training.run.loop import EVAL_COLUMNS, TRAIN_COLUMNS, Trainer
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -67,18 +68,18 @@ def test_each_algorithm_trains_in_sim_and_writes_every_output(tmp_path: Path, al
 
 
 def test_a_critic_above_the_return_bound_is_flagged(tmp_path: Path, caplog) -> None:
-    trainer = Trainer(sim_cfg("ddpg"), tmp_path / "r", progress=False)
-    trainer.obs_dim = 19
-    trainer.buffer = ReplayBuffer(100, 19, 9, torch.Generator().manual_seed(0))
+    from training.run.summary import critic_check
+
+    buffer = ReplayBuffer(100, 19, 9, torch.Generator().manual_seed(0))
     for _ in range(10):
-        trainer.buffer.add(torch.zeros(19), torch.zeros(9), 0.0, torch.zeros(19), False)
+        buffer.add(torch.zeros(19), torch.zeros(9), 0.0, torch.zeros(19), False)
 
     class Runaway:  # a critic that values every state at 1,757 (DDPG seed 10 on task 90 did)
         def q_of_policy(self, obs: torch.Tensor) -> torch.Tensor:
             return torch.full((obs.shape[0],), 1757.0)
 
-    trainer.agent = Runaway()
-    out = trainer._critic_check()
+    cfg = sim_cfg("ddpg")
+    out = critic_check(Runaway(), buffer, 19, cfg.task_def, cfg.gamma)
     assert out["overestimated"] is True and out["q_max"] == 1757.0 and out["states"] == 10
     assert "has diverged" in caplog.text
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 
 class Timer:
@@ -22,3 +24,23 @@ class Timer:
 
     def as_dict(self) -> dict[str, float]:
         return dict(self.seconds)
+
+
+class Timers:
+    """Several Timers as one: each section's seconds go to every one of them (the lanes of a
+    lockstep tick share its work, so each lane's breakdown is the whole tick's)."""
+
+    def __init__(self, timers: list[Timer]) -> None:
+        self.timers = list(timers)
+
+    def add(self, category: str, seconds: float) -> None:
+        for t in self.timers:
+            t.add(category, seconds)
+
+    @contextmanager
+    def section(self, category: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(category, time.perf_counter() - t0)

@@ -25,7 +25,8 @@ import torch
 from training.config import TEST_POLICIES, TEST_PROTOCOLS
 from training.io import atomic_write_text
 from training.run.env_factory import default_env_factory
-from training.run.loop import KIND_TEST, Trainer, load_agent_from_run, run_test
+from training.run.episodes import KIND_TEST, PollLogs, run_test
+from training.run.loop import load_agent_from_run
 from training.run.run_lock import RunLock
 
 
@@ -129,36 +130,36 @@ def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
     changes["log_polls"] = bool(log_polls)
     eval_cfg = dataclasses.replace(cfg, **changes)
     eval_cfg.validate()
-    trainer = Trainer(eval_cfg, run_dir, resume=True, progress=False)
-    trainer.agent = agent if protocol == "deterministic" else PaperActingPolicy(agent, cfg.algo, eval_cfg.seed)
-    trainer.env = default_env_factory(eval_cfg, None)
+    acting = agent if protocol == "deterministic" else PaperActingPolicy(agent, cfg.algo, eval_cfg.seed)
+    env = default_env_factory(eval_cfg, None)
     n = max(1, steps // eval_cfg.max_episode_steps)
     name = f"evaluate-{eval_cfg.backend}" + (f"-{label}" if label else "")
     name += f"-{eval_cfg.task_def}" if "task_def" in changes else ""
     name += f"-{protocol}" if protocol != "deterministic" else ""
     name += "-best" if policy == "best" else ""
-    trainer.poll_log_dir = run_dir / "polls" / name  # --log-polls
+    polls = PollLogs(run_dir / "polls" / name, eval_cfg.backend, eval_cfg.params) if log_polls else None
     recorder = frames = None
     if video is not None:
         from twin.recording import PollRecorder, VideoWriter
 
         from twin.servo_io import AfterWait
 
-        backend = trainer.env.backend
+        backend = env.backend
         if backend.simulates:
             frames = VideoWriter(video, max_s=video_s)
             film = backend.add_io_wrapper(lambda io: AfterWait(io, lambda _s: frames.tick(backend.sim)))
         else:
             recorder = PollRecorder().attach(backend)
     try:
-        result = run_test(trainer, n, run_dir / f"{name}.csv")
+        result = run_test(env, acting, eval_cfg.seed, n, eval_cfg.max_episode_steps, run_dir / f"{name}.csv",
+                          polls=polls)
     finally:
         if frames is not None:
             backend.remove_io_wrapper(film)
             frames.close()
         if recorder is not None:
             recorder.detach()
-        trainer.close()
+        env.close()
     if recorder is not None:
         from twin.recording import render_recording
 

@@ -12,7 +12,8 @@ meanwhile) and starts its next episode in the next tick. What the lanes share is
 tick: their updates run as one stacked computation where the agents allow it
 (training.algorithms.fused.stack_seeds: the fused TD3 / DDPG / SAC lanes, once their update counts
 agree, are the seeds of one learner; any other agent updates lane by lane), and their envs step in one worker process, beside the updates, while
-the rows those updates read are none that this tick writes (see `_Overlap`). A lane's results do
+the rows those updates read are none that this tick writes (see `_rows_ahead`; the envs are one
+vector env, training.run.vector_env). A lane's results do
 not depend on its companions beyond float rounding: its episodes are seeded from its own seed
 alone, its draws come from its own generators, and stacked updates equal single-seed ones to float
 rounding (tests/test_train_stacked.py, tests/test_train_lockstep.py). One seed is the K = 1 case:
@@ -38,7 +39,11 @@ from typing import Any
 
 import torch
 
-from training.run.loop import EXIT_RIG_UNAVAILABLE, KIND_TRAIN, EpisodeResult, Trainer
+from training.run.episodes import EpisodeResult
+from training.run.loop import EXIT_RIG_UNAVAILABLE, Trainer
+from training.run.vector_env import LaneEnvs
+from training.timing import Timers
+from twin.backend import RigUnavailableError
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +58,6 @@ class _Lane:
     recorder: Any = None  # --log-polls
     action: torch.Tensor | None = None
     idx: torch.Tensor | None = None  # rows drawn ahead for this tick's updates
-    due: bool = False  # this tick's step is followed by updates
     beside: bool = False  # its updates ran while its env stepped
     fault: bool = False
 
@@ -116,131 +120,63 @@ class _Updates:
         return [self.stack] + ([_Separate(rest)] if rest else [])
 
 
-# --- the env steps of a tick ------------------------------------------------------------------------------
-class _Overlap:
-    """Steps the lanes' envs, with the groups' updates beside the steps where that is exact.
-
-    A group's updates run while its lanes' envs step when every lane of it drew rows ahead and
-    none of them drew the row its step will write: then the updates read the same data, in the
-    same order, with the same generators, as when they follow the step. Otherwise they follow it.
-    """
-
-    def __init__(self, lanes: list[_Lane]) -> None:
-        self.worker = getattr(lanes[0].tr.env, "worker", None)  # lanes of one shared EnvProcess
-        self.beside = lanes[0].tr._overlap
-
-    def step(self, stepping: list[_Lane], groups: list[tuple[Any, list[_Lane]]]) -> list[tuple[Any, list[_Lane]]]:
-        """Step every lane in `stepping`; returns the groups whose updates are still to run."""
-        timer0 = stepping[0].tr.timer
-        t0 = timer0.now()
-        ahead, after = [], []
-        for group, lanes in groups:
-            exact = self.beside and all(lane.idx is not None and not bool((lane.idx == lane.tr.buffer.next_row).any())
-                                        for lane in lanes)
-            (ahead if exact else after).append((group, lanes))
-        rows_ahead = [[lane.tr.buffer.gather(lane.idx, lane.tr.cfg.updates_per_step) for lane in lanes]
-                      for _, lanes in ahead]
-        t1 = timer0.now()
-        for lane in stepping:
-            lane.td["action"] = lane.action
-        if not ahead:
-            env_s = self._step_now(stepping)
-            self._account(stepping, sampling=t1 - t0, env=env_s)
-            return after
-        self._send(stepping)
-        for (group, lanes), rows in zip(ahead, rows_ahead):
-            group.update(rows)
-        t2 = timer0.now()
-        env_s = self._recv(stepping)
-        t3 = timer0.now()
-        self._account(stepping, sampling=t1 - t0, env=env_s, updates=t2 - t1, wait=t3 - t2)
-        for _, lanes in ahead:
-            for lane in lanes:
-                lane.beside = True
-                lane.tr.steps_beside_updates += 1
-        return after
-
-    def _send(self, lanes: list[_Lane]) -> None:
-        if self.worker is not None:
-            self.worker.steps_send([(lane.tr.env.k, lane.td) for lane in lanes])
-        else:
-            lanes[0].tr.env.step_send(lanes[0].td)  # one lane with an env process of its own
-
-    def _recv(self, lanes: list[_Lane]) -> float:
-        if self.worker is not None:
-            return sum(self.worker.steps_recv())
-        lane = lanes[0]
-        lane.td = lane.tr.env.step_recv()
-        return lane.tr.env.last_step_s
-
-    def _step_now(self, lanes: list[_Lane]) -> float:
-        t0 = time.perf_counter()
-        if self.worker is not None:
-            self.worker.steps_send([(lane.tr.env.k, lane.td) for lane in lanes])
-            self.worker.steps_recv()
-        else:
-            for lane in lanes:
-                lane.td = lane.tr.env.step(lane.td)
-        return time.perf_counter() - t0
-
-    @staticmethod
-    def _account(lanes: list[_Lane], sampling: float, env: float, updates: float = 0.0, wait: float = 0.0) -> None:
-        """The tick's times, shared: every lane's timer gets the whole tick's figures."""
-        for lane in lanes:
-            t = lane.tr.timer
-            t.add("sampling", sampling)
-            t.add("env", env)
-            if updates:
-                t.add("updates", updates)
-                t.add("env_beside_updates", env)
-                t.add("env_wait", wait)
-
-
 # --- the loop ----------------------------------------------------------------------------------------------
 @dataclass
 class _Progress:
     bar: Any
     shown: int = 0  # steps the bar shows
     start: int = 0  # steps done before this session
+    episodes: int = 0  # episodes when the figures were last shown
 
 
 def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
     """Train every run of `trainers` (built, not finished) to its total steps in lockstep; then
     each run's final test, summary and plot. Returns 0, or EXIT_RIG_UNAVAILABLE from a lane whose
-    rig gave up (a single-seed run on the real rig)."""
+    rig gave up (a single-seed run on the real rig).
+
+    Each tick, every lane with the fewest steps: act -> step (the updates whose rows were drawn
+    ahead run beside the step, where that computes the same: `_rows_ahead`) -> store -> the other
+    updates -> log (the episode's row, its evaluation and checkpoint when due)."""
     lanes = [_Lane(tr) for tr in trainers]
-    bar = _progress(trainers, progress)
+    envs = LaneEnvs([tr.env for tr in trainers], background=trainers[0].overlap)
     updates = _Updates(lanes)
-    overlap = _Overlap(lanes)
-    t_start = time.perf_counter()
     for tr in trainers:
-        tr._session = (tr.counters.total_steps, tr.agent.n_updates, time.perf_counter() - tr.counters.wall_s)
-    code = 0
+        tr.begin_session()
+    bar = _progress(trainers, progress)
+    t_start = time.perf_counter()
     try:
-        while True:
-            active = _level([lane for lane in lanes if not lane.done])
-            if not active:
-                break
+        while active := _level([lane for lane in lanes if not lane.done]):
+            clock = Timers([lane.tr.timer for lane in active])
             for lane in active:
                 if lane.res is None:
                     _start_episode(lane)
-            _tick(active, updates, overlap)
-            ended = False
+            with clock.section("acting"):
+                learners = [lane for lane in active if _act(lane)]
+            groups = updates.groups(learners) if learners else []
+            with clock.section("sampling"):
+                beside = _rows_ahead(groups) if envs.background else []
+            envs.step_async([lane.td for lane in active])
+            with clock.section("updates"):
+                for group, rows in beside:
+                    group.update(rows)
+            for lane, td in zip(active, envs.step_wait()):
+                lane.td = td
+            _account_step(clock, envs, beside)
             for lane in active:
-                if lane.res is not None and _episode_over(lane):
+                _store(lane)
+            for group in groups:
+                if not any(group is g for g, _ in beside):
+                    _update_after(group, clock)
+            _note_best(active)
+            for lane in active:
+                if _episode_over(lane):
                     _end_episode(lane)
-                    ended = True
             if bar is not None:
-                total = sum(tr.counters.total_steps for tr in trainers)
-                bar.bar.update(total - bar.shown)
-                bar.shown = total
-                if ended:
-                    bar.bar.set_postfix(_postfix(trainers, total - bar.start, time.perf_counter() - t_start),
-                                        refresh=False)
-    except _rig_unavailable() as exc:
+                _show(bar, trainers, t_start)
+    except RigUnavailableError as exc:
         if bar is not None:
             bar.bar.close()
-        return max(tr._stop_for_rig(exc, None) for tr in trainers)
+        return max(tr.stop_for_rig(exc) for tr in trainers)
     except KeyboardInterrupt:
         c = trainers[0].counters
         print(f"\nstopped at episode {c.episodes}; `--resume` continues from the last checkpoint "
@@ -250,16 +186,14 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
         if bar is not None:
             bar.bar.close()
     train_wall = time.perf_counter() - t_start
-    for tr in trainers:
-        code = max(code, tr.finish(train_wall))
-    return code
+    return max(tr.finish(train_wall) for tr in trainers)
 
 
 def _level(lanes: list[_Lane]) -> list[_Lane]:
     """The lanes that step this tick: those with the fewest steps. Lanes started together stay
     level (one step each per tick). Lanes resumed from checkpoints made at different steps do not:
     the ones ahead wait until the others have caught up, and from then on the group updates as one
-    stack (`_stack_key`) instead of lane by lane. A lane's run does not depend on when it steps."""
+    stack (`_Updates`) instead of lane by lane. A lane's run does not depend on when it steps."""
     if not lanes:
         return lanes
     fewest = min(lane.tr.counters.total_steps for lane in lanes)
@@ -268,54 +202,81 @@ def _level(lanes: list[_Lane]) -> list[_Lane]:
 
 def _start_episode(lane: _Lane) -> None:
     tr = lane.tr
-    tr._episode_steps_in_flight = tr.counters.total_steps
     t0 = tr.timer.now()
-    lane.td, lane.recorder = tr._reset(KIND_TRAIN, tr.counters.episodes)
+    lane.td, lane.recorder = tr.begin_training_episode()
     tr.timer.add("env", tr.timer.now() - t0)
     lane.res = EpisodeResult()
     tr.buffer.begin_episode()
 
 
-def _tick(active: list[_Lane], updates: _Updates, overlap: _Overlap) -> None:
-    """One step of every active lane: act, step, store, update."""
-    t0 = time.perf_counter()
-    learners = []
-    for lane in active:
-        tr = lane.tr
-        lane.due = tr.counters.total_steps >= tr.cfg.exploration_steps
-        lane.idx, lane.fault, lane.beside = None, False, False
-        if lane.due:
-            tr.agent.exploration_std = tr.cfg.exploration_noise_at(tr.counters.total_steps)
-            lane.action = tr.agent.act(lane.td["observation"], explore=True)
-            learners.append(lane)
-        else:
-            lane.action = tr.agent.random_action()
-    update_groups = updates.groups(learners) if learners else []
-    acting_s = time.perf_counter() - t0
-    for lane in active:
-        lane.tr.timer.add("acting", acting_s)
-        if lane.due and overlap.beside:
+def _act(lane: _Lane) -> bool:
+    """The lane's action for this tick into its env state: a random one during the exploration
+    steps, the policy's with exploration noise after them. True when updates follow the step."""
+    tr = lane.tr
+    lane.idx, lane.fault, lane.beside = None, False, False
+    learning = tr.counters.total_steps >= tr.cfg.exploration_steps
+    if learning:
+        tr.agent.exploration_std = tr.cfg.exploration_noise_at(tr.counters.total_steps)
+        lane.action = tr.agent.act(lane.td["observation"], explore=True)
+    else:
+        lane.action = tr.agent.random_action()
+    lane.td["action"] = lane.action
+    return learning
+
+
+def _rows_ahead(groups: list[_Separate | _Stacked]) -> list[tuple[Any, list[torch.Tensor]]]:
+    """Each learning lane's rows for this tick's updates, drawn before its step (over the buffer
+    and the row the step will write), and the groups whose updates can run beside the step: those
+    none of whose lanes drew that row. Those updates then read the same data, in the same order,
+    with the same generators, as when they follow the step; the other groups' follow it."""
+    beside = []
+    for group in groups:
+        for lane in group.lanes:
             lane.idx = lane.tr.buffer.draw(lane.tr.cfg.updates_per_step * lane.tr.cfg.batch_size, ahead=1)
-    after = overlap.step(active, [(g, g.lanes) for g in update_groups])
-    for lane in active:
-        _store(lane)
-    for group, lanes in after:
-        kept = [lane for lane in lanes if not lane.fault]
-        if not kept:
-            continue
-        if len(kept) != len(lanes):
-            raise RuntimeError("a step faulted in a lockstep group: only backends whose steps cannot fault train "
-                               "several seeds at once")
-        t3 = time.perf_counter()
+        if all(not bool((lane.idx == lane.tr.buffer.next_row).any()) for lane in group.lanes):
+            beside.append((group, [lane.tr.buffer.gather(lane.idx, lane.tr.cfg.updates_per_step) for lane in group.lanes]))
+            for lane in group.lanes:
+                lane.beside = True
+                lane.tr.steps_beside_updates += 1
+    return beside
+
+
+def _account_step(clock: Timers, envs: LaneEnvs, beside: list) -> None:
+    """The step's seconds: all of it "env" when nothing ran beside it; else its seconds in the
+    worker, of which "env_wait" the time waited for it after the updates."""
+    if not beside:
+        clock.add("env", envs.wait_s)
+        return
+    clock.add("env", envs.step_s)
+    clock.add("env_beside_updates", envs.step_s)
+    clock.add("env_wait", envs.wait_s)
+
+
+def _update_after(group: _Separate | _Stacked, clock: Timers) -> None:
+    """A group's updates after the step (its rows drawn ahead, or sampled now): a faulted step is
+    no transition and is followed by none."""
+    kept = [lane for lane in group.lanes if not lane.fault]
+    if not kept:
+        return
+    if len(kept) != len(group.lanes):
+        raise RuntimeError("a step faulted in a lockstep group: only backends whose steps cannot fault train "
+                           "several seeds at once")
+    with clock.section("sampling"):
         rows = [(lane.tr.buffer.gather(lane.idx, lane.tr.cfg.updates_per_step) if lane.idx is not None
                  else lane.tr.buffer.sample(lane.tr.cfg.updates_per_step, lane.tr.cfg.batch_size)) for lane in kept]
-        t4 = time.perf_counter()
+    with clock.section("updates"):
         group.update(rows)
-        t5 = time.perf_counter()
-        for lane in kept:
-            lane.tr.timer.add("sampling", t4 - t3)
-            lane.tr.timer.add("updates", t5 - t4)
-    _note_best(active)
+
+
+def _show(bar: _Progress, trainers: list[Trainer], t_start: float) -> None:
+    """The steps done; the recent episodes' figures whenever an episode has ended."""
+    total = sum(tr.counters.total_steps for tr in trainers)
+    bar.bar.update(total - bar.shown)
+    bar.shown = total
+    episodes = sum(tr.counters.episodes for tr in trainers)
+    if episodes != bar.episodes:
+        bar.episodes = episodes
+        bar.bar.set_postfix(_postfix(trainers, total - bar.start, time.perf_counter() - t_start), refresh=False)
 
 
 def _note_best(active: list[_Lane]) -> None:
@@ -361,12 +322,10 @@ def _end_episode(lane: _Lane) -> None:
     """Log the lane's episode; its evaluation and checkpoint when due."""
     tr, res, c, cfg = lane.tr, lane.res, lane.tr.counters, lane.tr.cfg
     tr.buffer.end_episode()
-    tr._episode_steps_in_flight = None
-    if lane.recorder is not None:
-        tr._save_poll_log(lane.recorder, KIND_TRAIN, c.episodes)
+    tr.end_training_episode(lane.recorder)
     lane.res, lane.recorder = None, None
     c.episodes += 1
-    c.wall_s = time.perf_counter() - tr._session[2]
+    c.wall_s = tr.session_wall_s()
     c.fault_episodes += int(res.fault)
     tr.train_log.append((c.episodes, c.total_steps, f"{res.ret:.6g}", int(res.success), res.length,
                          f"{c.wall_s:.3f}", int(res.fault)))
@@ -382,12 +341,6 @@ def _end_episode(lane: _Lane) -> None:
         tr.save_checkpoint()
 
 
-def _rig_unavailable() -> type[BaseException]:
-    from twin.backend import RigUnavailableError
-
-    return RigUnavailableError
-
-
 def _progress(trainers: list[Trainer], enabled: bool) -> _Progress | None:
     if not enabled:
         return None
@@ -400,7 +353,7 @@ def _progress(trainers: list[Trainer], enabled: bool) -> _Progress | None:
     done = sum(tr.counters.total_steps for tr in trainers)
     bar = tqdm(total=total, initial=done, unit="step", dynamic_ncols=True, mininterval=0.5, smoothing=0.05,
                desc=f"{cfg.algo} {cfg.task} {cfg.backend} {label} {seeds}")
-    return _Progress(bar, shown=done, start=done)
+    return _Progress(bar, shown=done, start=done, episodes=sum(tr.counters.episodes for tr in trainers))
 
 
 def _postfix(trainers: list[Trainer], steps: int, seconds: float) -> dict[str, Any]:
@@ -441,7 +394,7 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
             try:
                 if tr.start():
                     started.append(tr)
-            except _rig_unavailable() as exc:
+            except RigUnavailableError as exc:
                 tr.close()
                 print(f"gripper-twin train: cannot start on the {tr.cfg.backend} backend: {exc}", file=sys.stderr)
                 return EXIT_RIG_UNAVAILABLE

@@ -20,28 +20,21 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import platform
-import subprocess
 import sys
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from training.algorithms.agents import Agent, make_agent
 from training.algorithms.replay import ReplayBuffer
 from training.config import TrainConfig, available_cores
-from training.versions import lock_differences, package_versions
 from training.io import (
     EVAL_COLUMNS,
-    TEST_COLUMNS,
-    TEST_STEP_COLUMNS,
     TRAIN_COLUMNS,
     CsvLog,
     atomic_write_text,
@@ -50,56 +43,23 @@ from training.io import (
 )
 from training.run import checkpoint as ckpt
 from training.run.best import BestPolicy
+from training.run.episodes import (  # noqa: F401 - EpisodeResult, episode_seed: the loop's names for them
+    KIND_EVAL, KIND_TEST, KIND_TRAIN, EpisodeResult, PollLogs, episode_seed, run_episode, run_test, start_episode,
+)
 from training.run.run_lock import RunLock
+from training.run.summary import git_commit, run_summary
 from training.run.env_factory import default_env_factory
 from training.timing import Timer
-from twin.units import angular_distance_deg
+from twin.backend import RigUnavailableError
 
 log = logging.getLogger(__name__)
 
 
-KIND_TRAIN, KIND_EVAL, KIND_TEST = 0, 1, 2
 EXIT_RIG_UNAVAILABLE = 3
 
 
 class RunExistsError(ValueError):
     """The run folder already holds a run and --resume was not given."""
-
-
-def episode_seed(run_seed: int, kind: int, index: int) -> int:
-    """A 32-bit env seed for episode `index` of `kind` (train / eval / test), independent of history."""
-    return int(np.random.SeedSequence([int(run_seed), kind, int(index)]).generate_state(1)[0])
-
-
-@dataclass
-class EpisodeResult:
-    ret: float = 0.0
-    length: int = 0
-    success: bool = False
-    fault: bool = False
-    final_error_deg: float = float("nan")
-    goal_deg: float = float("nan")
-    # the valve angle at the reset and after each good step, and each step's reward (for rescoring a
-    # test under another task definition: training/reports/rescore.py)
-    valve_deg: list[float] = field(default_factory=list)
-    rewards: list[float] = field(default_factory=list)
-
-    def add_reset(self, td: Any) -> None:
-        if "valve_angle_deg" in td.keys():
-            self.valve_deg.append(float(td["valve_angle_deg"]))
-            self.goal_deg = float(td["goal_angle_deg"])
-
-    def add_step(self, nxt: Any) -> None:
-        """Count one good step of the episode: its reward, success and the valve's distance from
-        the goal after it (twin.units.angular_distance_deg, where the env reports the angles)."""
-        self.length += 1
-        self.ret += float(nxt["reward"])
-        self.success = bool(nxt["success"])
-        self.rewards.append(float(nxt["reward"]))
-        if "valve_angle_deg" in nxt.keys() and "goal_angle_deg" in nxt.keys():
-            self.valve_deg.append(float(nxt["valve_angle_deg"]))
-            self.final_error_deg = float(angular_distance_deg(float(nxt["valve_angle_deg"]),
-                                                              float(nxt["goal_angle_deg"])))
 
 
 @dataclass
@@ -150,17 +110,6 @@ class RunPaths:
         return self.root / "faults.csv"
 
 
-def git_commit(path: Path) -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=path, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=path,
-                               capture_output=True, text=True, timeout=10)
-        commit = out.stdout.strip() or "unknown"
-        return commit + ("-dirty" if dirty.stdout.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def identity_of(cfg: TrainConfig) -> dict[str, Any]:
     return {"algo": cfg.algo, "task": cfg.task, "backend": cfg.backend, "seed": cfg.seed, "impl": cfg.impl,
             "hidden_sizes": list(cfg.hidden_sizes), "buffer_size": cfg.buffer_size}
@@ -184,16 +133,16 @@ class Trainer:
         self.env: Any = None
         self.final: dict[str, Any] | None = None
         self._episode_steps_in_flight: int | None = None  # total steps when the training episode began
-        self._overlap = False  # env steps beside the updates (set in _build, see _make_env)
+        self.overlap = False  # env steps beside the updates (set in _build, see _make_env)
         self.update_threads = self.cfg.num_threads
-        self._commit = "unknown"
-        self._commits: list[str] = []  # the commit of every session that trained this run, in order
+        self.commit = "unknown"
+        self.commits: list[str] = []  # the commit of every session that trained this run, in order
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
         self.updates_stacked = 0  # this session's gradient updates run in a stack of seeds (training.algorithms.fused.stack_seeds)
-        self.poll_log_dir = self.paths.root / "polls"  # --log-polls: one folder per episode
+        self.polls = PollLogs(self.paths.root / "polls", self.cfg.backend, self.cfg.params) if self.cfg.log_polls else None
         self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.run.lockstep)
         self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.run.lockstep)
-        self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin
+        self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin (begin_session)
         self.best = BestPolicy()  # the paper's code's `best_` model (training.run.best)
         self._lock: RunLock | None = None  # held from start() to close(): one writer per run folder
 
@@ -246,7 +195,7 @@ class Trainer:
     def _build(self, payload: dict[str, Any] | None) -> None:
         cfg = self.cfg
         torch.manual_seed(cfg.seed)  # initial weights (and TorchRL's own draws for impl=torchrl)
-        self.env, self._overlap = self._make_env()
+        self.env, self.overlap = self._make_env()
         self.update_threads = self._update_threads()
         torch.set_num_threads(self.update_threads)
         obs_dim = int(self.env.observation_spec["observation"].shape[-1])
@@ -286,7 +235,7 @@ class Trainer:
 
     def _update_threads(self) -> int:
         """Torch threads for the updates: num_threads, less the core the env worker steps on."""
-        if not self._overlap:
+        if not self.overlap:
             return self.cfg.num_threads
         return max(1, min(self.cfg.num_threads, available_cores() - 1))
 
@@ -298,7 +247,7 @@ class Trainer:
         if payload.get("best_policy") is not None:  # checkpoints from before it was kept have none
             self.best.load_state_dict(payload["best_policy"])
         # checkpoints from before the list was kept: the sessions before this one are unknown
-        self._commits = list(payload.get("git_commits", ["unknown (before git_commits were kept)"]))
+        self.commits = list(payload.get("git_commits", ["unknown (before git_commits were kept)"]))
         # rows written after this checkpoint belong to episodes that are re-run now
         self.train_log.truncate_to(self.counters.train_rows)
         self.eval_log.truncate_to(self.counters.eval_rows)
@@ -314,7 +263,7 @@ class Trainer:
             "buffer": self.buffer.state_dict(),
             "rng": {"torch": torch.get_rng_state()},
             "counters": self.counters.as_dict(),
-            "git_commits": list(self._commits),
+            "git_commits": list(self.commits),
             "best_policy": self.best.state_dict(),
         }
 
@@ -324,60 +273,29 @@ class Trainer:
         self.timer.add("checkpoint", time.perf_counter() - t0)
 
     # --- episodes -----------------------------------------------------------------------------
-    def _reset(self, kind: int, index: int) -> tuple[Any, Any]:
-        """Seed and reset the env for episode `index` of `kind`; with --log-polls, the poll log
-        starts between the two: the seed may rebuild the twin (a randomised episode), the homing
-        and valve reset of the reset belong to the episode."""
-        self.env.set_seed(episode_seed(self.cfg.seed, kind, index))
-        recorder = self._start_poll_log()
-        return self.env.reset(), recorder
+    def begin_session(self) -> None:
+        """This session's origin: its steps, updates and wall-clock time start here (summary.json)."""
+        self._session = (self.counters.total_steps, self.agent.n_updates, time.perf_counter() - self.counters.wall_s)
+
+    def session_wall_s(self) -> float:
+        """The run's wall-clock seconds so far, over every session."""
+        return time.perf_counter() - self._session[2]
+
+    def begin_training_episode(self) -> tuple[Any, Any]:
+        """Seed and reset the env for the next training episode: (env state, poll recorder or None).
+        A rig that gives up during it rolls the episode back to here (`stop_for_rig`)."""
+        self._episode_steps_in_flight = self.counters.total_steps
+        return start_episode(self.env, episode_seed(self.cfg.seed, KIND_TRAIN, self.counters.episodes), self.polls)
+
+    def end_training_episode(self, recorder: Any) -> None:
+        self._episode_steps_in_flight = None
+        if recorder is not None:
+            self.polls.save(self.env, recorder, KIND_TRAIN, self.counters.episodes)
 
     def run_episode(self, kind: int, index: int, explore: bool = False) -> EpisodeResult:
-        """One episode without learning (an evaluation or a test): act, step, until it ends. The
-        training episodes are training.run.lockstep's, which steps every seed of a run together."""
-        cfg, agent, timer = self.cfg, self.agent, self.timer
-        res = EpisodeResult()
-        t0 = timer.now()
-        td, recorder = self._reset(kind, index)
-        res.add_reset(td)
-        timer.add("env", timer.now() - t0)
-        for _ in range(cfg.max_episode_steps):
-            t0 = timer.now()
-            td["action"] = agent.act(td["observation"], explore=explore)
-            t1 = timer.now()
-            timer.add("acting", t1 - t0)
-            td = self.env.step(td)
-            timer.add("env", timer.now() - t1)
-            nxt = td["next"]
-            if bool(nxt["fault"]):
-                res.fault = True  # the step is no transition; the episode ends, flagged
-                break
-            res.add_step(nxt)
-            if bool(nxt["done"]):
-                break
-            td = nxt
-        if recorder is not None:
-            self._save_poll_log(recorder, kind, index)
-        return res
-
-    def _start_poll_log(self) -> Any:
-        """--log-polls: a PollRecorder on the env's backend for this episode (None otherwise)."""
-        backend = getattr(self.env, "backend", None)
-        if not self.cfg.log_polls or backend is None:
-            return None
-        from twin.recording import PollRecorder
-
-        # only what the episode reads anyway: no extra valve or load reads on the rig's bus
-        return PollRecorder(read_valve_each_poll=False, read_loads=False).attach(backend)
-
-    def _save_poll_log(self, recorder: Any, kind: int, index: int) -> None:
-        from twin.recording import recording_meta
-
-        recorder.detach()
-        backend = self.env.backend
-        name = f"{('train', 'eval', 'test')[kind]}-{index:06d}"
-        meta = recording_meta(backend, self.cfg.backend, "episode", self.cfg.params)
-        recorder.recording(meta).save(self.poll_log_dir / name)
+        """One episode of this run without learning (training.run.episodes.run_episode)."""
+        return run_episode(self.env, self.agent, self.cfg.seed, kind, index, self.cfg.max_episode_steps,
+                           explore=explore, timer=self.timer, polls=self.polls)
 
     def evaluate_now(self) -> None:
         """The paper's periodic evaluation: frozen deterministic policy, `eval_episodes` episodes."""
@@ -392,17 +310,19 @@ class Trainer:
         self.timer.add("evaluation", time.perf_counter() - t0)
 
     def final_test(self) -> dict[str, Any]:
-        n = max(1, self.cfg.final_test_steps // self.cfg.max_episode_steps) if self.cfg.final_test_steps else 0
-        return run_test(self, n, self.paths.test_csv)
+        cfg = self.cfg
+        n = max(1, cfg.final_test_steps // cfg.max_episode_steps) if cfg.final_test_steps else 0
+        return run_test(self.env, self.agent, cfg.seed, n, cfg.max_episode_steps, self.paths.test_csv,
+                        timer=self.timer, polls=self.polls)
 
     # --- the run ------------------------------------------------------------------------------
     def start(self) -> bool:
         """Resume checks and set-up; False (and closed) when the run has finished already."""
         payload = self._prepare_dir()
-        self._commit = git_commit(Path(__file__).resolve().parent.parent)  # the code that runs, not the code at the end
+        self.commit = git_commit(Path(__file__).resolve().parent.parent)  # the code that runs, not the code at the end
         self._build(payload)
-        if not self._commits or self._commits[-1] != self._commit:
-            self._commits.append(self._commit)
+        if not self.commits or self.commits[-1] != self.commit:
+            self.commits.append(self.commit)
         cfg, c = self.cfg, self.counters
         if c.training_done and c.total_steps >= cfg.total_steps and self.paths.summary.exists():
             log.info("%s has finished already (%d steps); nothing to do", self.paths.root, c.total_steps)
@@ -417,8 +337,8 @@ class Trainer:
         steps_done, updates_done = c.total_steps - steps0, self.agent.n_updates - updates0
         try:
             self.final = self.final_test()
-        except _rig_unavailable() as exc:
-            return self._stop_for_rig(exc, None)
+        except RigUnavailableError as exc:
+            return self.stop_for_rig(exc)
         c.wall_s = time.perf_counter() - wall0
         self._write_summary(train_wall_s, steps_done, updates_done)
         from training.run.curves import plot_run
@@ -427,10 +347,8 @@ class Trainer:
         self.close()
         return 0
 
-    def _stop_for_rig(self, exc: BaseException, bar: Any) -> int:
+    def stop_for_rig(self, exc: BaseException) -> int:
         """The rig cannot go on: drop the episode in flight, save, and stop with a clear message."""
-        if bar is not None:
-            bar.close()
         if self._episode_steps_in_flight is not None:
             self.buffer.rollback_episode()
             self.counters.total_steps = self._episode_steps_in_flight
@@ -445,68 +363,8 @@ class Trainer:
         return EXIT_RIG_UNAVAILABLE
 
     def _write_summary(self, train_wall_s: float, steps: int, updates: int) -> None:
-        from training.paper import paper_success
-
-        cfg, c = self.cfg, self.counters
-        breakdown = {**self.timer.as_dict(), **{f"update_{k}": v for k, v in self.agent.timer.as_dict().items()}}
-        summary = {
-            "algo": cfg.algo, "task": cfg.task, "backend": cfg.backend, "seed": cfg.seed, "impl": cfg.impl,
-            "final_success_rate": self.final["success_rate"] if self.final else None,
-            "final_test": self.final,
-            "paper_real_rig_success_rate": paper_success(cfg.algo, cfg.task),
-            "total_steps": c.total_steps, "episodes": c.episodes, "evaluations": c.evals,
-            "fault_episodes": c.fault_episodes, "gradient_updates": self.agent.n_updates,
-            "wall_s": round(c.wall_s, 3),
-            "this_session": {
-                "train_wall_s": round(train_wall_s, 3), "env_steps": steps, "gradient_updates": updates,
-                "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
-                "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
-                "time_breakdown_s": {k: round(v, 3) for k, v in sorted(breakdown.items())},
-                "num_threads": cfg.num_threads,
-                "update_threads": self.update_threads,
-                "env_beside_updates": self._overlap,
-                "steps_beside_updates": self.steps_beside_updates,
-                "updates_stacked": self.updates_stacked,
-                "seeds_in_lockstep": self.group_seeds or [self.cfg.seed],
-            },
-            "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
-            "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
-            "best_policy": self.best.summary(),
-            "critic": self._critic_check(),
-            "rig_health": self._rig_health(),
-            "versions": package_versions(),
-            "versions_vs_lock": lock_differences(),  # the tested set (requirements.lock) and what differs
-            "git_commit": self._commit,  # this session's code
-            "git_commits": list(self._commits),  # every session's, in order: a resumed run may span several
-            "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
-        }
+        summary = run_summary(self, train_wall_s, steps, updates)
         atomic_write_text(self.paths.summary, json.dumps(summary, indent=2) + "\n")
-
-    def _critic_check(self) -> dict[str, Any] | None:
-        """The final critic's Q1(s, pi(s)) over (up to 4096, evenly spaced) replay states, against
-        the most any return can be (TaskDefinition.value_upper_bound); a warning when it is above.
-        None where the agent has no such method (impl torchrl)."""
-        from twin.task_def import get_task_def
-
-        q_fn = getattr(self.agent, "q_of_policy", None)
-        if q_fn is None or len(self.buffer) == 0:
-            return None
-        rows = self.buffer.rows()
-        rows = rows[torch.linspace(0, len(rows) - 1, min(len(rows), 4096)).long()]  # no draw from any generator
-        q = q_fn(rows[:, : self.obs_dim])
-        bound = get_task_def(self.cfg.task_def).value_upper_bound(self.cfg.gamma)
-        out = {"q_mean": round(float(q.mean()), 3), "q_min": round(float(q.min()), 3),
-               "q_max": round(float(q.max()), 3), "q_upper_bound": round(bound, 3),
-               "states": int(q.numel()), "overestimated": bool(float(q.max()) > bound)}
-        if out["overestimated"]:
-            log.warning("the critic values some states at %.0f, above the %.0f that any return can reach: it has "
-                        "diverged (summary.json: critic)", out["q_max"], bound)
-        return out
-
-    def _rig_health(self) -> dict[str, Any]:
-        """The backend's counts of retried packets, faults and recoveries this session ({} in sim)."""
-        backend = getattr(self.env, "backend", None)
-        return backend.health() if backend is not None else {}
 
     def close(self) -> None:
         if self._lock is not None:
@@ -521,42 +379,6 @@ class Trainer:
             except Exception:  # noqa: BLE001 - closing twice or a dead rig must not hide the result
                 pass
             self.env = None
-
-
-def run_test(trainer: Trainer, n_episodes: int, csv_path: Path) -> dict[str, Any]:
-    """Final test: `n_episodes` episodes with the deterministic policy, written to `csv_path`."""
-    if n_episodes == 0:
-        return {"episodes": 0, "success_rate": None}
-    steps_path = csv_path.with_name(csv_path.stem + "_steps.csv")
-    for path in (csv_path, steps_path):
-        if path.exists():
-            path.unlink()
-    results = []
-    with CsvLog(csv_path, TEST_COLUMNS) as out, CsvLog(steps_path, TEST_STEP_COLUMNS) as per_step:
-        for k in range(n_episodes):
-            res = trainer.run_episode(KIND_TEST, k)
-            results.append(res)
-            out.append((k, f"{res.ret:.6g}", int(res.success), res.length, int(res.fault), f"{res.final_error_deg:.3f}"))
-            for step, valve in enumerate(res.valve_deg):  # step 0: the reading after the reset
-                reward = f"{res.rewards[step - 1]:.6g}" if step else ""
-                per_step.append((k, step, f"{valve:.4f}", f"{res.goal_deg:.4f}", reward))
-    valid = [r for r in results if not r.fault]
-    rate = sum(r.success for r in valid) / len(valid) if valid else None
-    return {
-        "episodes": n_episodes,
-        "steps": sum(r.length for r in results),
-        "fault_episodes": n_episodes - len(valid),
-        "successes": sum(r.success for r in valid),
-        "success_rate": rate,
-        "mean_return": float(np.mean([r.ret for r in valid])) if valid else None,
-        "mean_reward_per_step": float(np.mean([r.ret / r.length for r in valid if r.length])) if valid else None,
-    }
-
-
-def _rig_unavailable() -> type[BaseException]:
-    from twin.backend import RigUnavailableError
-
-    return RigUnavailableError
 
 
 def load_agent_from_run(run_dir: Path, newest_only: bool = False) -> tuple[TrainConfig, Agent, dict[str, Any]]:
@@ -579,4 +401,4 @@ def payload_agent(cfg: TrainConfig, payload: dict[str, Any]) -> Agent:
     return agent
 
 
-__all__ = ["Trainer", "episode_seed", "run_test", "load_agent_from_run", "TRAIN_COLUMNS", "EVAL_COLUMNS"]
+__all__ = ["Trainer", "load_agent_from_run", "TRAIN_COLUMNS", "EVAL_COLUMNS"]

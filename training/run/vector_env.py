@@ -1,0 +1,58 @@
+"""The K lanes' envs of a training run as one vector env: `step_async` / `step_wait`.
+
+As Gymnasium's `AsyncVectorEnv`: where the envs step in a worker process (sim,
+training.run.env_worker), `step_async` sends the actions and returns at once, the caller's work
+(the updates) runs while the envs step, and `step_wait` collects the results. Where they step in
+this process (the real rig, whose steps can fault; `--log-polls`; `--no-overlap`), `step_wait`
+steps them one after the other and nothing runs beside them.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from training.run.env_worker import EnvProcess, LaneEnv
+
+
+class LaneEnvs:
+    """The envs of the lanes, in lane order. `background`: the steps run beside the caller."""
+
+    def __init__(self, envs: list[Any], background: bool) -> None:
+        self.envs = list(envs)
+        self.worker = self.envs[0].worker if isinstance(self.envs[0], LaneEnv) else None
+        self.background = bool(background) and (self.worker is not None or
+                                                (len(self.envs) == 1 and isinstance(self.envs[0], EnvProcess)))
+        self._tds: list[Any] | None = None
+        self.step_s = 0.0  # the last step's env seconds (in the worker, or here)
+        self.wait_s = 0.0  # of which the caller waited for in step_wait
+
+    def step_async(self, tds: list[Any]) -> None:
+        """Start a step of every env k with tds[k]["action"]."""
+        if self._tds is not None:
+            raise RuntimeError("steps are in flight already: step_wait() for them first")
+        self._tds = list(tds)
+        if not self.background:
+            return
+        if self.worker is not None:
+            self.worker.steps_send([(env.k, td) for env, td in zip(self.envs, tds)])
+        else:
+            self.envs[0].step_send(tds[0])
+
+    def step_wait(self) -> list[Any]:
+        """The stepped env states (each with its "next" entry), in lane order."""
+        tds, self._tds = self._tds, None
+        if tds is None:
+            raise RuntimeError("no steps in flight: step_async() first")
+        t0 = time.perf_counter()
+        if not self.background:
+            out = [env.step(td) for env, td in zip(self.envs, tds)]
+            self.step_s = self.wait_s = time.perf_counter() - t0
+            return out
+        if self.worker is not None:
+            self.step_s = sum(self.worker.steps_recv())
+        else:
+            tds = [self.envs[0].step_recv()]
+            self.step_s = self.envs[0].last_step_s
+        self.wait_s = time.perf_counter() - t0
+        return tds
