@@ -122,25 +122,20 @@ def test_a_killed_group_resumes_to_the_uninterrupted_outputs(tmp_path: Path) -> 
     seeds = (10, 11)
     ref = [Trainer(lane_cfg(s), tmp_path / "ref" / f"seed{s}", progress=False) for s in seeds]
     assert run_seeds(ref, progress=False) == 0
-    class DiesAtItsSixthEpisode(Trainer):
-        """Seed 11's 6th episode after the start: after its checkpoint at episode 4, mid-run for both."""
+    class DiesAtItsSecondEvaluation(Trainer):
+        """Seed 11 dies in its evaluation after episode 4, before that episode's checkpoint: seed 10,
+        a step of the tick ahead, has checkpointed episode 4, seed 11 only episode 2."""
 
-        resets = None  # counted from start() on
+        evaluations = 0
 
-        def start(self) -> bool:
-            started = super().start()
-            self.resets = 0
-            return started
-
-        def begin_training_episode(self):
-            if self.resets is not None:
-                self.resets += 1
-                if self.resets == 6:
-                    raise Killed
-            return super().begin_training_episode()
+        def evaluate_now(self) -> None:
+            self.evaluations += 1
+            if self.evaluations == 2:
+                raise Killed
+            super().evaluate_now()
 
     victims = [Trainer(lane_cfg(10), tmp_path / "run" / "seed10", progress=False),
-               DiesAtItsSixthEpisode(lane_cfg(11), tmp_path / "run" / "seed11", progress=False)]
+               DiesAtItsSecondEvaluation(lane_cfg(11), tmp_path / "run" / "seed11", progress=False)]
     with pytest.raises(Killed):
         run_seeds(victims, progress=False)
     at_kill = [ckpt.load(tmp_path / "run" / f"seed{s}", {})[0]["counters"] for s in seeds]

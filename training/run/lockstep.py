@@ -53,6 +53,7 @@ class _Lane:
     """The per-tick state of one seed's training episode."""
 
     tr: Trainer
+    k: int  # its env's index in the lanes' vector env
     td: Any = None  # the env state the next action is for
     res: EpisodeResult | None = None  # the episode in flight (None: start one)
     recorder: Any = None  # --log-polls
@@ -137,7 +138,7 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
     Each tick, every lane with the fewest steps: act -> step (the updates whose rows were drawn
     ahead run beside the step, where that computes the same: `_rows_ahead`) -> store -> the other
     updates -> log (the episode's row, its evaluation and checkpoint when due)."""
-    lanes = [_Lane(tr) for tr in trainers]
+    lanes = [_Lane(tr, k) for k, tr in enumerate(trainers)]
     envs = LaneEnvs([tr.env for tr in trainers], background=trainers[0].overlap)
     updates = _Updates(lanes)
     for tr in trainers:
@@ -155,7 +156,7 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
             groups = updates.groups(learners) if learners else []
             with clock.section("sampling"):
                 beside = _rows_ahead(groups) if envs.background else []
-            envs.step_async([lane.td for lane in active])
+            envs.step_async([(lane.k, lane.td) for lane in active])
             with clock.section("updates"):
                 for group, rows in beside:
                     group.update(rows)

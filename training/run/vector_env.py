@@ -27,28 +27,30 @@ class LaneEnvs:
         self.step_s = 0.0  # the last step's env seconds (in the worker, or here)
         self.wait_s = 0.0  # of which the caller waited for in step_wait
 
-    def step_async(self, tds: list[Any]) -> None:
-        """Start a step of every env k with tds[k]["action"]."""
+    def step_async(self, steps: list[tuple[int, Any]]) -> None:
+        """Start a step of env k with td["action"] for each (k, td) of `steps` (the lanes that
+        step this tick; the others wait)."""
         if self._tds is not None:
             raise RuntimeError("steps are in flight already: step_wait() for them first")
-        self._tds = list(tds)
+        self._tds = list(steps)
         if not self.background:
             return
         if self.worker is not None:
-            self.worker.steps_send([(env.k, td) for env, td in zip(self.envs, tds)])
+            self.worker.steps_send([(self.envs[k].k, td) for k, td in steps])
         else:
-            self.envs[0].step_send(tds[0])
+            self.envs[0].step_send(steps[0][1])
 
     def step_wait(self) -> list[Any]:
-        """The stepped env states (each with its "next" entry), in lane order."""
-        tds, self._tds = self._tds, None
-        if tds is None:
+        """The stepped env states (each with its "next" entry), in the order of `step_async`."""
+        steps, self._tds = self._tds, None
+        if steps is None:
             raise RuntimeError("no steps in flight: step_async() first")
         t0 = time.perf_counter()
         if not self.background:
-            out = [env.step(td) for env, td in zip(self.envs, tds)]
+            out = [self.envs[k].step(td) for k, td in steps]
             self.step_s = self.wait_s = time.perf_counter() - t0
             return out
+        tds = [td for _, td in steps]
         if self.worker is not None:
             self.step_s = sum(self.worker.steps_recv())
         else:
