@@ -8,7 +8,6 @@ from the stack, not from its agent's stale copy), and through `gripper-twin eval
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from pathlib import Path
@@ -77,7 +76,7 @@ def test_a_run_keeps_the_actor_of_its_best_running_return(tmp_path: Path) -> Non
     assert (best["steps"], best["episode"]) == (steps, episode)
     assert best["return"] == pytest.approx(ret, abs=1e-4)  # the buffer stores rewards in float32
     # the actor it kept is the one right after that step's updates: a run stopped at that step ends with it
-    short = Trainer(dataclasses.replace(cfg, total_steps=steps), tmp_path / "short", progress=False,
+    short = Trainer(cfg.replace(total_steps=steps), tmp_path / "short", progress=False,
                     env_factory=toy_factory())
     assert train(short) == 0
     assert torch.equal(best["policy"], short.agent.policy_fingerprint())
@@ -91,7 +90,7 @@ def test_a_lane_of_a_stack_keeps_its_actor_from_the_stack() -> None:
     lanes = []
     for seed in (3, 4):
         torch.manual_seed(seed)
-        agent = make_agent(dataclasses.replace(cfg, seed=seed), OBS, ACT, torch.Generator().manual_seed(seed))
+        agent = make_agent(cfg.replace(seed=seed), OBS, ACT, torch.Generator().manual_seed(seed))
         tr = SimpleNamespace(agent=agent, best=BestPolicy(), counters=SimpleNamespace(total_steps=100, episodes=4),
                              updates_stacked=0)
         res = EpisodeResult(ret=2.5 + seed, length=7)
@@ -141,7 +140,7 @@ def test_a_loaded_policy_acts_as_the_one_it_came_from(impl: str, algo: str) -> N
     agents = []
     for seed in (1, 2):
         torch.manual_seed(seed)
-        agents.append(make_agent(dataclasses.replace(cfg, seed=seed), OBS, ACT))
+        agents.append(make_agent(cfg.replace(seed=seed), OBS, ACT))
     obs = torch.randn(5, OBS, generator=torch.Generator().manual_seed(0))
     assert not torch.equal(agents[0].policy(obs), agents[1].policy(obs))
     agents[1].load_policy(agents[0].policy_fingerprint())

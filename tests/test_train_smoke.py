@@ -3,7 +3,6 @@ the command line; a killed-then-resumed sim run equals an uninterrupted one; gri
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import signal
@@ -178,7 +177,7 @@ def test_env_beside_the_updates_computes_what_the_serial_loop_does(tmp_path: Pat
                   num_threads=1)
     runs = {}
     for name, overlap in (("serial", False), ("beside", True)):
-        tr = Trainer(dataclasses.replace(cfg, overlap_env=overlap), tmp_path / name, progress=False)
+        tr = Trainer(cfg.replace(overlap_env=overlap), tmp_path / name, progress=False)
         assert train(tr) == 0
         runs[name] = tmp_path / name
     for name in ("train.csv", "eval.csv", "final_test.csv"):

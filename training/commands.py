@@ -288,8 +288,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def _train_seeds(args: argparse.Namespace) -> int:
     """`train --seeds`: the seeds in lockstep (training.run.lockstep), a run folder each."""
-    import dataclasses
-
     from training.reports.grid import run_name
     from training.run.lockstep import run_seeds
     from training.run.loop import Trainer
@@ -298,7 +296,7 @@ def _train_seeds(args: argparse.Namespace) -> int:
     root = args.run_dir or Path("runs")
     trainers = []
     for seed in args.seeds:
-        cfg = dataclasses.replace(base, seed=seed)
+        cfg = base.replace(seed=seed)
         trainers.append(Trainer(cfg, root / run_name(cfg.algo, cfg.task, seed), resume=args.resume,
                                 progress=False))
     print(f"training {base.algo.upper()} on task {base.task} ({base.backend}), {base.total_steps} steps, "

@@ -14,14 +14,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import tomllib
 import types
 import typing
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+
+from pydantic import ConfigDict, Field, ValidationError
+from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 from twin.episode import DEFAULT_MAX_EPISODE_STEPS
 from twin.task_def import DEFAULT_TASK_DEF, get_task_def, legacy_task_def
@@ -175,68 +177,175 @@ SOURCES: dict[str, str] = {
 }
 
 
-@dataclass
-class TrainConfig:
-    """Every setting of one training run. `resolved()` fills the per-algorithm defaults."""
+# --- the settings, in four sections --------------------------------------------------------------------
+# Each section is a pydantic dataclass: types and ranges are checked from its annotations when a
+# config is built (strict: "300" is no whole number, 1 no boolean; floats finite). What needs
+# several fields or a registry (a task's name, a profile, the learner's combinations) is `validate`'s.
+_STRICT = ConfigDict(strict=True, allow_inf_nan=False, extra="forbid")
+Count = Annotated[int, Field(ge=1)]
+Amount = Annotated[int, Field(ge=0)]
+Rate = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
 
-    algo: str = "td3"
+
+@pydantic_dataclass(config=_STRICT)
+class EnvConfig:
+    """What the agent acts in: the task, the backend and its twin, the task definition. Identity."""
+
     task: str = "90"
     backend: str = "sim"
-    seed: int = 10
-    total_steps: int = 60_000
-    exploration_steps: int = 1_000
-    max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS  # the paper's 50, defined once in twin
+    max_episode_steps: Count = DEFAULT_MAX_EPISODE_STEPS  # the paper's 50, defined once in twin
     task_def: str = DEFAULT_TASK_DEF  # twin.task_def.TASK_DEFINITIONS: reward, success test, step rule
-    actor_lr: float = 1e-4
-    critic_lr: float = 1e-3
-    batch_size: int = 32
-    buffer_size: int = 1_000_000
-    updates_per_step: int = 7
-    eval_every_episodes: int = 10
-    eval_episodes: int = 1
-    final_test_steps: int = 1_000
-    hidden_sizes: tuple[int, ...] = (256, 256)
-    gamma: float = 0.99
-    tau: float = 0.005
+    # A parameter overlay of the twin (twin.sim.overlay; {} = the nominal twin), for sim backends.
+    params: dict[str, Any] = field(default_factory=dict)
+    # Domain randomisation per episode (twin.sim.randomize; {} = none), for sim backends.
+    randomize: dict[str, Any] = field(default_factory=dict)
+
+
+@pydantic_dataclass(config=_STRICT)
+class AlgorithmConfig:
+    """The learner: algorithm, networks, hyperparameters, update path. Identity."""
+
+    algo: str = "td3"
+    actor_lr: Rate = 1e-4
+    critic_lr: Rate = 1e-3
+    batch_size: Count = 32
+    buffer_size: Count = 1_000_000
+    updates_per_step: Count = 7
+    hidden_sizes: Annotated[tuple[Count, ...], Field(min_length=1, strict=False)] = (256, 256)
+    gamma: Annotated[float, Field(ge=0, le=1)] = 0.99
+    tau: Annotated[float, Field(gt=0, le=1)] = 0.005
     critic_loss: str = "l2"
-    exploration_noise: float | None = None
+    exploration_noise: NonNegative | None = None
     # The exploration noise's std on the n-th learning step (n = 1 on the first after the random
     # steps): max(exploration_noise_min, exploration_noise * exploration_noise_decay ** n).
-    exploration_noise_decay: float = 1.0
-    exploration_noise_min: float = 0.0
-    policy_noise: float | None = None
-    noise_clip: float | None = None
-    policy_delay: int | None = None
+    exploration_noise_decay: Annotated[float, Field(gt=0, le=1)] = 1.0
+    exploration_noise_min: NonNegative = 0.0
+    policy_noise: NonNegative | None = None
+    noise_clip: NonNegative | None = None
+    policy_delay: Count | None = None
     target_actor: bool | None = None
-    alpha_init: float | None = None
-    alpha_lr: float | None = None
+    alpha_init: Rate | None = None
+    alpha_lr: Rate | None = None
     target_entropy: float | None = None
     sac_scale_mapping: str = "biased_softplus_1.0"
-    sac_scale_lb: float = 1e-4
+    sac_scale_lb: Rate = 1e-4
     profile: str = "standard"  # PROFILES: what from_dict fills in beneath the given settings
     network: str = "mlp"  # training.algorithms.networks.NETWORKS
     weight_init: str = "torch"
     td3_actor_loss: str = "q1"
     sac_update: str = "joint"
     impl: str = "fused"
-    num_threads: int = field(default_factory=default_num_threads)
+
+
+@pydantic_dataclass(config=_STRICT)
+class ScheduleConfig:
+    """How long and what when: the seed, the steps, evaluations, the final test, checkpoints.
+    Identity, but for total_steps, which a resumed run may raise to extend it."""
+
+    seed: Amount = 10
+    total_steps: Count = 60_000
+    exploration_steps: Amount = 1_000
+    eval_every_episodes: Count = 10
+    eval_episodes: Amount = 1
+    final_test_steps: Amount = 1_000
+    checkpoint_every_episodes: Count = 5
+    rolling_window_episodes: Count = 20
+
+
+@pydantic_dataclass(config=_STRICT)
+class MachineConfig:
+    """Where and how it runs, which computes the same: threads, the env beside the updates, poll
+    logs, the backend's port. May change when a run is resumed."""
+
+    num_threads: Count = field(default_factory=default_num_threads)
     overlap_env: bool = True
     log_polls: bool = False  # write every episode's poll log (twin.recording) under <run>/polls/
-    checkpoint_every_episodes: int = 5
-    rolling_window_episodes: int = 20
     backend_options: dict[str, Any] = field(default_factory=dict)
-    # A parameter overlay of the twin (twin.sim.overlay; {} = the nominal twin), for sim backends.
-    params: dict[str, Any] = field(default_factory=dict)
-    # Domain randomisation per episode (twin.sim.randomize; {} = none), for sim backends.
-    randomize: dict[str, Any] = field(default_factory=dict)
+
+
+SECTIONS: dict[str, type] = {"env": EnvConfig, "algorithm": AlgorithmConfig, "schedule": ScheduleConfig,
+                             "machine": MachineConfig}
+IDENTITY_SECTIONS = ("env", "algorithm", "schedule")
+GROWS_ON_RESUME = ("total_steps",)  # identity settings a resumed run may change
+# Each setting's section, in config.json's order (the flat table every run has written).
+FIELD_SECTION: dict[str, str] = {name: section for name, section in (
+    ("algo", "algorithm"), ("task", "env"), ("backend", "env"), ("seed", "schedule"), ("total_steps", "schedule"),
+    ("exploration_steps", "schedule"), ("max_episode_steps", "env"), ("task_def", "env"), ("actor_lr", "algorithm"),
+    ("critic_lr", "algorithm"), ("batch_size", "algorithm"), ("buffer_size", "algorithm"),
+    ("updates_per_step", "algorithm"), ("eval_every_episodes", "schedule"), ("eval_episodes", "schedule"),
+    ("final_test_steps", "schedule"), ("hidden_sizes", "algorithm"), ("gamma", "algorithm"), ("tau", "algorithm"),
+    ("critic_loss", "algorithm"), ("exploration_noise", "algorithm"), ("exploration_noise_decay", "algorithm"),
+    ("exploration_noise_min", "algorithm"), ("policy_noise", "algorithm"), ("noise_clip", "algorithm"),
+    ("policy_delay", "algorithm"), ("target_actor", "algorithm"), ("alpha_init", "algorithm"),
+    ("alpha_lr", "algorithm"), ("target_entropy", "algorithm"), ("sac_scale_mapping", "algorithm"),
+    ("sac_scale_lb", "algorithm"), ("profile", "algorithm"), ("network", "algorithm"), ("weight_init", "algorithm"),
+    ("td3_actor_loss", "algorithm"), ("sac_update", "algorithm"), ("impl", "algorithm"), ("num_threads", "machine"),
+    ("overlap_env", "machine"), ("log_polls", "machine"), ("checkpoint_every_episodes", "schedule"),
+    ("rolling_window_episodes", "schedule"), ("backend_options", "machine"), ("params", "env"), ("randomize", "env"),
+)}
+
+
+class TrainConfig:
+    """Every setting of one training run, in four sections (`env`, `algorithm`, `schedule`,
+    `machine`); each setting reads flat too (`cfg.batch_size` is `cfg.algorithm.batch_size`), and
+    files hold the flat table. Built from flat settings (`TrainConfig(algo="sac", seed=3)`) or from
+    sections; immutable: `replace(**settings)` makes a changed copy. `resolved()` fills the
+    per-algorithm defaults and validates."""
+
+    __slots__ = tuple(SECTIONS)
+
+    def __init__(self, env: EnvConfig | None = None, algorithm: AlgorithmConfig | None = None,
+                 schedule: ScheduleConfig | None = None, machine: MachineConfig | None = None, *,
+                 origin: str = "config", **settings: Any) -> None:
+        given = {"env": env, "algorithm": algorithm, "schedule": schedule, "machine": machine}
+        unknown = sorted(set(settings) - set(FIELD_SECTION))
+        if unknown:
+            raise ValueError(f"{origin}: unknown setting(s) {', '.join(unknown)}; "
+                             f"valid settings: {', '.join(sorted(FIELD_SECTION))}")
+        for name, cls in SECTIONS.items():
+            mine = {k: v for k, v in settings.items() if FIELD_SECTION[k] == name}
+            if given[name] is not None:
+                mine = {**dataclasses.asdict(given[name]), **mine}
+            try:
+                section = cls(**mine)
+            except ValidationError as exc:
+                raise ValueError(_type_error(exc, mine, origin)) from None
+            object.__setattr__(self, name, section)
+
+    def __getattr__(self, name: str) -> Any:
+        section = FIELD_SECTION.get(name)
+        if section is None:
+            raise AttributeError(f"TrainConfig has no setting {name!r}")
+        return getattr(object.__getattribute__(self, section), name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(f"a TrainConfig is immutable: cfg.replace({name}=...) makes a changed copy")
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, TrainConfig) and self.to_dict() == other.to_dict()
+
+    def __repr__(self) -> str:
+        return f"TrainConfig({', '.join(f'{k}={v!r}' for k, v in self.to_dict().items())})"
+
+    def __reduce__(self) -> tuple:  # pickling (Ray tasks, subprocesses): rebuilt from the flat table
+        return (_from_flat, (self.to_dict(),))
+
+    def replace(self, **settings: Any) -> "TrainConfig":
+        """A copy with the given settings changed (flat names)."""
+        return TrainConfig(**{**self.to_dict(), **settings})
+
+    def identity(self) -> dict[str, Any]:
+        """What makes the run the run: the env, algorithm and schedule sections (less what may
+        grow on resume). A resumed run must have the same; the machine may differ."""
+        return {k: v for k, v in self.to_dict().items()
+                if FIELD_SECTION[k] in IDENTITY_SECTIONS and k not in GROWS_ON_RESUME}
 
     def resolved(self) -> "TrainConfig":
         """A copy with every open value filled from the algorithm's defaults, then validated."""
-        self.check_types()
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algorithm {self.algo!r}; valid: {', '.join(ALGOS)}")
-        values = dataclasses.asdict(self)
-        values["hidden_sizes"] = tuple(values["hidden_sizes"])
+        values = self.to_dict()
         for key, default in ALGO_DEFAULTS[self.algo].items():
             if values[key] is None:
                 values[key] = default
@@ -256,16 +365,10 @@ class TrainConfig:
         n = max(0, int(steps_done) - self.exploration_steps + 1)
         return max(self.exploration_noise_min, self.exploration_noise * self.exploration_noise_decay**n)
 
-    def check_types(self, origin: str = "config") -> None:
-        """Every field's type, before anything uses it: `total_steps = "300"`, `gamma = "high"` or
-        `hidden_sizes = 256` is a ValueError naming the setting, not a crash 1000 steps later."""
-        for f in dataclasses.fields(self):
-            _check_type(f.name, getattr(self, f.name), _FIELD_TYPES[f.name], origin)
-
     def validate(self) -> None:
+        """What the sections' types cannot say: names from registries, and settings that depend on
+        each other (ValueErrors naming the setting and the valid choices)."""
         from twin.tasks import TASKS
-
-        self.check_types()
 
         if self.task not in TASKS:
             raise ValueError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASKS)}")
@@ -275,36 +378,6 @@ class TrainConfig:
         self._validate_learner()
         if self.critic_loss not in CRITIC_LOSSES:
             raise ValueError(f"unknown critic_loss {self.critic_loss!r}; valid: {', '.join(CRITIC_LOSSES)}")
-        positive = ("total_steps", "max_episode_steps", "batch_size", "buffer_size", "updates_per_step",
-                    "eval_every_episodes", "checkpoint_every_episodes", "num_threads", "rolling_window_episodes")
-        for name in positive:
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("exploration_steps", "eval_episodes", "final_test_steps"):
-            if int(getattr(self, name)) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not isinstance(self.overlap_env, bool):
-            raise ValueError(f"overlap_env must be true or false, got {self.overlap_env!r}")
-        if not all(h >= 1 for h in self.hidden_sizes) or not self.hidden_sizes:
-            raise ValueError(f"hidden_sizes must be positive layer widths, got {self.hidden_sizes}")
-        if not 0.0 <= self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"need 0 <= gamma <= 1 and 0 < tau <= 1, got gamma={self.gamma}, tau={self.tau}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0 (numpy seeds are non-negative), got {self.seed}")
-        for name in ("actor_lr", "critic_lr", "sac_scale_lb", "alpha_init", "alpha_lr"):
-            value = getattr(self, name)
-            if value is not None and not value > 0:
-                raise ValueError(f"{name} must be > 0, got {value}")
-        for name in ("exploration_noise", "policy_noise", "noise_clip"):
-            value = getattr(self, name)
-            if value is not None and not value >= 0:
-                raise ValueError(f"{name} must be >= 0, got {value}")
-        if not 0.0 < self.exploration_noise_decay <= 1.0:
-            raise ValueError(f"exploration_noise_decay must be in (0, 1] (1: constant noise), got {self.exploration_noise_decay}")
-        if not self.exploration_noise_min >= 0.0:
-            raise ValueError(f"exploration_noise_min must be >= 0, got {self.exploration_noise_min}")
-        if self.policy_delay is not None and self.policy_delay < 1:
-            raise ValueError(f"policy_delay must be >= 1, got {self.policy_delay}")
         if self.params or self.randomize:
             from twin.backend import load_backend_class
             from twin.sim.overlay import ParamOverlay
@@ -342,8 +415,9 @@ class TrainConfig:
 
     # --- files --------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["hidden_sizes"] = list(self.hidden_sizes)
+        """The flat table of every setting, in config.json's order (hidden_sizes a list)."""
+        d = {name: getattr(getattr(self, section), name) for name, section in FIELD_SECTION.items()}
+        d["hidden_sizes"] = list(d["hidden_sizes"])
         return d
 
     def write(self, path: Path) -> None:
@@ -355,22 +429,19 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], origin: str = "config") -> "TrainConfig":
+        """From a flat table of settings (a file's), the profile's values beneath the given ones."""
         values = _from_before_task_defs(values, origin)
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
+        unknown = sorted(set(values) - set(FIELD_SECTION))
         if unknown:
-            raise ValueError(
-                f"{origin}: unknown setting(s) {', '.join(unknown)}; valid settings: {', '.join(sorted(names))}"
-            )
+            raise ValueError(f"{origin}: unknown setting(s) {', '.join(unknown)}; "
+                             f"valid settings: {', '.join(sorted(FIELD_SECTION))}")
         try:
-            beneath = profile_values(str(values.get("profile", "standard")), str(values.get("algo", cls.algo)))
+            beneath = profile_values(str(values.get("profile", "standard")), str(values.get("algo", "td3")))
         except ValueError as exc:
             raise ValueError(f"{origin}: {exc}") from None
         values = {**beneath, **values}
         values = {k: _normalise(v, _FIELD_TYPES[k]) for k, v in values.items()}
-        cfg = cls(**values)
-        cfg.check_types(origin)
-        return cfg
+        return cls(origin=origin, **values)
 
     @classmethod
     def read(cls, path: Path) -> "TrainConfig":
@@ -379,6 +450,10 @@ class TrainConfig:
         if not path.is_file():
             raise FileNotFoundError(f"config file {path} does not exist")
         return cls.from_dict(read_settings(path), origin=str(path))
+
+
+def _from_flat(values: dict[str, Any]) -> TrainConfig:
+    return TrainConfig(**{k: _normalise(v, _FIELD_TYPES[k]) for k, v in values.items()})
 
 
 def read_settings(path: Path) -> dict[str, Any]:
@@ -411,7 +486,8 @@ def load_overrides(path: Path | None) -> dict[str, Any]:
     return {k: getattr(cfg, k) for k in raw}
 
 
-_FIELD_TYPES: dict[str, Any] = typing.get_type_hints(TrainConfig)
+_FIELD_TYPES: dict[str, Any] = {name: hint for cls in SECTIONS.values()
+                                 for name, hint in typing.get_type_hints(cls).items()}
 
 
 def _from_before_task_defs(values: dict[str, Any], origin: str) -> dict[str, Any]:
@@ -451,28 +527,13 @@ def _base_type(hint: Any) -> Any:
     return hint
 
 
-def _check_type(name: str, value: Any, hint: Any, origin: str) -> None:
-    optional = (isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union) and \
-        type(None) in typing.get_args(hint)
-    if value is None and optional:
-        return
-    base = _base_type(hint)
-    is_int = isinstance(value, int) and not isinstance(value, bool)
-    if base is bool:
-        ok, want = isinstance(value, bool), "true or false"
-    elif base is int:
-        ok, want = is_int, "a whole number"
-    elif base is float:
-        ok = (is_int or isinstance(value, float)) and math.isfinite(value)
-        want = "a finite number"
-    elif base is str:
-        ok, want = isinstance(value, str), "a string"
-    elif typing.get_origin(base) is tuple:
-        ok = isinstance(value, tuple) and len(value) > 0 and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
-        want = "a list of whole numbers, e.g. [256, 256]"
-    elif typing.get_origin(base) is dict or base is dict:
-        ok, want = isinstance(value, dict), "a table"
-    else:  # pragma: no cover - a field of a new type needs a rule here
-        raise TypeError(f"no type rule for setting {name} ({hint})")
-    if not ok:
-        raise ValueError(f"{origin}: {name} must be {want}{' or null' if optional else ''}, got {value!r}")
+def _type_error(exc: ValidationError, values: dict[str, Any], origin: str) -> str:
+    """A section's validation errors as one line naming each setting, what it must be, and its value."""
+    parts = []
+    for err in exc.errors():
+        name = str(err["loc"][0]) if err["loc"] else "?"
+        msg = err["msg"].replace("Input should be", "must be").replace("Tuple should have", "must have")
+        if err["type"] in ("too_short", "tuple_type") and name == "hidden_sizes":
+            msg = "must be a list of whole numbers, e.g. [256, 256]"
+        parts.append(f"{name} {msg}, got {values.get(name)!r}")
+    return f"{origin}: " + "; ".join(dict.fromkeys(parts))

@@ -14,7 +14,6 @@ the same way (training/run/best.py; runs trained before it was kept have none).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,7 +127,7 @@ def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
         changes["params"] = {}  # the run's overlay described its twin, not the other backend
     changes["randomize"] = {}  # a policy is tested on one twin (or rig), not on a randomised one
     changes["log_polls"] = bool(log_polls)
-    eval_cfg = dataclasses.replace(cfg, **changes)
+    eval_cfg = cfg.replace(**changes)
     eval_cfg.validate()
     acting = agent if protocol == "deterministic" else PaperActingPolicy(agent, cfg.algo, eval_cfg.seed)
     env = default_env_factory(eval_cfg, None)

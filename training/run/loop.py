@@ -165,13 +165,9 @@ class Trainer:
                 f"{root} already holds a run; add --resume to continue it, or choose another --run-dir"
             )
         if self.resume and self.paths.config.exists():
-            saved = TrainConfig.read(self.paths.config).resolved()
-            mine = self.cfg.to_dict()
-            theirs = saved.to_dict()
-            # total_steps may grow on resume (to extend a run); threads, the port and the overlap of env
-            # and updates are machine settings (the overlap computes the same)
-            ignore = {"total_steps", "num_threads", "backend_options", "overlap_env", "log_polls"}
-            diff = {k: (theirs[k], mine[k]) for k in mine if k not in ignore and mine[k] != theirs[k]}
+            saved = TrainConfig.read(self.paths.config).resolved().identity()
+            mine = self.cfg.identity()  # the machine section may differ, and total_steps grow
+            diff = {k: (saved[k], mine[k]) for k in mine if mine[k] != saved[k]}
             if diff:
                 detail = ", ".join(f"{k}: run has {a!r}, asked {b!r}" for k, (a, b) in diff.items())
                 raise ValueError(f"--resume with other settings than the run in {root} ({detail}); "
