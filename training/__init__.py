@@ -5,7 +5,8 @@ Grouped by concern; a module imports down this list or sideways, never up and ne
     cli.py, commands.py   the `gripper-twin` command line
     reports/              the grid (local or Ray), its statistics and figures
     run/                  one run or K seeds in lockstep: the loop, env worker, checkpoints, evaluation
-    algorithms/           agents (fused and TorchRL paths), stacked updates, the replay buffer
+    algorithms/           agents: one fused learner per algorithm over K >= 1 seeds, the TorchRL path, the replay buffer
     config.py, io.py, paper.py, timing.py
-                          TrainConfig, the logs' files, the paper's published values, timers
+                          TrainConfig (env / algorithm / schedule / machine sections), the logs' files,
+                          the paper's published values, timers
 """

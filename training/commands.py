@@ -1,4 +1,8 @@
-"""`gripper-twin train | evaluate | benchmark | compare`: the training subcommands."""
+"""`gripper-twin train | evaluate | benchmark | compare`: the training subcommands.
+
+Each command imports what it runs when it runs (the loop, the grid, the evaluation): `gripper-twin
+--help`, a mistyped flag and the rig's commands answer without loading torch, TorchRL and the env.
+"""
 
 from __future__ import annotations
 

@@ -25,8 +25,11 @@ from typing import Annotated, Any
 from pydantic import ConfigDict, Field, ValidationError
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 
+from training.io import atomic_write_text
+from twin.backend import load_backend_class
 from twin.episode import DEFAULT_MAX_EPISODE_STEPS
 from twin.task_def import DEFAULT_TASK_DEF, get_task_def, legacy_task_def
+from twin.tasks import TASKS
 
 ALGOS = ("td3", "ddpg", "sac")
 IMPLS = ("fused", "torchrl")
@@ -368,8 +371,6 @@ class TrainConfig:
     def validate(self) -> None:
         """What the sections' types cannot say: names from registries, and settings that depend on
         each other (ValueErrors naming the setting and the valid choices)."""
-        from twin.tasks import TASKS
-
         if self.task not in TASKS:
             raise ValueError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASKS)}")
         if self.impl not in IMPLS:
@@ -379,7 +380,7 @@ class TrainConfig:
         if self.critic_loss not in CRITIC_LOSSES:
             raise ValueError(f"unknown critic_loss {self.critic_loss!r}; valid: {', '.join(CRITIC_LOSSES)}")
         if self.params or self.randomize:
-            from twin.backend import load_backend_class
+            # twin.sim loads MuJoCo: only a config that changes the twin needs it here
             from twin.sim.overlay import ParamOverlay
             from twin.sim.randomize import Randomization
 
@@ -422,8 +423,6 @@ class TrainConfig:
 
     def write(self, path: Path) -> None:
         """config.json: every value used, and where each came from."""
-        from training.io import atomic_write_text
-
         doc = {"config": self.to_dict(), "task_definition": get_task_def(self.task_def).to_dict(), "sources": SOURCES}
         atomic_write_text(Path(path), json.dumps(doc, indent=2, sort_keys=False) + "\n")
 

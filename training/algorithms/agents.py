@@ -16,6 +16,8 @@ from typing import Any, Protocol
 
 import torch
 
+from training.algorithms.fused import fused_agent
+from training.algorithms.torchrl_agents import TorchRLAgent
 from training.config import TrainConfig
 from training.timing import Timer
 
@@ -48,11 +50,7 @@ def make_agent(cfg: TrainConfig, obs_dim: int, act_dim: int, generator: torch.Ge
     if generator is None:
         generator = torch.Generator().manual_seed(int(cfg.seed))
     if cfg.impl == "torchrl":
-        from training.algorithms.torchrl_agents import TorchRLAgent
-
         return TorchRLAgent(cfg, obs_dim, act_dim, generator)
-    from training.algorithms.fused import fused_agent
-
     return fused_agent(cfg, obs_dim, act_dim, generator)
 
 

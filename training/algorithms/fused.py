@@ -44,6 +44,7 @@ from training.algorithms.flat import (
     FlatAdam, FlatParams, MLPSpec, backward, check_policy_size, flush_denormals, forward, loss_grad, loss_value,
     padded_zeros, plain_forward, seed_stack, seed_views, stack_shapes,
 )
+from training.algorithms.replay import split_rows
 from training.timing import Timer
 
 _LOG_SQRT_2PI = math.log(math.sqrt(2.0 * math.pi))
@@ -81,6 +82,7 @@ class FusedLearner:
         hidden = tuple(self.cfg.hidden_sizes)
         self.actor_spec = MLPSpec((obs_dim, *hidden, self.actor_out_dim()))
         self.critic_spec = MLPSpec((obs_dim + act_dim, *hidden, 1), stack=self.n_critics)
+        self._seed_views: dict[tuple[str, int], dict[str, torch.Tensor]] = {}
         self.actor = FlatParams(stack_shapes(self.actor_spec.sizes, self.k, 1))
         self.critic = FlatParams(stack_shapes(self.critic_spec.sizes, self.k, self.n_critics))
         if init:
@@ -122,9 +124,14 @@ class FusedLearner:
 
     def seed_tensors(self, which: str, k: int) -> dict[str, torch.Tensor]:
         """Seed k's `which` (actor, critic, their _target, _grad, _exp_avg, _exp_avg_sq) as views in
-        the one-seed layout (MLPSpec's): writing them writes the stack."""
-        flat, params, actor = self._flat(which)
-        return seed_views(params.views(flat), k, 1 if actor else self.n_critics, one_network=actor)
+        the one-seed layout (MLPSpec's): writing them writes the stack. Made once per kind and seed
+        (the flat tensors are never reallocated), since acting reads them every step."""
+        views_k = self._seed_views.get((which, k))
+        if views_k is None:
+            flat, params, actor = self._flat(which)
+            views_k = seed_views(params.views(flat), k, 1 if actor else self.n_critics, one_network=actor)
+            self._seed_views[(which, k)] = views_k
+        return views_k
 
     def seed_flat(self, which: str, k: int) -> torch.Tensor:
         """Seed k's `which` as one flat copy in the one-seed layout (a single-seed run's checkpoint)."""
@@ -449,8 +456,6 @@ class FusedSAC(FusedLearner):
         return torch.randn(2, g, b, self.act_dim, generator=self.gens[k])
 
     def _update(self, rows: torch.Tensor, draws: torch.Tensor | None) -> None:
-        from training.algorithms.replay import split_rows
-
         s, a, r, s2, term = split_rows(rows, self.obs_dim, self.act_dim)  # each (K, G, B, .)
         n_batches, b = rows.shape[1], rows.shape[2]
         eps = draws if draws is not None else torch.stack([self._eps(j, n_batches, b) for j in range(self.k)])

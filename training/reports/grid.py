@@ -23,10 +23,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
-from training.config import available_cores
+from training.config import ALGOS, available_cores, profile_values
 from training.io import atomic_write_text
 from training.paper import ALGO_LABELS, ALGO_ORDER, TASK_ORDER, paper_success
+from training.reports import stats
+from training.reports.plots import plot_grid, plot_profiles
+from training.reports.ray_grid import RayJob, RayOptions, run_on_ray
+from training.run.curves import load_curves
+from twin.tasks import TASKS
 
 log = logging.getLogger(__name__)
 
@@ -45,9 +51,6 @@ class GridSpec:
     @classmethod
     def parse(cls, algos: str, tasks: str, seeds: str, steps: int | None = None, backend: str = "sim",
               config: Path | None = None, seeds_per_job: int = 1, profile: str | None = None) -> "GridSpec":
-        from training.config import ALGOS, profile_values
-        from twin.tasks import TASKS
-
         a = tuple(x.strip() for x in algos.split(",") if x.strip())
         t = tuple(x.strip() for x in tasks.split(",") if x.strip())
         bad = [x for x in a if x not in ALGOS]
@@ -147,8 +150,6 @@ def run_grid(spec: GridSpec, out: Path, jobs: int | None = None, report_only: bo
     todo = [(a, t, s) for a, t, s in spec.runs() if not is_finished(out / run_name(a, t, s), spec.steps)]
     if executor == "ray" and not report_only and todo:
         return _run_grid_ray(spec, out, todo, ray_options)
-    from tqdm import tqdm
-
     cores = available_cores()
     jobs = max(1, jobs or cores)
     threads = max(1, cores // jobs)
@@ -205,10 +206,6 @@ def _report_and_exit_code(spec: GridSpec, out: Path, failed: list[str]) -> int:
 
 
 def _run_grid_ray(spec: GridSpec, out: Path, todo: list[tuple[str, str, int]], opts: Any) -> int:
-    from tqdm import tqdm
-
-    from training.reports.ray_grid import RayJob, RayOptions, run_on_ray
-
     opts = opts or RayOptions()
     config_file = (spec.config.name, Path(spec.config).read_text()) if spec.config is not None else None
     threads = max(1, opts.cpus_per_run - 1)
@@ -272,10 +269,6 @@ def write_report(spec: GridSpec, out: Path) -> None:
     """success_table.md/.csv (per cell: mean, IQM, 95 % bootstrap interval, seeds, the paper's
     value; per algorithm over the tasks: IQM with a stratified-bootstrap interval; probability of
     improvement between algorithms), learning curves and a performance profile (training.reports.stats)."""
-    from training.reports import stats
-    from training.reports.plots import plot_grid, plot_profiles
-    from training.run.curves import load_curves
-
     results = collect(spec, out)
     algos = [a for a in ALGO_ORDER if a in spec.algos]
     tasks = [t for t in TASK_ORDER if t in spec.tasks]

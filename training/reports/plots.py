@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from training.run.curves import Curves, pyplot, rolling_mean
+from training.paper import ALGO_LABELS, ALGO_ORDER, TASK_ORDER
+from training.reports import stats
 
 VIEWS = (
     ("train_return", "training reward (episode return)"),
@@ -42,9 +44,6 @@ def _on_grid(curves: Sequence[Curves], view: str, window: int, n: int = 200) -> 
 def plot_grid(groups: dict[tuple[str, str], list[Curves]], out: Path, window: int = 20) -> Path:
     """Panels: rows = the three views, columns = tasks; per algorithm the mean across seeds and
     its 95 % bootstrap interval (over seeds, at each point) as a band."""
-    from training.paper import ALGO_LABELS, ALGO_ORDER, TASK_ORDER
-    from training.reports import stats
-
     tasks = [t for t in TASK_ORDER if any(k[1] == t for k in groups)]
     algos = [a for a in ALGO_ORDER if any(k[0] == a for k in groups)]
     plt = pyplot()
@@ -85,9 +84,6 @@ def plot_grid(groups: dict[tuple[str, str], list[Curves]], out: Path, window: in
 def plot_profiles(scores: dict[str, dict[str, list[float]]], out: Path) -> Path:
     """Performance profiles: per algorithm the fraction of runs (all tasks) whose final success
     exceeds tau, with a 95 % stratified-bootstrap band (training.reports.stats.performance_profile)."""
-    from training.paper import ALGO_LABELS
-    from training.reports import stats
-
     plt = pyplot()
     taus = np.linspace(0.0, 1.0, 101)
     fig, ax = plt.subplots(figsize=(6.5, 4.2), constrained_layout=True)

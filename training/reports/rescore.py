@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from training.config import TrainConfig
 from training.io import read_csv
 from twin.task_def import TaskDefinition, get_task_def
 
@@ -50,8 +51,6 @@ def _run_task_def(run_dir: Path) -> str:
     path = run_dir / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} is not a training run (no config.json)")
-    from training.config import TrainConfig
-
     return TrainConfig.read(path).task_def
 
 

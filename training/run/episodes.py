@@ -18,6 +18,7 @@ import torch
 
 from training.io import TEST_COLUMNS, TEST_STEP_COLUMNS, CsvLog
 from training.timing import Timer
+from twin.recording import PollRecorder, recording_meta
 from twin.units import angular_distance_deg
 
 KIND_TRAIN, KIND_EVAL, KIND_TEST = 0, 1, 2
@@ -78,13 +79,9 @@ class PollLogs:
         backend = getattr(env, "backend", None)
         if backend is None:
             return None
-        from twin.recording import PollRecorder
-
         return PollRecorder(read_valve_each_poll=False, read_loads=False).attach(backend)
 
     def save(self, env: Any, recorder: Any, kind: int, index: int) -> None:
-        from twin.recording import recording_meta
-
         recorder.detach()
         meta = recording_meta(env.backend, self.backend, "episode", self.params)
         recorder.recording(meta).save(self.root / f"{KIND_NAMES[kind]}-{index:06d}")

@@ -27,6 +27,8 @@ from training.run.env_factory import default_env_factory
 from training.run.episodes import KIND_TEST, PollLogs, run_test
 from training.run.loop import load_agent_from_run
 from training.run.run_lock import RunLock
+from twin.recording import PollRecorder, VideoWriter, render_recording
+from twin.servo_io import AfterWait
 
 
 @dataclass(frozen=True)
@@ -139,10 +141,6 @@ def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
     polls = PollLogs(run_dir / "polls" / name, eval_cfg.backend, eval_cfg.params) if log_polls else None
     recorder = frames = None
     if video is not None:
-        from twin.recording import PollRecorder, VideoWriter
-
-        from twin.servo_io import AfterWait
-
         backend = env.backend
         if backend.simulates:
             frames = VideoWriter(video, max_s=video_s)
@@ -160,8 +158,6 @@ def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
             recorder.detach()
         env.close()
     if recorder is not None:
-        from twin.recording import render_recording
-
         render_recording(recorder.recording({"rig": backend.rig.to_dict()}), video, max_s=video_s)
     result.update({
         "run_dir": str(run_dir), "backend": eval_cfg.backend, "seed": eval_cfg.seed, "algo": cfg.algo,

@@ -43,6 +43,8 @@ from training.io import (
 )
 from training.run import checkpoint as ckpt
 from training.run.best import BestPolicy
+from training.run.curves import plot_run
+from training.run.env_worker import EnvProcess
 from training.run.episodes import (  # noqa: F401 - EpisodeResult, episode_seed: the loop's names for them
     KIND_EVAL, KIND_TEST, KIND_TRAIN, EpisodeResult, PollLogs, episode_seed, run_episode, run_test, start_episode,
 )
@@ -50,7 +52,7 @@ from training.run.run_lock import RunLock
 from training.run.summary import git_commit, run_summary
 from training.run.env_factory import default_env_factory
 from training.timing import Timer
-from twin.backend import RigUnavailableError
+from twin.backend import RigUnavailableError, load_backend_class
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +123,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
                  env_factory: Callable[[TrainConfig, Path | None], Any] | None = None) -> None:
         """`env_factory`: builds the env in this process instead of the default (the run's own env,
-        in a worker process in sim). training.run.lockstep sets `lane_env` for a seed of a group."""
+        in a worker process in sim)."""
         self.cfg = cfg.resolved()
         self.paths = RunPaths(Path(run_dir))
         self.resume = resume
@@ -140,7 +142,6 @@ class Trainer:
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
         self.updates_stacked = 0  # this session's gradient updates run in a stack of seeds (training.algorithms.fused.stack_seeds)
         self.polls = PollLogs(self.paths.root / "polls", self.cfg.backend, self.cfg.params) if self.cfg.log_polls else None
-        self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.run.lockstep)
         self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.run.lockstep)
         self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin (begin_session)
         self.best = BestPolicy()  # the paper's code's `best_` model (training.run.best)
@@ -214,16 +215,10 @@ class Trainer:
         backend whose steps cannot fault, since a faulted step is followed by no updates and that is
         only known once it has ended."""
         cfg = self.cfg
-        if self.lane_env is not None:
-            return self.lane_env, True
         if cfg.overlap_env and cfg.log_polls:
             log.info("env steps and updates run one after the other: --log-polls records the env in this process")
         elif cfg.overlap_env and self.env_factory is default_env_factory and available_cores() >= 2:
-            from twin.backend import load_backend_class
-
             if not load_backend_class(cfg.backend).steps_may_fault:
-                from training.run.env_worker import EnvProcess
-
                 return EnvProcess(cfg), True
             log.info("env steps and updates run one after the other: the %s backend's steps can fault",
                      cfg.backend)
@@ -337,8 +332,6 @@ class Trainer:
             return self.stop_for_rig(exc)
         c.wall_s = time.perf_counter() - wall0
         self._write_summary(train_wall_s, steps_done, updates_done)
-        from training.run.curves import plot_run
-
         plot_run(self.paths.root)
         self.close()
         return 0
