@@ -208,6 +208,9 @@ class EnvProcess:
         return value
 
     # --- several lanes ----------------------------------------------------------------------------
+    def lane(self, k: int) -> "LaneEnv":
+        return LaneEnv(self, k)
+
     def reset_lane(self, k: int) -> TensorDictBase:
         self._send(("reset", (k, self._seeds[k])))
         return _from_arrays(self._reply())
@@ -264,3 +267,28 @@ class EnvProcess:
                 self._proc.kill()
                 self._proc.wait(timeout=5)
         self._conn.close()
+
+
+class LaneEnv:
+    """Lane k's env in a shared `EnvProcess`, with the calls an episode makes one at a time
+    (`set_seed`, `reset`, `step`); closing it leaves the worker to the group, which closes it."""
+
+    def __init__(self, worker: EnvProcess, k: int) -> None:
+        self.worker, self.k = worker, k
+        self.observation_spec, self.action_spec = worker.observation_spec, worker.action_spec
+        self.steps_may_fault = worker.steps_may_fault
+        self.last_step_s = 0.0
+
+    def set_seed(self, seed: int | None) -> None:
+        self.worker._seeds[self.k] = seed
+
+    def reset(self) -> TensorDictBase:
+        return self.worker.reset_lane(self.k)
+
+    def step(self, td: TensorDictBase) -> TensorDictBase:
+        self.worker.steps_send([(self.k, td)])
+        (self.last_step_s,) = self.worker.steps_recv()
+        return td
+
+    def close(self, **_: Any) -> None:
+        pass

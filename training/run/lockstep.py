@@ -12,7 +12,7 @@ meanwhile) and starts its next episode in the next tick. What the lanes share is
 tick: their updates run as one stacked computation where the agents allow it
 (training.algorithms.fused.stack_seeds: the fused TD3 / DDPG / SAC lanes, once their update counts
 agree, are the seeds of one learner; any other agent updates lane by lane), and their envs step in
-worker processes (one per seed), side by side and beside the updates, while
+one worker process, beside the updates, while
 the rows those updates read are none that this tick writes (see `_rows_ahead`; the envs are one
 vector env, training.run.vector_env). A lane's results do
 not depend on its companions beyond float rounding: its episodes are seeded from its own seed
@@ -20,13 +20,13 @@ alone, its draws come from its own generators, and stacked updates equal single-
 rounding (tests/test_train_stacked.py, tests/test_train_lockstep.py). One seed is the K = 1 case:
 its one lane updates its learner of one seed.
 
-Why the K twins are K `twin.make_env` envs, each in a worker process of its own, and not one
+Why the K twins are K `twin.make_env` envs stepped one after the other in the worker, and not one
 `mujoco.batch.Batch`: the firmware emulation and the step rule run in Python between every 10 ms
 control tick, and the step rule is the rig's own code (`twin/backend.py`, shared line for line
 with the real backend), so a batch would step one tick of K simulations at a time; on that
-pattern a batch gains only from a second thread (`benchmarks/batch_physics.py`). Vectorising the
-step rule over K lanes would be a second, sim-only implementation of the rig's step semantics.
-K processes let the K steps (and the updates beside them) share the cores.
+pattern a batch gains only from a second thread (`benchmarks/batch_physics.py`), and on two cores
+the second core is the updates'. Vectorising the step rule over K lanes would be a second, sim-only implementation of
+the rig's step semantics; the env is not the bottleneck here anyway (the updates are).
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ import torch
 from tqdm import tqdm
 
 from training.algorithms.fused import stack_seeds, stackable
+from training.run.env_worker import EnvProcess
 from training.run.episodes import EpisodeResult
 from training.run.loop import EXIT_RIG_UNAVAILABLE, Trainer
 from training.run.vector_env import LaneEnvs
@@ -374,12 +375,17 @@ def train(trainer: Trainer) -> int:
 
 def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
     """Start every run of `trainers` (resume checks, set-up), then train the unfinished ones
-    together. Each run has its own env: in sim a worker process (so that the K seeds' steps run
-    side by side, on the cores the updates leave), on the rig this process."""
+    together. One trainer: its own env (a worker process in sim, the rig in this process);
+    several: one env worker process with a lane per seed, which steps them one after the other
+    (K worker processes, measured, were no faster on 2 cores: docs/results/training-redesign/)."""
+    worker = None
     for tr in trainers:
         tr.group_seeds = [t.cfg.seed for t in trainers]
     if len(trainers) > 1:
         _check_group(trainers)
+        worker = EnvProcess([tr.cfg for tr in trainers])
+        for k, tr in enumerate(trainers):
+            tr.lane_env = worker.lane(k)
     try:
         started = []
         for tr in trainers:
@@ -394,6 +400,8 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
     finally:
         for tr in trainers:
             tr.close()
+        if worker is not None:
+            worker.close()
 
 
 def _check_group(trainers: list[Trainer]) -> None:
@@ -405,7 +413,7 @@ def _check_group(trainers: list[Trainer]) -> None:
         raise ValueError(f"--seeds trains several seeds at once on a backend whose steps cannot fault (sim); the "
                          f"{first.backend} backend is one rig: train one --seed at a time on it")
     if not first.overlap_env or first.log_polls:
-        raise ValueError("--seeds steps each seed's env in a worker process of its own: leave out --no-overlap and "
+        raise ValueError("--seeds steps the seeds' envs in one worker process: leave out --no-overlap and "
                          "--log-polls (or train one --seed at a time)")
     dirs = [Path(tr.paths.root).resolve() for tr in trainers]
     if len(set(dirs)) != len(dirs):

@@ -123,7 +123,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
                  env_factory: Callable[[TrainConfig, Path | None], Any] | None = None) -> None:
         """`env_factory`: builds the env in this process instead of the default (the run's own env,
-        in a worker process in sim)."""
+        in a worker process in sim). training.run.lockstep sets `lane_env` for a seed of a group."""
         self.cfg = cfg.resolved()
         self.paths = RunPaths(Path(run_dir))
         self.resume = resume
@@ -142,6 +142,7 @@ class Trainer:
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
         self.updates_stacked = 0  # this session's gradient updates run in a stack of seeds (training.algorithms.fused.stack_seeds)
         self.polls = PollLogs(self.paths.root / "polls", self.cfg.backend, self.cfg.params) if self.cfg.log_polls else None
+        self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.run.lockstep)
         self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.run.lockstep)
         self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin (begin_session)
         self.best = BestPolicy()  # the paper's code's `best_` model (training.run.best)
@@ -215,6 +216,8 @@ class Trainer:
         backend whose steps cannot fault, since a faulted step is followed by no updates and that is
         only known once it has ended."""
         cfg = self.cfg
+        if self.lane_env is not None:
+            return self.lane_env, True
         if cfg.overlap_env and cfg.log_polls:
             log.info("env steps and updates run one after the other: --log-polls records the env in this process")
         elif cfg.overlap_env and self.env_factory is default_env_factory and available_cores() >= 2:

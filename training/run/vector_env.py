@@ -1,8 +1,8 @@
 """The K lanes' envs of a training run as one vector env: `step_async` / `step_wait`.
 
-As Gymnasium's `AsyncVectorEnv`: where the envs step in worker processes (sim, one process each:
-training.run.env_worker), `step_async` sends the actions and returns at once, the envs step side
-by side and the caller's work (the updates) runs while they do, and `step_wait` collects the results. Where they step in
+As Gymnasium's `AsyncVectorEnv`: where the envs step in a worker process (sim,
+training.run.env_worker), `step_async` sends the actions and returns at once, the caller's work
+(the updates) runs while the envs step, and `step_wait` collects the results. Where they step in
 this process (the real rig, whose steps can fault; `--log-polls`; `--no-overlap`), `step_wait`
 steps them one after the other and nothing runs beside them.
 """
@@ -12,16 +12,17 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from training.run.env_worker import EnvProcess
+from training.run.env_worker import EnvProcess, LaneEnv
 
 
 class LaneEnvs:
-    """The envs of the lanes, in lane order. `background`: the steps run beside the caller (each env
-    an EnvProcess)."""
+    """The envs of the lanes, in lane order. `background`: the steps run beside the caller."""
 
     def __init__(self, envs: list[Any], background: bool) -> None:
         self.envs = list(envs)
-        self.background = bool(background) and all(isinstance(env, EnvProcess) for env in self.envs)
+        self.worker = self.envs[0].worker if isinstance(self.envs[0], LaneEnv) else None
+        self.background = bool(background) and (self.worker is not None or
+                                                (len(self.envs) == 1 and isinstance(self.envs[0], EnvProcess)))
         self._tds: list[Any] | None = None
         self.step_s = 0.0  # the last step's env seconds (in the worker, or here)
         self.wait_s = 0.0  # of which the caller waited for in step_wait
@@ -34,8 +35,10 @@ class LaneEnvs:
         self._tds = list(steps)
         if not self.background:
             return
-        for k, td in steps:
-            self.envs[k].step_send(td)
+        if self.worker is not None:
+            self.worker.steps_send([(self.envs[k].k, td) for k, td in steps])
+        else:
+            self.envs[0].step_send(steps[0][1])
 
     def step_wait(self) -> list[Any]:
         """The stepped env states (each with its "next" entry), in the order of `step_async`."""
@@ -47,7 +50,11 @@ class LaneEnvs:
             out = [self.envs[k].step(td) for k, td in steps]
             self.step_s = self.wait_s = time.perf_counter() - t0
             return out
-        tds = [self.envs[k].step_recv() for k, _ in steps]
-        self.step_s = sum(self.envs[k].last_step_s for k, _ in steps)  # the envs' seconds, side by side
+        tds = [td for _, td in steps]
+        if self.worker is not None:
+            self.step_s = sum(self.worker.steps_recv())
+        else:
+            tds = [self.envs[0].step_recv()]
+            self.step_s = self.envs[0].last_step_s
         self.wait_s = time.perf_counter() - t0
         return tds
