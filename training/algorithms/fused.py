@@ -137,7 +137,8 @@ class FusedLearner:
         """Seed k's `which` as one flat copy in the one-seed layout (a single-seed run's checkpoint)."""
         return torch.cat([v.reshape(-1) for v in self.seed_tensors(which, k).values()])
 
-    def _write_seed(self, which: str, k: int, flat: torch.Tensor) -> None:
+    def write_seed(self, which: str, k: int, flat: torch.Tensor) -> None:
+        """Seed k's `which` from one flat tensor in the one-seed layout (`seed_flat`'s)."""
         offset = 0
         for v in self.seed_tensors(which, k).values():
             v.copy_(flat[offset : offset + v.numel()].view(v.shape))
@@ -169,10 +170,10 @@ class FusedLearner:
         if state["layout"] != {"actor": self.actor_spec.shapes(), "critic": self.critic_spec.shapes()}:
             raise ValueError("checkpoint networks have other layer sizes than this run's config")
         for which in ("actor", "critic", "critic_target") + (("actor_target",) if self.actor_target is not None else ()):
-            self._write_seed(which, k, state[which])
+            self.write_seed(which, k, state[which])
         for net, o in (("actor", self.actor_opt), ("critic", self.critic_opt)):
-            self._write_seed(f"{net}_exp_avg", k, state[f"{net}_opt"]["exp_avg"])
-            self._write_seed(f"{net}_exp_avg_sq", k, state[f"{net}_opt"]["exp_avg_sq"])
+            self.write_seed(f"{net}_exp_avg", k, state[f"{net}_opt"]["exp_avg"])
+            self.write_seed(f"{net}_exp_avg_sq", k, state[f"{net}_opt"]["exp_avg_sq"])
             o.step_t.copy_(state[f"{net}_opt"]["step"])
         self.n_updates = int(state["n_updates"])
         self.gens[k].set_state(state["generator"])
@@ -554,7 +555,7 @@ class SeedAgent:
     def load_policy(self, flat: torch.Tensor) -> None:
         """Set the actor's weights from `policy_fingerprint()`'s flat layout (critics untouched)."""
         check_policy_size(flat, sum(v.numel() for v in self.tensors("actor").values()))
-        self._learner._write_seed("actor", self._k, flat)
+        self._learner.write_seed("actor", self._k, flat)
 
 
 def fused_agent(cfg: Any, obs_dim: int, act_dim: int, generator: torch.Generator) -> SeedAgent:
