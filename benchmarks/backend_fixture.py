@@ -31,7 +31,7 @@ SIM_RUNS = {"sim": [], "sim-randomize": ["--randomize", "default"], "sim-polls":
 SETTINGS = 'exploration_steps = 100\neval_every_episodes = 2\nfinal_test_steps = 100\n'
 
 
-def _csv_digest(path: Path, drop: tuple[str, ...] = ("wall_s",)) -> str:
+def csv_digest(path: Path, drop: tuple[str, ...] = ("wall_s",)) -> str:
     if not path.is_file():
         return "missing"
     with path.open(newline="") as f:
@@ -85,7 +85,7 @@ def digest(out: Path) -> dict:
     fixture: dict = {}
     for name in SIM_RUNS:
         run = out / name
-        fixture[name] = {f: _csv_digest(run / f) for f in ("train.csv", "eval.csv", "final_test.csv")}
+        fixture[name] = {f: csv_digest(run / f) for f in ("train.csv", "eval.csv", "final_test.csv")}
         fixture[name]["polls"] = _tree_digest(run / "polls")
     run = out / "virtual-rig"
     with (run / "train.csv").open(newline="") as f:

@@ -19,7 +19,6 @@ earlier code wrote) to 300 steps as `td3-from-before`, which must equal BEFORE's
 from __future__ import annotations
 
 import argparse
-import csv
 import hashlib
 import json
 import shutil
@@ -31,6 +30,7 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from backend_fixture import csv_digest  # noqa: E402 - the same digest of a log less its wall times
 from training.run import checkpoint as ckpt  # noqa: E402
 
 SETTINGS = "exploration_steps = 100\neval_every_episodes = 2\nfinal_test_steps = 100\n"
@@ -53,14 +53,6 @@ def run_fixture(out: Path) -> None:
     _train(out, out / "td3-resumed", "td3", "10", 200)
     shutil.copytree(out / "td3-resumed", out / "td3-at200")
     _train(out, out / "td3-resumed", "td3", "10", 300, "--resume")
-
-
-def _csv_digest(path: Path) -> str:
-    if not path.is_file():
-        return "missing"
-    with path.open(newline="") as f:
-        rows = [[v for k, v in r.items() if k != "wall_s"] for r in csv.DictReader(f)]
-    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
 
 
 def _tensor_digest(value: Any, h: "hashlib._Hash", key: str = "") -> None:
@@ -86,7 +78,7 @@ def _seed_dirs(run: Path) -> list[Path]:
 def _digest_run(run: Path) -> dict[str, dict[str, str]]:
     out = {}
     for seed_dir in _seed_dirs(run):
-        entry = {f: _csv_digest(seed_dir / f) for f in CSVS}
+        entry = {f: csv_digest(seed_dir / f) for f in CSVS}
         payload = ckpt.decode((seed_dir / "checkpoint.pt").read_bytes(), str(seed_dir))
         h = hashlib.sha256()
         _tensor_digest(payload["agent"], h)

@@ -271,22 +271,8 @@ SECTIONS: dict[str, type] = {"env": EnvConfig, "algorithm": AlgorithmConfig, "sc
                              "machine": MachineConfig}
 IDENTITY_SECTIONS = ("env", "algorithm", "schedule")
 GROWS_ON_RESUME = ("total_steps",)  # identity settings a resumed run may change
-# Each setting's section, in config.json's order (the flat table every run has written).
-FIELD_SECTION: dict[str, str] = {name: section for name, section in (
-    ("algo", "algorithm"), ("task", "env"), ("backend", "env"), ("seed", "schedule"), ("total_steps", "schedule"),
-    ("exploration_steps", "schedule"), ("max_episode_steps", "env"), ("task_def", "env"), ("actor_lr", "algorithm"),
-    ("critic_lr", "algorithm"), ("batch_size", "algorithm"), ("buffer_size", "algorithm"),
-    ("updates_per_step", "algorithm"), ("eval_every_episodes", "schedule"), ("eval_episodes", "schedule"),
-    ("final_test_steps", "schedule"), ("hidden_sizes", "algorithm"), ("gamma", "algorithm"), ("tau", "algorithm"),
-    ("critic_loss", "algorithm"), ("exploration_noise", "algorithm"), ("exploration_noise_decay", "algorithm"),
-    ("exploration_noise_min", "algorithm"), ("policy_noise", "algorithm"), ("noise_clip", "algorithm"),
-    ("policy_delay", "algorithm"), ("target_actor", "algorithm"), ("alpha_init", "algorithm"),
-    ("alpha_lr", "algorithm"), ("target_entropy", "algorithm"), ("sac_scale_mapping", "algorithm"),
-    ("sac_scale_lb", "algorithm"), ("profile", "algorithm"), ("network", "algorithm"), ("weight_init", "algorithm"),
-    ("td3_actor_loss", "algorithm"), ("sac_update", "algorithm"), ("impl", "algorithm"), ("num_threads", "machine"),
-    ("overlap_env", "machine"), ("log_polls", "machine"), ("checkpoint_every_episodes", "schedule"),
-    ("rolling_window_episodes", "schedule"), ("backend_options", "machine"), ("params", "env"), ("randomize", "env"),
-)}
+# Each setting's section, from the sections' own fields (config.json lists them section by section).
+FIELD_SECTION: dict[str, str] = {f.name: section for section, cls in SECTIONS.items() for f in dataclasses.fields(cls)}
 
 
 class TrainConfig:
