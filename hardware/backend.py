@@ -46,6 +46,7 @@ from hardware.recovery import Recovery
 from hardware.rig_io import DynamixelIO
 from twin.backend import BackendClosedError, BackendFault, RigUnavailableError, ServoBackend, StepReport
 from twin.rig import RigConfig
+from twin.sensing import TouchReader
 from twin.units import xl320_step_to_deg, xl330_step_to_deg
 
 log = logging.getLogger(__name__)
@@ -78,11 +79,14 @@ class DynamixelBackend(ServoBackend):
                 "gripper-twin virtual-rig --params FILE"
             )
         operator = options.pop("operator", None)
+        # The fingertip sensors' reader (twin.sensing.TouchReader): none on the rig as built; the
+        # virtual rig hands in one that reads its twin (hardware.virtual.VirtualRig.touch_reader).
+        self._touch_reader: TouchReader | None = options.pop("touch_reader", None)
         fault_log = options.pop("fault_log", None)
         connect = bool(options.pop("connect", True))
         self.config, unknown = BusConfig.from_options(options, port=str(port), baudrate=int(baudrate))
         if unknown:
-            valid = sorted(BusConfig.field_names() + ["operator", "fault_log", "connect"])
+            valid = sorted(BusConfig.field_names() + ["operator", "fault_log", "connect", "touch_reader"])
             raise ValueError(
                 f"unknown option(s) for the real backend: {', '.join(sorted(unknown))}; valid: {', '.join(valid)}"
             )
@@ -159,7 +163,14 @@ class DynamixelBackend(ServoBackend):
     # --- the interface ----------------------------------------------------------------------------
     def move_joints(self, targets_deg: ArrayLike) -> StepReport:
         self._check_open()
-        report = super().move_joints(targets_deg)
+        return self._read_valve_after(super().move_joints(targets_deg))
+
+    def move_velocity(self, action: ArrayLike, period_s: float) -> StepReport:
+        self._check_open()
+        return self._read_valve_after(super().move_velocity(action, period_s))
+
+    def _read_valve_after(self, report: StepReport) -> StepReport:
+        """After a move, the valve encoder's one READ; the step's last joint read stays fresh."""
         if report.fault is not None:
             return report
         joints = self.rig_io.fresh_joint_step
@@ -177,6 +188,17 @@ class DynamixelBackend(ServoBackend):
         if self.rig_io.fresh_joint_step is not None:
             return xl320_step_to_deg(self.rig_io.fresh_joint_step)
         return xl320_step_to_deg(self._guarded(self.io.read_joint_steps))
+
+    def read_joint_loads(self) -> NDArray[np.int64]:
+        """The loads, with the positions of the same instant kept fresh (one Sync Read of
+        registers 37..42, `DynamixelIO.read_joint_state`): read them before the positions."""
+        self._check_open()
+        if self.rig_io.fresh_joint_load is None:
+            self._guarded(self.rig_io.read_joint_state)
+        return self.rig_io.fresh_joint_load
+
+    def touch_reader(self) -> TouchReader | None:
+        return self._touch_reader
 
     def read_valve_deg(self) -> float:
         self._check_open()

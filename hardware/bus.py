@@ -367,23 +367,33 @@ class DynamixelBus:
         self._comm(self._io(what, None, group.txPacket), None, what)
 
     def sync_read(self, key: str, ids: tuple[int, ...]) -> dict[int, int]:
-        """One Sync Read of `key` from several servos of one model; every status packet checked.
+        """One Sync Read of `key` from several servos of one model (`sync_read_span` of one register)."""
+        return {sid: values[0] for sid, values in self.sync_read_span((key,), ids).items()}
+
+    def sync_read_span(self, keys: tuple[str, ...], ids: tuple[int, ...]) -> dict[int, tuple[int, ...]]:
+        """One Sync Read of the registers `keys` (adjacent, in address order) from several servos
+        of one model, so that their values are of one instant; every status packet checked.
 
         The answers are collected by ID as they come (the SDK's readRx, asked for one ID, throws
         away the packets of the others, so one lost answer would lose every later one too). A
         servo whose answer was lost or corrupt is read again on its own (`read`, with its retries).
         """
-        reg = self.table(ids[0])[key]
-        group_key = (reg.address, reg.size, tuple(ids))
+        table = self.table(ids[0])
+        regs = [table[k] for k in keys]
+        for a, b in zip(regs, regs[1:]):
+            if b.address != a.end:
+                raise ValueError(f"sync_read_span needs adjacent registers in address order, got {keys}")
+        address, size = regs[0].address, regs[-1].end - regs[0].address
+        group_key = (address, size, tuple(ids))
         group = self._sync_readers.get(group_key)
         port = self._port()
         if group is None:
-            group = GroupSyncRead(port, self.packet, reg.address, reg.size)
+            group = GroupSyncRead(port, self.packet, address, size)
             for sid in ids:
                 group.addParam(sid)
             self._sync_readers[group_key] = group
         self.stats.transactions["sync_read"] += 1
-        what = f"sync read {key}"
+        what = f"sync read {'+'.join(keys)}"
         self._comm(self._io(what, None, group.txPacket), None, what)
         answers: dict[int, tuple[int, list[int]]] = {}
         failed: list[int] = []
@@ -397,8 +407,8 @@ class DynamixelBus:
                 continue  # a corrupt packet: the next servo's may be fine
             sid = packet[PKT_ID]
             if sid in ids and sid not in answers:
-                answers[sid] = (packet[PKT_ERROR], packet[PKT_PARAMETER0 + 1: PKT_PARAMETER0 + 1 + reg.size])
-        values: dict[int, int] = {}
+                answers[sid] = (packet[PKT_ERROR], packet[PKT_PARAMETER0 + 1: PKT_PARAMETER0 + 1 + size])
+        values: dict[int, tuple[int, ...]] = {}
         # A corrupt packet's ID cannot be trusted, so the missing servos take the kinds in count:
         # as many "corrupt" as corrupt packets came, the rest "lost".
         corrupt_left = sum(1 for r in failed if r != COMM_RX_TIMEOUT)
@@ -412,11 +422,11 @@ class DynamixelBus:
                 log.debug("%s: no good answer from servo %d (%s); reading it on its own", what, sid, kind)
                 self._settle()
                 # this READ is the first retry: the servo gets packet_retries in all, as for any read
-                values[sid] = self.read(sid, key, retries=max(0, self.config.packet_retries - 1))
+                values[sid] = tuple(self.read(sid, k, retries=max(0, self.config.packet_retries - 1)) for k in keys)
                 continue
             error, data = answers[sid]
             self._status(error, sid, what)
-            values[sid] = reg.decode(data)
+            values[sid] = tuple(r.decode(data[r.address - address:]) for r in regs)
         return values
 
     def read_many(self, key: str, ids: tuple[int, ...]) -> dict[int, int]:

@@ -27,6 +27,7 @@ from twin.rig import JOINT_NAMES, JOINTS_PER_FINGER, RigConfig
 log = logging.getLogger("hardware.backend")
 
 POSITION_MODE = 3  # XL330 Operating Mode(11): position control within one turn
+XL320_JOINT_MODE = 2  # XL-320 Control Mode(11): 1 wheel, 2 joint
 PORT_POLL_S = 0.1  # while waiting for a vanished serial device to come back
 BOOT_POLL_S = 0.02  # while waiting for rebooted servos to answer
 
@@ -108,6 +109,9 @@ class DynamixelRig:
             bus.write_verified(sid, "led", cfg.valve_led)
             return  # torque stays off: the valve turns freely under the fingers
         j = r.joint_ids.index(sid)
+        # Joint mode (a rig last driven in wheel mode, as the lab's velocity code left it, would
+        # ignore every goal position); twin.control says why velocity control stays in it.
+        self._write_eeprom(sid, "operating_mode", XL320_JOINT_MODE)
         if cfg.write_angle_limits:
             self._write_eeprom(sid, "min_position_limit", r.joint_min_step[j])
             self._write_eeprom(sid, "max_position_limit", r.joint_max_step[j])

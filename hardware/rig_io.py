@@ -27,16 +27,22 @@ class DynamixelIO:
         self._joint_ids = tuple(rig.joint_ids)
         self.fresh_joint_step: NDArray[np.int64] | None = None
         self.fresh_valve_step: int | None = None
+        self.fresh_joint_load: NDArray[np.int64] | None = None
 
     def invalidate(self) -> None:
         """Kept readings are stale from here (a write, a new step, a recovery)."""
         self.fresh_joint_step = None
         self.fresh_valve_step = None
+        self.fresh_joint_load = None
 
     def write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
         goal = self.rig.clamp_steps(goal_step)
         self.invalidate()
         self.bus.sync_write("goal_position", {sid: int(g) for sid, g in zip(self._joint_ids, goal)})
+
+    def write_moving_speeds_raw(self, speed_raw: NDArray[np.int64]) -> None:
+        self.invalidate()
+        self.bus.sync_write("moving_speed", {sid: int(v) for sid, v in zip(self._joint_ids, speed_raw)})
 
     def _read(self, item: str) -> dict[int, int]:
         ids = self._joint_ids
@@ -62,6 +68,20 @@ class DynamixelIO:
     def read_joint_loads(self) -> NDArray[np.int64]:
         raw = self._read("present_load")
         return xl320_load_to_signed([raw[sid] for sid in self._joint_ids])
+
+    def read_joint_state(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Positions and signed loads of one instant: ONE Sync Read of registers 37..42 (Present
+        Position, Speed, Load), or one span READ per servo. Both are kept as fresh readings."""
+        keys = ("present_position", "present_speed", "present_load")
+        ids = self._joint_ids
+        if self.joint_read == "sync":
+            values = self.bus.sync_read_span(keys, ids)
+        else:
+            values = {sid: tuple(self.bus.read(sid, k) for k in keys) for sid in ids}
+        steps = np.array([values[sid][0] for sid in ids], dtype=np.int64)
+        loads = xl320_load_to_signed([values[sid][2] for sid in ids])
+        self.fresh_joint_step, self.fresh_joint_load = steps, loads
+        return steps, loads
 
     def now_s(self) -> float:
         return time.monotonic()

@@ -70,6 +70,7 @@
                 <geom class="visual" type="mesh" material="fingertip" pos="0 0 -0.05" mesh="fingertip"/>
                 <geom name="finger1_fingertip" class="fingertip" type="sphere" size="0.01" pos="0 0 -0.05"/>
                 <site name="finger1_fingertip" group="4" pos="0 0 -0.05" size="0.002" rgba="1 1 1 0"/>
+                <site name="finger1_touch" type="sphere" group="4" pos="0 0 -0.05" size="0.012" rgba="1 1 1 0"/>
               </body>
             </body>
           </body>
@@ -107,6 +108,7 @@
                 <geom class="visual" type="mesh" material="fingertip" pos="0 0 -0.05" mesh="fingertip"/>
                 <geom name="finger2_fingertip" class="fingertip" type="sphere" size="0.01" pos="0 0 -0.05"/>
                 <site name="finger2_fingertip" group="4" pos="0 0 -0.05" size="0.002" rgba="1 1 1 0"/>
+                <site name="finger2_touch" type="sphere" group="4" pos="0 0 -0.05" size="0.012" rgba="1 1 1 0"/>
               </body>
             </body>
           </body>
@@ -144,6 +146,7 @@
                 <geom class="visual" type="mesh" material="fingertip" pos="0 0 -0.05" mesh="fingertip"/>
                 <geom name="finger3_fingertip" class="fingertip" type="sphere" size="0.01" pos="0 0 -0.05"/>
                 <site name="finger3_fingertip" group="4" pos="0 0 -0.05" size="0.002" rgba="1 1 1 0"/>
+                <site name="finger3_touch" type="sphere" group="4" pos="0 0 -0.05" size="0.012" rgba="1 1 1 0"/>
               </body>
             </body>
           </body>
@@ -199,6 +202,11 @@
     <position name="finger3_tip" class="xl320" ctrlrange="-1.90143641 1.57898555" joint="finger3_tip"/>
     <position name="valve_servo" class="valve" joint="valve"/>
   </actuator>
+  <sensor>
+    <touch name="finger1_touch" site="finger1_touch"/>
+    <touch name="finger2_touch" site="finger2_touch"/>
+    <touch name="finger3_touch" site="finger3_touch"/>
+  </sensor>
   <custom>
     <numeric name="servo_stall_torque" data="0.39 0.39 0.39 0.39 0.39 0.39 0.39 0.39 0.39 0.215"/>
     <numeric name="servo_no_load_speed" data="11.9380521 11.9380521 11.9380521 11.9380521 11.9380521 11.9380521 11.9380521 11.9380521 11.9380521 40.1076662"/>

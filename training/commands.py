@@ -14,6 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from training.config import ALGOS, IMPLS, PROFILES, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, load_overrides
+from twin.control import CONTROL_MODES
+from twin.observation import canonical_observe
 from twin.task_def import TASK_DEFINITIONS, legacy_task_def
 
 log = logging.getLogger(__name__)
@@ -21,7 +23,8 @@ log = logging.getLogger(__name__)
 # `gripper-twin train` flags that set a TrainConfig field directly: (argparse dest, field)
 TRAIN_FLAGS = (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("steps", "total_steps"),
                ("seed", "seed"), ("threads", "num_threads"), ("impl", "impl"), ("overlap", "overlap_env"),
-               ("log_polls", "log_polls"), ("task_def", "task_def"), ("profile", "profile"))
+               ("log_polls", "log_polls"), ("task_def", "task_def"), ("profile", "profile"),
+               ("control", "control"), ("observe", "observe"), ("reward_contact", "reward_contact"))
 
 FULL_BENCHMARK_HINT = (
     "Full benchmark (the paper's grid, 60,000 steps per run, resumable):\n"
@@ -53,6 +56,23 @@ def _reward_rule(text: str) -> str:
         return legacy_task_def(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected paper or goal-first, got {text!r}") from None
+
+
+def _observe_list(text: str) -> tuple[str, ...]:
+    try:
+        return canonical_observe(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
 
 
 def _count(minimum: int) -> Any:
@@ -126,6 +146,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                            "strict-goal-first: this project's earlier definitions (success within < 5 deg, 2 s)")
     defs.add_argument("--reward-rule", dest="task_def", type=_reward_rule, default=None, metavar="{paper,goal-first}",
                       help="the earlier flag: paper = --task-def strict, goal-first = --task-def strict-goal-first")
+    p.add_argument("--control", choices=CONTROL_MODES, default=None,
+                   help="position (default, the paper's): the action is each joint's target; velocity: each joint's "
+                        "speed, 0.5 s per step (twin/control.py)")
+    p.add_argument("--observe", type=_observe_list, default=None, metavar="load,touch",
+                   help="readings added to the paper's 19-value observation: load (the 9 servos' Present Load), "
+                        "touch (3 fingertip forces; the twin and the virtual rig have them)")
+    p.add_argument("--reward-contact", dest="reward_contact", type=_non_negative, default=None, metavar="W",
+                   help="add W x the fraction of fingertips touching to every step's reward (default 0: off)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
                         "one core less, which the env worker steps on)")

@@ -22,11 +22,13 @@ from dataclasses import field
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import ConfigDict, Field, ValidationError
+from pydantic import AfterValidator, ConfigDict, Field, ValidationError
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 from training.io import atomic_write_text
 from twin.backend import load_backend_class
+from twin.control import check_control
+from twin.observation import canonical_observe
 from twin.episode import DEFAULT_MAX_EPISODE_STEPS
 from twin.task_def import DEFAULT_TASK_DEF, get_task_def, legacy_task_def
 from twin.tasks import TASKS
@@ -173,6 +175,11 @@ SOURCES: dict[str, str] = {
                    "with the env beside the updates, one core less (summary.json: update_threads)",
     "params": "parameter overlay of the twin (models/gripper_params.toml schema); empty: the nominal twin",
     "randomize": "domain randomisation per episode (twin/sim/randomize.py; models/randomize.toml); empty: none",
+    "control": "position: the paper's; velocity: its future work, in joint mode for 0.5 s per step, the lab's "
+               "SLEEP_TIME (twin/control.py; docs/sources.md, \"Velocity control\")",
+    "observe": "empty: the paper's 19 values; load: + the 9 joints' Present Load, touch: + 3 fingertip forces "
+               "(twin/observation.py)",
+    "reward_contact": "0: off (the paper's reward); W: + W x the fraction of fingertips touching (twin/sensing.py)",
     "log_polls": "every episode's poll log in <run>/polls/KIND-NNNNNN/ (gripper-twin calibrate reads them); "
                  "the env then steps in the trainer's process",
     "overlap_env": "run each env step beside the previous data's updates where that computes the same "
@@ -203,6 +210,10 @@ class EnvConfig:
     params: dict[str, Any] = field(default_factory=dict)
     # Domain randomisation per episode (twin.sim.randomize; {} = none), for sim backends.
     randomize: dict[str, Any] = field(default_factory=dict)
+    control: Annotated[str, AfterValidator(check_control)] = "position"  # twin.control
+    # Readings added to the observation (twin.observation.OBSERVABLES), kept in their canonical order.
+    observe: Annotated[tuple[str, ...], Field(strict=False), AfterValidator(canonical_observe)] = ()
+    reward_contact: NonNegative = 0.0  # reward per step x the fraction of fingertips touching
 
 
 @pydantic_dataclass(config=_STRICT)
@@ -405,6 +416,7 @@ class TrainConfig:
         """The flat table of every setting, in config.json's order (hidden_sizes a list)."""
         d = {name: getattr(getattr(self, section), name) for name, section in FIELD_SECTION.items()}
         d["hidden_sizes"] = list(d["hidden_sizes"])
+        d["observe"] = list(d["observe"])
         return d
 
     def write(self, path: Path) -> None:

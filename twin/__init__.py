@@ -5,7 +5,9 @@
     env = twin.make_env("30-330", backend="real", port="/dev/ttyUSB0")   # the same env on the rig
 
 Importing `twin` also registers the Gymnasium ids GripperTwin/Valve90-v0,
-GripperTwin/Valve90_180_270-v0 and GripperTwin/Valve30_330-v0.
+GripperTwin/Valve90_180_270-v0 and GripperTwin/Valve30_330-v0, and each with velocity control
+(GripperTwin/Valve90Velocity-v0, ...); readings go in as options:
+gymnasium.make("GripperTwin/Valve90-v0", observe=("load", "touch")).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from typing import Any
 import gymnasium as _gym
 
 from twin.backend import Backend, BackendFault, RigUnavailableError, backend_names, make_backend
+from twin.control import CONTROL_MODES
 from twin.episode import EpisodeConfig
 from twin.rig import RigConfig
 from twin.task_def import TASK_DEFINITIONS, TaskDefinition, get_task_def
@@ -33,10 +36,11 @@ __all__ = [
     "backend_names",
     "get_task",
     "get_task_def",
+    "gym_id",
     "make_env",
 ]
 
-_EPISODE_OPTIONS = ("task_def", "max_episode_steps")
+_EPISODE_OPTIONS = ("task_def", "max_episode_steps", "control", "observe", "reward_contact", "velocity_period_s")
 
 
 def _split_options(task: str, options: dict[str, Any]) -> tuple[EpisodeConfig, RigConfig | None, Path | None, dict[str, Any]]:
@@ -56,7 +60,9 @@ def make_env(task: str, backend: str = "sim", seed: int | None = None, **options
 
     Options: task_def (twin.task_def: "lab", the default, the lab's reward, success test and 5 s
     steps; "strict" or "strict-goal-first", this project's earlier ones), max_episode_steps
-    (default 50), rig (a RigConfig
+    (default 50), control ("position", the default, or "velocity": twin.control), observe
+    (readings added to the observation: "load", "touch"; twin.observation), reward_contact (a
+    reward per fingertip in contact, default 0), velocity_period_s, rig (a RigConfig
     or dict of its fields), fault_log (path of faults.csv); anything else goes to the backend's
     constructor (e.g. port=..., baudrate=... for the real rig).
     """
@@ -68,13 +74,29 @@ def make_env(task: str, backend: str = "sim", seed: int | None = None, **options
     be = make_backend(backend, rig=rig, **backend_options)
     if fault_log is not None:
         be.set_fault_log(fault_log)
-    return ValveRotationEnv(be, config, seed=seed)
+    try:
+        return ValveRotationEnv(be, config, seed=seed)
+    except BaseException:
+        be.close()  # e.g. observe=("touch",) on a backend without a reader: let go of the rig
+        raise
+
+
+def gym_id(task: str, control: str = "position") -> str:
+    """The Gymnasium id of a task and control mode, e.g. GripperTwin/Valve90Velocity-v0."""
+    base = get_task(task).gym_id
+    if control == "position":
+        return base
+    name, _, version = base.rpartition("-")
+    return f"{name}{control.capitalize()}-{version}"
 
 
 def _register_gym_ids() -> None:
     for task in TASKS.values():
-        if task.gym_id not in _gym.registry:
-            _gym.register(id=task.gym_id, entry_point="twin.gym_env:ValveRotationGymEnv", kwargs={"task": task.name})
+        for control in CONTROL_MODES:
+            env_id = gym_id(task.name, control)
+            if env_id not in _gym.registry:
+                _gym.register(id=env_id, entry_point="twin.gym_env:ValveRotationGymEnv",
+                              kwargs={"task": task.name, "control": control})
 
 
 _register_gym_ids()

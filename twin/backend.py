@@ -21,7 +21,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from twin.control import velocity_command
 from twin.rig import JOINTS_PER_FINGER, N_JOINTS, N_FINGERS, RigConfig
+from twin.sensing import TouchReader
 from twin.servo_io import IOWrapperFactory, ServoIO
 from twin.task_def import DEFAULT_TASK_DEF, StepRule, get_task_def
 from twin.units import angular_distance_deg, xl320_step_to_deg, xl330_step_to_deg
@@ -87,6 +89,18 @@ class Backend(abc.ABC):
     @abc.abstractmethod
     def reset_valve(self, angle_deg: float) -> float:
         """Drive the valve to `angle_deg` (torque on), release it (torque off); return the reading."""
+
+    def move_velocity(self, action: ArrayLike, period_s: float) -> StepReport:
+        """Run 9 signed speeds in [-1, 1] (twin.control) for `period_s`, then hold the pose."""
+        raise NotImplementedError(f"{type(self).__name__} has no velocity control; use control='position'")
+
+    def read_joint_loads(self) -> NDArray[np.int64]:
+        """The 9 joints' Present Load, signed XL-320 units (-1023..1023)."""
+        raise NotImplementedError(f"{type(self).__name__} reads no loads; leave 'load' out of observe")
+
+    def touch_reader(self) -> TouchReader | None:
+        """The fingertip touch sensors' reader, or None where the backend has none (the default)."""
+        return None
 
     def home(self) -> StepReport:
         """Move every joint to the rig's home pose."""
@@ -220,6 +234,36 @@ class ServoBackend(Backend):
             self._recover(fault)
             return StepReport(now() - t0, False, tuple(int(g) for g in goal), str(fault))
         return StepReport(now() - t0, converged, tuple(int(g) for g in goal))
+
+    def move_velocity(self, action: ArrayLike, period_s: float) -> StepReport:
+        """Velocity control in joint mode (twin.control): each joint heads for the limit its sign
+        points to at its speed, polled every `poll_interval_s` for `period_s`; then every joint
+        holds its present position at the rig's speed limit again. Faults as in `move_to_steps`."""
+        rig, io = self.rig, self.io
+        read, now, wait = io.read_joint_steps, io.now_s, io.wait_s
+        t0 = now()
+        goal = np.asarray(rig.home_step, dtype=np.int64)
+        try:
+            goal, speed = velocity_command(action, read(), rig)
+            io.write_moving_speeds_raw(speed)
+            io.write_goal_steps(goal)
+            while True:
+                wait(rig.poll_interval_s)
+                present = read()
+                if now() - t0 >= period_s:
+                    break
+            goal = rig.clamp_steps(present)
+            io.write_goal_steps(goal)
+            io.write_moving_speeds_raw(np.full(N_JOINTS, rig.speed_limit_raw, dtype=np.int64))
+            self._goal_step = goal
+        except BackendFault as fault:
+            log.warning("fault during a velocity step: %s", fault)
+            self._recover(fault)
+            return StepReport(now() - t0, False, tuple(int(g) for g in goal), str(fault))
+        return StepReport(now() - t0, True, tuple(int(g) for g in goal))
+
+    def read_joint_loads(self) -> NDArray[np.int64]:
+        return self.io.read_joint_loads()
 
     def home(self) -> StepReport:
         """Lift the fingers clear of the valve (middle and tip joints home, base joints where they

@@ -1,12 +1,13 @@
 """The TorchRL environment: the paper's valve-rotation tasks over any backend.
 
 Keys (all declared in the specs):
-    observation        float32 (19,)  see twin.observation for the order and normalisation
+    observation        float32 (19 + 9 with "load" + 3 with "touch",)  twin.observation: order, scaling
     valve_angle_deg    float32 (1,)   the valve angle, unnormalised (for logging and analysis)
     goal_angle_deg     float32 (1,)   the episode's goal angle
     success            bool    (1,)   the valve reached the goal (the task definition's success test)
     fault              bool    (1,)   a hardware fault ended this episode: do not learn from it
-    action             float32 (9,)   in [-1, 1], mapped linearly onto each joint's limits
+    action             float32 (9,)   in [-1, 1]: each joint's target within its limits (control
+                                      "position") or its signed speed (control "velocity"; twin.control)
     reward             float32 (1,)   the task definition's step_reward (twin.task_def)
     done/terminated/truncated bool (1,)  terminated = goal reached; truncated = step limit or fault
 """
@@ -22,7 +23,7 @@ from torchrl.envs import EnvBase
 
 from twin.backend import Backend
 from twin.episode import EpisodeConfig, StepOutcome, ValveEpisode
-from twin.observation import OBS_DIM
+from twin.observation import observation_dim
 from twin.rig import N_JOINTS
 
 
@@ -40,7 +41,7 @@ class ValveRotationEnv(EnvBase):
         self.episode = ValveEpisode(backend, config, seed=seed)
         f32, bool_ = torch.float32, torch.bool
         self.observation_spec = Composite(
-            observation=Bounded(-1.0, 1.0, shape=(OBS_DIM,), dtype=f32),
+            observation=Bounded(-1.0, 1.0, shape=(observation_dim(config.observe),), dtype=f32),
             valve_angle_deg=Bounded(0.0, 360.0, shape=(1,), dtype=f32),
             goal_angle_deg=Bounded(0.0, 360.0, shape=(1,), dtype=f32),
             success=Binary(n=1, shape=(1,), dtype=bool_),

@@ -15,7 +15,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from twin.backend import Backend, BackendClosedError, BackendFault, RigUnavailableError
-from twin.observation import build_observation
+from twin.control import VELOCITY_PERIOD_S, check_control, clip_action
+from twin.observation import build_observation, canonical_observe
+from twin.sensing import TouchReader, contact_fraction
 from twin.rig import N_JOINTS, RigConfig
 from twin.task_def import DEFAULT_TASK_DEF, TaskDefinition, get_task_def
 from twin.tasks import Task, get_task
@@ -36,12 +38,26 @@ class EpisodeConfig:
     task: str = "90"
     task_def: str = DEFAULT_TASK_DEF  # twin.task_def: "lab" (the lab's code), "strict", "strict-goal-first"
     max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS
+    control: str = "position"  # twin.control: "position" (the paper's) or "velocity"
+    observe: tuple[str, ...] = ()  # readings added to the observation (twin.observation.OBSERVABLES)
+    reward_contact: float = 0.0  # + this x the fraction of fingertips touching, on every step
+    velocity_period_s: float = VELOCITY_PERIOD_S  # how long a velocity action runs
 
     def __post_init__(self) -> None:
         get_task(self.task)  # raises ValueError naming the valid tasks
         get_task_def(self.task_def)  # the same for definitions
         if int(self.max_episode_steps) < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+        check_control(self.control)
+        object.__setattr__(self, "observe", canonical_observe(self.observe))
+        if not (np.isfinite(self.reward_contact) and self.reward_contact >= 0):
+            raise ValueError(f"reward_contact must be a number >= 0 (0: off), got {self.reward_contact}")
+        if not self.velocity_period_s > 0:
+            raise ValueError(f"velocity_period_s must be > 0 seconds, got {self.velocity_period_s}")
+
+    @property
+    def needs_touch(self) -> bool:
+        return "touch" in self.observe or self.reward_contact > 0
 
     @property
     def definition(self) -> TaskDefinition:
@@ -50,12 +66,7 @@ class EpisodeConfig:
 
 def action_to_targets_deg(action: ArrayLike, rig: RigConfig) -> NDArray[np.float64]:
     """Map an action in [-1, 1]^9 linearly onto the joint limits. Out of range is clamped; NaN is an error."""
-    a = np.asarray(action, dtype=np.float64)
-    if a.shape != (N_JOINTS,):  # no silent flattening: a (3, 3) or (1, 9) action is a caller's bug
-        raise ValueError(f"an action has shape ({N_JOINTS},), one target per joint; got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"action contains NaN or inf: {a.tolist()}; check the policy's output")
-    a = np.clip(a, -1.0, 1.0)
+    a = clip_action(action)
     lo, hi = rig.joint_min_deg, rig.joint_max_deg
     return lo + (a + 1.0) * 0.5 * (hi - lo)
 
@@ -95,6 +106,18 @@ class ValveEpisode:
         self.goal_deg = 0.0
         self.valve_deg = 0.0
         self.joints_deg = np.zeros(N_JOINTS)
+        self.loads: NDArray[np.int64] | None = None
+        self.touch_n: NDArray[np.float64] | None = None
+        self.touch: TouchReader | None = None
+        if config.needs_touch:
+            self.touch = backend.touch_reader()
+            if self.touch is None:
+                raise ValueError(
+                    f"observe 'touch' (or reward_contact) needs fingertip touch sensors, and the "
+                    f"{type(backend).__name__} has no reader for them. The twin (backend 'sim') and the virtual "
+                    "rig have one; on the real rig hand one in (touch_reader=..., a twin.sensing.TouchReader); "
+                    "a reader for the rig's own fingertip sensors is the next step (docs/rig.md)"
+                )
         self._needs_reset = True
         self.closed = False
 
@@ -107,7 +130,19 @@ class ValveEpisode:
         self.backend.seed(seed)
 
     def observation(self) -> NDArray[np.float32]:
-        return build_observation(self.joints_deg, self.valve_deg, self.goal_deg)
+        return build_observation(self.joints_deg, self.valve_deg, self.goal_deg,
+                                 self.loads if "load" in self.config.observe else None,
+                                 self.touch_n if "touch" in self.config.observe else None)
+
+    def _read(self) -> None:
+        """The readings an observation is made of. The loads come first: on the rig their Sync Read
+        also brings the positions of the same instant (hardware.backend.read_joint_loads)."""
+        if "load" in self.config.observe:
+            self.loads = self.backend.read_joint_loads()
+        self.joints_deg = self.backend.read_joints_deg()
+        self.valve_deg = self.backend.read_valve_deg()
+        if self.touch is not None:
+            self.touch_n = self.touch.read_touch_n()
 
     def close(self) -> None:
         """Close the backend (idempotent); reset() and step() refuse to run afterwards."""
@@ -131,8 +166,7 @@ class ValveEpisode:
             try:
                 self.backend.home()
                 self.start_deg = self.backend.reset_valve(target_deg)
-                self.joints_deg = self.backend.read_joints_deg()
-                self.valve_deg = self.backend.read_valve_deg()
+                self._read()
                 break
             except BackendFault as fault:
                 log.warning("episode reset failed (attempt %d of %d): %s", attempt, RESET_ATTEMPTS, fault)
@@ -157,7 +191,11 @@ class ValveEpisode:
         self._check_open()
         if self._needs_reset:
             raise RuntimeError("the episode has ended (or never started): call reset() before step()")
-        targets_deg = action_to_targets_deg(action, self.rig)
+        config = self.config
+        if config.control == "velocity":
+            velocity = clip_action(action)
+        else:
+            targets_deg = action_to_targets_deg(action, self.rig)
         before_deg = self.valve_deg
         if self.definition.reread_valve_before_step:  # the lab's code reads yaw_before afresh
             self.backend.begin_step()
@@ -166,13 +204,17 @@ class ValveEpisode:
             except BackendFault as fault:  # the backend has recovered: end the episode, flagged
                 self.steps += 1
                 return self._faulted(str(fault), 0.0)
-        report = self.backend.move_joints(targets_deg)
+        if config.control == "velocity":
+            report = self.backend.move_velocity(velocity, config.velocity_period_s)
+        else:
+            report = self.backend.move_joints(targets_deg)
         self.steps += 1
         if report.fault is not None:
             return self._faulted(report.fault, report.duration_s)
-        self.joints_deg = self.backend.read_joints_deg()
-        self.valve_deg = self.backend.read_valve_deg()
+        self._read()
         r, success = self.definition.step_reward(before_deg, self.valve_deg, self.goal_deg)
+        if config.reward_contact:
+            r += config.reward_contact * contact_fraction(self.touch_n)
         truncated = (not success) and self.steps >= self.config.max_episode_steps
         self._needs_reset = success or truncated
         return StepOutcome(
@@ -185,8 +227,7 @@ class ValveEpisode:
         trustworthy, so it ends here, flagged (its transitions stay out of the replay buffer)."""
         self._needs_reset = True
         try:
-            self.joints_deg = self.backend.read_joints_deg()
-            self.valve_deg = self.backend.read_valve_deg()
+            self._read()
         except BackendFault:
             pass  # keep the last good reading; the transition is discarded anyway
         return StepOutcome(

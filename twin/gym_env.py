@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 
 from twin.episode import StepOutcome, ValveEpisode
-from twin.observation import OBS_DIM
+from twin.observation import observation_dim
 from twin.rig import N_JOINTS
 
 
@@ -23,9 +23,13 @@ class ValveRotationGymEnv(gym.Env):
         self.backend = make_backend(backend, rig=rig, **backend_options)
         if fault_log is not None:
             self.backend.set_fault_log(fault_log)
-        self.episode = ValveEpisode(self.backend, episode_config)
+        try:
+            self.episode = ValveEpisode(self.backend, episode_config)
+        except BaseException:
+            self.backend.close()  # let go of the rig (or the simulator) this env will never use
+            raise
         self.render_mode = render_mode
-        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(OBS_DIM,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(observation_dim(episode_config.observe),), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(N_JOINTS,), dtype=np.float32)
 
     @staticmethod

@@ -23,6 +23,9 @@ class ServoIO(Protocol):
     def write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
         """Send 9 raw goal positions (already clamped) in one write."""
 
+    def write_moving_speeds_raw(self, speed_raw: NDArray[np.int64]) -> None:
+        """Send the 9 joints' Moving Speed (XL-320 register 32, 1..1023 x 0.111 rpm) in one write."""
+
     def read_joint_steps(self) -> NDArray[np.int64]:
         """Read the 9 present raw positions."""
 
@@ -56,6 +59,9 @@ class ServoIOWrapper:
 
     def write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
         self.inner.write_goal_steps(goal_step)
+
+    def write_moving_speeds_raw(self, speed_raw: NDArray[np.int64]) -> None:
+        self.inner.write_moving_speeds_raw(speed_raw)
 
     def read_joint_steps(self) -> NDArray[np.int64]:
         return self.inner.read_joint_steps()

@@ -42,12 +42,16 @@ import threading
 import time
 import tty
 
+import numpy as np
+from numpy.typing import NDArray
+
 from hardware.protocol import PacketDecoder, wire_time_s
 from hardware.virtual.chain import RigStats, ServoChain
 from hardware.virtual.faults import FaultInjector, FaultSpec
 from hardware.virtual.servo import EmulatedServo
 from hardware.virtual.world import KinematicWorld, ServoWorld
 from twin.rig import RigConfig
+from twin.sensing import TouchReader
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +72,16 @@ def make_world(kind: str = "mujoco", rig: RigConfig | None = None, params: objec
 
         return ServoSimWorld(rig, params=params)
     raise ValueError(f"unknown virtual rig world {kind!r}; valid: mujoco, kinematic")
+
+
+class _WorldTouch:
+    """twin.sensing.TouchReader over a world with touch sensors (ServoSim.touch_n)."""
+
+    def __init__(self, world: ServoWorld) -> None:
+        self.world = world
+
+    def read_touch_n(self) -> NDArray[np.float64]:
+        return self.world.touch_n()  # type: ignore[attr-defined] - checked in VirtualRig.touch_reader
 
 
 class VirtualRig:
@@ -175,6 +189,16 @@ class VirtualRig:
 
     def servo(self, servo_id: int) -> EmulatedServo:
         return self.chain.servo(servo_id)
+
+    def touch_reader(self) -> TouchReader:
+        """A fingertip touch reader over this rig's world (twin.sensing), to hand to the real
+        backend: `make_env(..., backend="real", port=rig.port, touch_reader=rig.touch_reader())`.
+        It stands in for the rig's fingertip sensors, which are not on the bus: it reads the world
+        between packets (the world moves only while a packet is served), so it needs no lock."""
+        if not hasattr(self.world, "touch_n"):
+            raise ValueError(f"the virtual rig's {type(self.world).__name__} has no contacts to sense; "
+                             "touch needs the mujoco world (make_world('mujoco'))")
+        return _WorldTouch(self.world)
 
     # --- serving ------------------------------------------------------------------------------
     def _serve(self) -> None:

@@ -33,6 +33,7 @@ VALVE_JOINT = "valve"
 VALVE_ACTUATOR = "valve_servo"
 FINGER_SPACING_RAD = 2.0 * np.pi / N_FINGERS
 FRAME_ANGLE_RAD = np.pi / 2 + np.pi / 3  # direction of the frame's cross beam (150 deg from +x)
+TOUCH_SITE_MARGIN = 1.2  # the touch site's radius over the fingertip's: contacts sit on its surface
 
 # Colours (visual only).
 RGBA = {
@@ -204,6 +205,10 @@ def finger_part(p: GripperParams, name: str, range_rad: NDArray[np.float64], tip
     tip.add("geom", dclass="visual", type="mesh", mesh="fingertip", pos=[0.0, 0.0, -l2], material=m["fingertip"])
     tip.add("geom", dclass="fingertip", type="sphere", size=[r_tip], pos=[0.0, 0.0, -l2], name="fingertip")
     tip.add("site", name="fingertip", pos=[0.0, 0.0, -l2], size=[0.002], rgba=[1, 1, 1, 0], group=4)
+    # The touch sensor's volume: a sphere just larger than the fingertip, so every contact of the
+    # fingertip (and only of it) lies inside; MuJoCo's touch sensor sums their normal forces (N).
+    touch = tip.add("site", name="touch", type="sphere", pos=[0.0, 0.0, -l2], size=[r_tip * TOUCH_SITE_MARGIN],
+                    rgba=[1, 1, 1, 0], group=4)
     shifted = tip_mesh.copy()
     shifted.apply_translation([0.0, 0.0, -l2])
     solids += [MassProps.of(meshes.box_mesh(yoke_half, yoke_pos), density=rho),
@@ -219,6 +224,7 @@ def finger_part(p: GripperParams, name: str, range_rad: NDArray[np.float64], tip
     for joint_name in FINGER_PARTS:
         part.actuator.add("position", name=joint_name, joint=joint_name, dclass="xl320",
                           ctrlrange=_ctrlrange(part, joint_name))
+    part.sensor.add("touch", name="touch", site=touch)
     return part
 
 

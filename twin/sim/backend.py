@@ -96,6 +96,12 @@ class SimBackend(ServoBackend):
             self._build(self.draw.params, self.draw)
         self.reset_state()
 
+    def touch_reader(self) -> "SimBackend":
+        return self  # reads the present twin's sensors (a randomised episode rebuilds it)
+
+    def read_touch_n(self) -> NDArray[np.float64]:
+        return self.sim.touch_n()
+
     def close(self) -> None:
         self.sim.close()
 

@@ -7,6 +7,8 @@ servos report them (XL-320 and XL330 steps).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -25,6 +27,10 @@ class SimServoIO:
 
     def write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
         self.sim.set_goal_steps(goal_step)
+
+    def write_moving_speeds_raw(self, speed_raw: NDArray[np.int64]) -> None:
+        for i, raw in enumerate(np.asarray(speed_raw).tolist()):
+            self.sim.set_moving_speed_raw(i, int(raw))
 
     def read_joint_steps(self) -> NDArray[np.int64]:
         return self.sim.joint_steps()
@@ -75,23 +81,28 @@ class ReadingNoise(ServoIOWrapper):
 
 
 class ActionLatency(ServoIOWrapper):
-    """Goals take effect `polls` control ticks (of `tick_s`) after they are written."""
+    """Goals and speeds take effect `polls` control ticks (of `tick_s`) after they are written, in
+    the order they were written."""
 
     def __init__(self, inner: ServoIO, polls: int, tick_s: float) -> None:
         super().__init__(inner)
         self.polls, self.tick_s = int(polls), float(tick_s)
-        self._pending: list[tuple[int, NDArray[np.int64]]] = []
+        self._pending: list[tuple[int, Callable[[NDArray[np.int64]], None], NDArray[np.int64]]] = []
         self._clock = 0
 
     def write_goal_steps(self, goal_step: NDArray[np.int64]) -> None:
-        self._pending.append((self._clock + self.polls, np.array(goal_step)))
+        self._pending.append((self._clock + self.polls, self.inner.write_goal_steps, np.array(goal_step)))
+
+    def write_moving_speeds_raw(self, speed_raw: NDArray[np.int64]) -> None:
+        self._pending.append((self._clock + self.polls, self.inner.write_moving_speeds_raw, np.array(speed_raw)))
 
     def wait_s(self, duration_s: float) -> None:
         for _ in range(round(duration_s / self.tick_s) or 1):
             self.inner.wait_s(self.tick_s)
             self._clock += 1
             while self._pending and self._pending[0][0] <= self._clock:
-                self.inner.write_goal_steps(self._pending.pop(0)[1])
+                _, write, value = self._pending.pop(0)
+                write(value)
 
     def at_rest(self) -> bool:
         return not self._pending and self.inner.at_rest()

@@ -44,6 +44,7 @@ from twin.sim.model import (
     load_model,
     numeric,
 )
+from twin.sensing import TOUCH_SENSOR_NAMES
 from twin.sim.render import Camera
 from twin.units import (
     XL320_CENTER_STEP,
@@ -143,6 +144,8 @@ class ServoSim:
         self._gain0 = m.actuator_gainprm[:N_SERVOS, 0].copy()
         self._bias0 = m.actuator_biasprm[:N_SERVOS, :3].copy()
         self.camera = Camera(m)
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, n) for n in TOUCH_SENSOR_NAMES]
+        self._touch_adr = [int(m.sensor_adr[i]) for i in ids] if min(ids) >= 0 else None
         # Readings that lag the motion (bus.reading_delay): the positions of that many control
         # ticks ago. The default, no lag, keeps the per-poll methods as they are.
         self._delay_ticks = round(self.params.reading_delay_s() / self.control_dt_s) if self.params else 0
@@ -329,6 +332,14 @@ class ServoSim:
     def torques_nm(self) -> NDArray[np.float64]:
         """Actuator torques of the 10 servos (N m): what the present-load registers report."""
         return self.data.actuator_force[:N_SERVOS].copy()
+
+    def touch_n(self) -> NDArray[np.float64]:
+        """The fingertip touch sensors (N, finger order): the normal forces of the contacts
+        inside each fingertip's touch site (twin.sensing)."""
+        if self._touch_adr is None:
+            raise ValueError(f"this model has no fingertip touch sensors {TOUCH_SENSOR_NAMES}; "
+                             "regenerate it with `python -m twin.modelgen`")
+        return self.data.sensordata[self._touch_adr].copy()
 
     def torque_enabled(self, index: int) -> bool:
         return bool(self._torque_on[self._index(index)])

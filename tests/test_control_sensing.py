@@ -1,0 +1,201 @@
+"""Velocity control and the load / touch readings (beyond the paper) on the twin and the virtual rig."""
+
+import itertools
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from torchrl.envs.utils import check_env_specs
+
+import twin
+from hardware.operator import NoOperator
+from hardware.virtual.rig import VirtualRig
+from twin.control import velocity_command
+from twin.observation import OBS_DIM, build_observation, canonical_observe, observation_dim
+from twin.rig import RigConfig
+from twin.servo_io import ServoIOWrapper
+
+FAST = dict(reboot_interval_s=0.01, boot_grace_s=0.01, boot_timeout_s=1.0, operator=NoOperator())
+OBSERVES = [(), ("load",), ("touch",), ("load", "touch")]
+
+
+def test_observation_layout_follows_the_options():
+    assert [observation_dim(o) for o in OBSERVES] == [19, 28, 22, 31]
+    assert canonical_observe(("touch", "load")) == ("load", "touch") == canonical_observe("touch, load")
+    with pytest.raises(ValueError, match="cannot observe 'force'.*valid: load, touch"):
+        canonical_observe(("force",))
+    loads = np.array([1023, -1023, 0, 512, -100, 0, 0, 0, 2000])
+    touch = np.array([0.0, 0.5, 7.0])
+    obs = build_observation(np.zeros(9), 90.0, 180.0, loads, touch)
+    assert obs.shape == (31,)
+    np.testing.assert_allclose(obs[OBS_DIM:OBS_DIM + 9], np.clip(loads / 1023, -1, 1), rtol=1e-6)
+    np.testing.assert_allclose(obs[OBS_DIM + 9:], [0.0, 0.5, 1.0])  # / 1 N, clipped to [0, 1]
+
+
+@pytest.mark.parametrize("control,observe", list(itertools.product(twin.control.CONTROL_MODES, OBSERVES)))
+def test_specs_checkers_pass_for_every_combination(control, observe):
+    env = twin.make_env("90", seed=3, control=control, observe=observe, max_episode_steps=4)
+    try:
+        assert env.observation_spec["observation"].shape == (observation_dim(observe),)
+        check_env_specs(env, seed=3)
+    finally:
+        env.close()
+    genv = gym.make(twin.gym_id("90", control), observe=observe, max_episode_steps=4).unwrapped
+    try:
+        assert genv.observation_space.shape == (observation_dim(observe),)
+        check_env(genv, skip_render_check=True)
+    finally:
+        genv.close()
+
+
+def test_gym_ids_name_the_control_mode():
+    assert twin.gym_id("90", "velocity") == "GripperTwin/Valve90Velocity-v0"
+    assert twin.gym_id("30-330", "velocity") == "GripperTwin/Valve30_330Velocity-v0"
+    assert gym.spec("GripperTwin/Valve90_180_270Velocity-v0").kwargs == {"task": "90-180-270", "control": "velocity"}
+
+
+def test_velocity_command_heads_for_the_limit_its_sign_points_to():
+    rig = RigConfig()
+    present = np.asarray(rig.home_step)
+    a = np.array([1.0, -1.0, 0.5, -0.5, 0.0, 0.001, 2.0, -2.0, 0.0])
+    goal, speed = velocity_command(a, present, rig)
+    assert goal.tolist()[:4] == [rig.joint_max_step[0], rig.joint_min_step[1], rig.joint_max_step[2], rig.joint_min_step[3]]
+    assert goal[4] == goal[5] - goal[5] + present[4] and goal[5] == present[5]  # 0 units: holds where it is
+    assert speed.tolist() == [200, 200, 100, 100, 200, 200, 200, 200, 200]  # holding joints at the rig's limit
+    with pytest.raises(ValueError, match="speed_limit_raw > 0"):
+        velocity_command(a, present, RigConfig(speed_limit_raw=0))
+
+
+def test_velocity_steps_move_by_speed_and_leave_the_pose_held():
+    env = twin.make_env("90", seed=0, control="velocity")
+    sim = env.backend.sim
+    moved = []
+    try:
+        for fraction in (0.25, 0.5):
+            env.reset()
+            start = sim.joint_steps().copy()
+            action = np.zeros(9)
+            action[0] = fraction  # finger 1's base joint, at a fraction of the speed limit, towards its max
+            env.episode.step(action)
+            end = sim.joint_steps().copy()
+            moved.append(end - start)
+            sim.advance(2.0)  # nothing is commanded any more: the servos hold the pose they ended on
+            assert np.abs(sim.joint_steps() - end).max() <= 2
+        assert moved[0][0] > 20 and moved[1][0] == pytest.approx(2 * moved[0][0], rel=0.15)
+        assert np.abs(moved[0][1:]).max() <= 3  # the joints at 0 held where they were
+    finally:
+        env.close()
+
+
+class GoalRecorder(ServoIOWrapper):
+    """Every goal and every position the backend's step sends and reads."""
+
+    def __init__(self, inner, goals, reads):
+        super().__init__(inner)
+        self.goals, self.reads = goals, reads
+
+    def write_goal_steps(self, goal_step):
+        self.goals.append(np.array(goal_step))
+        self.inner.write_goal_steps(goal_step)
+
+    def read_joint_steps(self):
+        steps = self.inner.read_joint_steps()
+        self.reads.append(steps)
+        return steps
+
+
+def test_full_speed_into_every_limit_on_the_virtual_rig_passes_none():
+    """The limit guard: on the rig's bus, no goal outside the joint limits, and no joint past them."""
+    rig_cfg = RigConfig()
+    lo, hi = np.asarray(rig_cfg.joint_min_step), np.asarray(rig_cfg.joint_max_step)
+    with VirtualRig() as rig:
+        env = twin.make_env("90", backend="real", seed=1, port=rig.port, control="velocity",
+                            velocity_period_s=0.1, max_episode_steps=50, **FAST)
+        goals, reads = [], []
+        env.backend.add_io_wrapper(lambda io: GoalRecorder(io, goals, reads))
+        try:
+            env.reset()
+            reached = {+1: np.zeros(9, bool), -1: np.zeros(9, bool)}
+            for sign in (+1, -1, +1):
+                for _ in range(6):
+                    out = env.episode.step(np.full(9, float(sign)))
+                    assert not out.fault
+                    registers = np.array([s.peek("goal_position") for s in rig.servos[:9]])
+                    assert (registers >= lo).all() and (registers <= hi).all()
+                reached[sign] |= (reads[-1] >= hi - 15) if sign > 0 else (reads[-1] <= lo + 15)
+        finally:
+            env.close()
+    g, r = np.array(goals), np.array(reads)
+    assert (g >= lo).all() and (g <= hi).all(), "a goal outside the joint limits went out"
+    assert (r >= lo - 1).all() and (r <= hi + 1).all(), "a joint passed its limit"
+    # it was a real test: the middle and tip joints got to both of their limits (within 15 steps,
+    # ~4 deg); the base joints' middle servos meet the base plate some 10 deg before theirs
+    flexion = np.arange(9) % 3 != 0
+    assert reached[+1][flexion].all() and reached[-1][flexion].all(), reached
+
+
+def test_loads_come_in_one_sync_read_with_the_positions_on_the_rig():
+    with VirtualRig() as rig:
+        env = twin.make_env("90", backend="real", seed=2, port=rig.port, observe=("load",), max_episode_steps=3,
+                            task_def="strict", **FAST)
+        stats = env.backend.bus.stats
+        try:
+            td = env.reset()
+            assert td["observation"].shape == (28,)
+            before = dict(stats.transactions)
+            env.backend.begin_step()  # readings kept from the last move are stale
+            loads = env.backend.read_joint_loads()
+            joints = env.backend.read_joints_deg()
+            after = dict(stats.transactions)
+            assert after["sync_read"] - before.get("sync_read", 0) == 1 and after.get("read", 0) == before.get("read", 0)
+            expected = [rig.servo(sid).peek("present_load") for sid in env.backend.rig.joint_ids]
+            assert loads.tolist() == twin.units.xl320_load_to_signed(expected).tolist()
+            assert len(joints) == 9
+            td["action"] = torch.zeros(9)
+            td = env.step(td)["next"]
+            obs = td["observation"].numpy()
+            held = np.array([rig.servo(sid).peek("present_load") for sid in env.backend.rig.joint_ids])
+            assert np.abs(obs[19:]).max() > 0  # the fingers hold their links up: some load is read
+            assert np.allclose(obs[19:] * 1023, twin.units.xl320_load_to_signed(held), atol=0.6)
+        finally:
+            env.close()
+
+
+def test_touch_on_the_rig_needs_a_reader_and_the_virtual_rig_has_one():
+    with VirtualRig() as rig:
+        with pytest.raises(ValueError, match="touch_reader=") as err:
+            twin.make_env("90", backend="real", port=rig.port, observe=("touch",), **FAST)
+        assert "next step" in str(err.value)
+        env = twin.make_env("90", backend="real", seed=4, port=rig.port, observe=("touch",),
+                            touch_reader=rig.touch_reader(), max_episode_steps=2, task_def="strict", **FAST)
+        try:
+            td = env.reset()
+            assert td["observation"].shape == (22,)
+            np.testing.assert_array_equal(rig.touch_reader().read_touch_n(), env.episode.touch_n)
+        finally:
+            env.close()
+
+
+def test_touch_reads_the_fingertip_contacts_and_the_contact_reward_counts_them():
+    env = twin.make_env("90", seed=0, observe=("touch",), reward_contact=3.0)
+    plain = twin.make_env("90", seed=0)
+    try:
+        rng = np.random.default_rng(0)
+        env.reset(), plain.reset()
+        touched, extra = 0, []
+        for _ in range(300):
+            a = rng.uniform(-1, 1, 9)
+            out, ref = env.episode.step(a), plain.episode.step(a)
+            force = env.episode.touch_n
+            np.testing.assert_array_equal(force, env.backend.sim.touch_n())
+            assert (force >= 0).all()
+            touched += bool((force > twin.sensing.TOUCH_CONTACT_N).any())
+            extra.append(out.reward - ref.reward)
+            assert out.reward - ref.reward == pytest.approx(3.0 * twin.sensing.contact_fraction(force))
+            if out.terminated or out.truncated:
+                env.episode.reset(), plain.episode.reset()
+        assert touched > 0 and max(extra) > 0  # some steps end with a fingertip on the valve
+    finally:
+        env.close(), plain.close()
