@@ -199,3 +199,54 @@ def test_touch_reads_the_fingertip_contacts_and_the_contact_reward_counts_them()
         assert touched > 0 and max(extra) > 0  # some steps end with a fingertip on the valve
     finally:
         env.close(), plain.close()
+
+
+def _small_cfg(**kw):
+    from training.config import TrainConfig
+
+    base = dict(algo="td3", task="90", total_steps=60, exploration_steps=30, hidden_sizes=(32, 32),
+                max_episode_steps=10, eval_every_episodes=100, checkpoint_every_episodes=2, final_test_steps=10,
+                batch_size=16, updates_per_step=1, task_def="strict")
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_velocity_with_loads_and_touch_trains_through_the_real_backend_on_the_virtual_rig(tmp_path):
+    from training.io import read_csv
+    from training.run.lockstep import train
+    from training.run.loop import Trainer
+
+    cfg = _small_cfg(backend="real", control="velocity", observe=("load", "touch"), reward_contact=0.5)
+    with VirtualRig() as rig:
+        def factory(c, fault_log):
+            return twin.make_env(c.task, backend="real", seed=c.seed, port=rig.port, control=c.control,
+                                 observe=c.observe, reward_contact=c.reward_contact, touch_reader=rig.touch_reader(),
+                                 velocity_period_s=0.05, max_episode_steps=c.max_episode_steps,
+                                 task_def=c.task_def, fault_log=fault_log, **FAST)
+
+        trainer = Trainer(cfg, tmp_path / "run", progress=False, env_factory=factory)
+        assert train(trainer) == 0
+        assert trainer.obs_dim == 31 and trainer.buffer.layout.obs_dim == 31  # sizes from the env's spec
+    rows = read_csv(tmp_path / "run" / "train.csv")
+    assert sum(int(r["length"]) for r in rows) == 60
+    assert len(read_csv(tmp_path / "run" / "final_test.csv")) >= 1
+
+
+@pytest.mark.parametrize("control,observe", [("velocity", ()), ("position", ("load", "touch"))])
+def test_the_cli_trains_each_option_on_the_twin(tmp_path, control, observe):
+    import json
+
+    from training.cli import main
+
+    args = ["train", "--algo", "sac", "--task", "90", "--steps", "40", "--control", control, "--run-dir",
+            str(tmp_path / "run"), "--no-progress", "--config", str(tmp_path / "c.toml")]
+    if observe:
+        args += ["--observe", ",".join(observe)]
+    (tmp_path / "c.toml").write_text("exploration_steps = 20\nhidden_sizes = [32, 32]\nfinal_test_steps = 10\n"
+                                     "batch_size = 16\nmax_episode_steps = 10\n")
+    assert main(args) == 0
+    config = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
+    assert config["control"] == control and config["observe"] == list(observe)
+    other = "position" if control == "velocity" else "velocity"
+    code = main(args[:8] + [other] + args[9:] + ["--resume"])
+    assert code == 2  # resuming under another control mode is refused: a run's identity includes it

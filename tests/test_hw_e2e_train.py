@@ -260,3 +260,27 @@ def test_fault_soak_every_kind_at_once(tmp_path):
     # timeout and stall window are wall time)
     assert stop_rig.status_packets >= 20_000
     check_run(run_dir, injected, steps=600, every_fault_its_own=False)
+
+
+def test_velocity_control_with_loads_trains_on_the_virtual_rig_with_faults(tmp_path):
+    """`--control velocity --observe load` through the CLI, the real backend and dynamixel_sdk; touch is
+    refused on the real backend (no reader is on the bus), naming what to do."""
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(CONFIG)
+    run_dir = tmp_path / "run"
+    rig, port = start_rig("seed=5,overload=4@30,drop=2@60")
+    try:
+        result = subprocess.run(
+            [GRIPPER_TWIN, "train", "--algo", "td3", "--task", "90", "--backend", "real", "--port", port, "--steps", "40",
+             "--control", "velocity", "--observe", "load", "--run-dir", str(run_dir), "--config", str(cfg), "--no-progress"],
+            capture_output=True, text=True, timeout=600)
+        touch = subprocess.run(
+            [GRIPPER_TWIN, "train", "--backend", "real", "--port", port, "--steps", "40", "--observe", "touch",
+             "--run-dir", str(tmp_path / "touch"), "--no-progress"], capture_output=True, text=True, timeout=120)
+    finally:
+        injected = stop_rig(rig)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert touch.returncode == 2 and "touch_reader" in touch.stderr and "Traceback" not in touch.stderr, touch.stderr
+    config = json.loads((run_dir / "config.json").read_text())["config"]
+    assert config["control"] == "velocity" and config["observe"] == ["load"]
+    check_run(run_dir, injected, steps=40)

@@ -170,3 +170,21 @@ def test_log_polls_with_randomisation_records_the_episodes_own_twin(tmp_path):
     for name in ("train-000000", "train-000001"):
         rec = Recording.load(tmp_path / "run" / "polls" / name)
         assert len(rec.goal_t) >= 6 + 2  # the randomised episode's own commands were logged
+
+
+def test_loads_replay_in_the_twin_and_join_the_residual_on_request(tmp_path):
+    from twin.calibrate import _residual
+
+    rec = record_sim(tmp_path / "rec", 6.0)
+    rep = replay(rec)
+    assert rep.joint_load.shape == rec.joint_load.shape
+    err = replay_error(rec, rep)
+    assert err["loads_rms"] < 1.0  # the recorded loads are the same twin's, rounded to whole units
+    assert replay_error(rec, replay(rec, RIG))["loads_rms"] > 5 * err["loads_rms"]  # weaker servos read higher
+    plain, with_loads = _residual(rec, None), _residual(rec, None, use_loads=True)
+    assert len(with_loads) == len(plain) + rec.joint_load.size
+    rec.joint_load = rec.joint_load[:0]
+    rec.load_t = rec.load_t[:0]
+    rec.save(tmp_path / "no-loads")
+    with pytest.raises(ValueError, match="holds no loads"):
+        calibrate([tmp_path / "no-loads"], ["xl320.kp"], use_loads=True)

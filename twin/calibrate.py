@@ -55,6 +55,7 @@ REPLAY_WARN_JOINT_STEP = 5.0
 REPLAY_WARN_VALVE_DEG = 10.0
 OFFSET_BOUNDS_MM = (-15.0, 15.0)
 VALVE_SIGMA_DEG = 1.0  # one degree of valve weighs as much as one XL-320 step (0.29 deg) of a joint
+LOAD_SIGMA = 10.0  # with use_loads: 10 load units (1 % of the output) weigh as much as one step
 FD_STEP = 1e-3  # finite-difference step in the fitted (ratio / mm) units
 SCAN_RATIOS = (0.5, 0.7, 1.4, 2.0, 3.0)  # the coarse scan before the local fit (see calibrate)
 SCAN_OFFSETS_MM = (-10.0, -5.0, 5.0, 10.0)
@@ -161,12 +162,15 @@ def _vector_to_overlay(keys: list[str], z: np.ndarray, nominal: GripperParams) -
     return table
 
 
-def _residual(rec: Recording, params: Any) -> np.ndarray:
+def _residual(rec: Recording, params: Any, use_loads: bool = False) -> np.ndarray:
     rep = replay(rec, params)
     dj = (rep.joint_step - rec.joint_step).ravel()
     recorded_deg = np.asarray(xl330_step_to_deg(rec.valve_step), dtype=np.float64)
     dv = (rep.valve_deg - recorded_deg + 180.0) % 360.0 - 180.0
-    return np.concatenate([dj, dv / VALVE_SIGMA_DEG])
+    parts = [dj, dv / VALVE_SIGMA_DEG]
+    if use_loads:
+        parts.append((rep.joint_load - rec.joint_load).ravel() / LOAD_SIGMA)
+    return np.concatenate(parts)
 
 
 # Replays of the finite-difference Jacobian's columns run in worker processes, one per core: each
@@ -174,24 +178,26 @@ def _residual(rec: Recording, params: Any) -> np.ndarray:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(dirs: list[str], keys: list[str]) -> None:
-    _WORKER.update(recs=[Recording.load(Path(d)) for d in dirs], keys=keys, nominal=GripperParams.load())
+def _init_worker(dirs: list[str], keys: list[str], use_loads: bool) -> None:
+    _WORKER.update(recs=[Recording.load(Path(d)) for d in dirs], keys=keys, nominal=GripperParams.load(),
+                   use_loads=use_loads)
 
 
 def _worker_residual(z: np.ndarray) -> np.ndarray:
     recs, keys, nominal = _WORKER["recs"], _WORKER["keys"], _WORKER["nominal"]
-    return np.concatenate([_residual(r, _vector_to_overlay(keys, z, nominal)) for r in recs])
+    return np.concatenate([_residual(r, _vector_to_overlay(keys, z, nominal), _WORKER["use_loads"]) for r in recs])
 
 
 def calibrate(recording_dirs: list[Path], keys: list[str], max_iters: int = 30,
               nominal: GripperParams | None = None, workers: int | None = None,
-              pool_different_rigs: bool = False) -> CalibrationResult:
+              pool_different_rigs: bool = False, use_loads: bool = False) -> CalibrationResult:
     """Fit `keys` (entries of RUNTIME_KEYS) to the recordings; see the module docstring.
 
     `workers`: processes for the replays of one Jacobian (default: the cores this process may use).
     The same recording twice is refused (it would narrow the intervals for nothing), and so are
     recordings of different rigs (their meta.json: backend, rig settings, twin parameters) unless
-    `pool_different_rigs`. A fit that still replays badly is kept, with a warning in the log and in
+    `pool_different_rigs`. `use_loads`: the recorded Present Loads join the residual (LOAD_SIGMA
+    load units weigh as one joint step); every recording must hold them. A fit that still replays badly is kept, with a warning in the log and in
     the report (REPLAY_WARN_*)."""
     sysid = _require_sysid()
     nominal = nominal or GripperParams.load()
@@ -208,6 +214,11 @@ def calibrate(recording_dirs: list[Path], keys: list[str], max_iters: int = 30,
         if len(rec.joint_t) < 10:
             raise ValueError(f"{d} holds only {len(rec.joint_t)} polls; record longer (gripper-twin record --duration)")
     _check_pool(recording_dirs, recs, pool_different_rigs)
+    if use_loads:
+        lacking = [str(d) for d, r in zip(recording_dirs, recs) if len(r.load_t) == 0]
+        if lacking:
+            raise ValueError(f"--fit-loads: {', '.join(lacking)} holds no loads (recorded by a backend that does "
+                             "not read them); record again with `gripper-twin record`, or leave --fit-loads out")
     t0 = time.perf_counter()
     params = sysid.ParameterDict()
     for key in keys:
@@ -229,7 +240,7 @@ def calibrate(recording_dirs: list[Path], keys: list[str], max_iters: int = 30,
         from concurrent.futures import ProcessPoolExecutor
 
         pool = ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_init_worker, initargs=([str(d) for d in recording_dirs], list(keys)))
+                                   initializer=_init_worker, initargs=([str(d) for d in recording_dirs], list(keys), use_loads))
 
     def residual_fn(x: np.ndarray, _params: Any) -> tuple[list[np.ndarray], None, None]:
         x = np.asarray(x, dtype=np.float64)
@@ -237,7 +248,7 @@ def calibrate(recording_dirs: list[Path], keys: list[str], max_iters: int = 30,
         if pool is not None and len(columns) > 1:
             out = list(pool.map(_worker_residual, columns))
         else:
-            out = [np.concatenate([_residual(r, _vector_to_overlay(keys, col, nominal)) for r in recs])
+            out = [np.concatenate([_residual(r, _vector_to_overlay(keys, col, nominal), use_loads) for r in recs])
                    for col in columns]
         stacked = np.stack(out, axis=1)
         return [stacked if x.ndim == 2 else stacked[:, 0]], None, None

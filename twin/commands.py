@@ -62,6 +62,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--out", type=Path, required=True, help="the overlay to write (.toml), for --params")
     c.add_argument("--fit", default=None, metavar="KEY,KEY", help="entries to fit (default: twin.calibrate.DEFAULT_FIT)")
     c.add_argument("--max-iters", type=int, default=30, help="optimizer iterations (default 30)")
+    c.add_argument("--fit-loads", action="store_true",
+                   help="fit the recorded Present Loads too: they tell the servos' P gain from their stall torque, which "
+                        "positions alone confuse (docs/results/control-sensing/)")
     c.add_argument("--pool-different-rigs", action="store_true",
                    help="fit one twin to recordings whose meta.json names different rigs (refused without it)")
     c.set_defaults(handler=_calibrate)
@@ -131,7 +134,8 @@ def _calibrate(args: argparse.Namespace) -> int:
         raise ValueError(f"--out must name a .toml file (a parameter overlay), got {args.out}")
     if args.max_iters < 1:
         raise ValueError(f"--max-iters must be >= 1, got {args.max_iters}")
-    result = calibrate(args.recordings, keys, max_iters=args.max_iters, pool_different_rigs=args.pool_different_rigs)
+    result = calibrate(args.recordings, keys, max_iters=args.max_iters, pool_different_rigs=args.pool_different_rigs,
+                       use_loads=args.fit_loads)
     written = result.write(args.out)
     print(result.report())
     print(f"wrote {', '.join(str(p) for p in written)}")

@@ -211,7 +211,10 @@ class ValveEpisode:
         self.steps += 1
         if report.fault is not None:
             return self._faulted(report.fault, report.duration_s)
-        self._read()
+        try:
+            self._read()  # with loads observed, a bus transaction of its own on the rig
+        except BackendFault as fault:  # the backend has recovered: end the episode, flagged
+            return self._faulted(str(fault), report.duration_s)
         r, success = self.definition.step_reward(before_deg, self.valve_deg, self.goal_deg)
         if config.reward_contact:
             r += config.reward_contact * contact_fraction(self.touch_n)

@@ -344,6 +344,7 @@ class Replay:
 
     joint_step: NDArray[np.float64]  # (n_polls, 9)
     valve_deg: NDArray[np.float64]  # (n_valve_readings,)
+    joint_load: NDArray[np.float64]  # (n_load_readings, 9): XL-320 load units (torque / stall x 1023)
 
 
 def replay(rec: Recording, params: Any = None, rig: RigConfig | None = None,
@@ -362,11 +363,12 @@ def replay(rec: Recording, params: Any = None, rig: RigConfig | None = None,
     events = sorted(
         [(t, 0, i) for i, t in enumerate(rec.goal_t)] + [(t, 1, i) for i, t in enumerate(rec.torque_t)]
         + [(t, 2, i) for i, t in enumerate(rec.vgoal_t)] + [(t, 3, i) for i, t in enumerate(rec.joint_t)]
-        + [(t, 4, i) for i, t in enumerate(rec.valve_t)]
+        + [(t, 4, i) for i, t in enumerate(rec.valve_t)] + [(t, 5, i) for i, t in enumerate(rec.load_t)]
     )
     t_origin = min((e[0] for e in events), default=0.0)
     joints = np.empty((len(rec.joint_t), N_JOINTS))
     valve = np.empty(len(rec.valve_t))
+    loads = np.empty((len(rec.load_t), N_JOINTS))
     k, c = 180.0 / math.pi * XL320_STEPS_PER_DEG, XL320_CENTER_STEP
     qadr, vadr = sim._joint_qadr, sim._valve_qadr
     for t, kind, i in events:
@@ -384,21 +386,26 @@ def replay(rec: Recording, params: Any = None, rig: RigConfig | None = None,
             be.io.write_valve_goal_deg(float(rec.vgoal_deg[i]))
         elif kind == 3:
             joints[i] = sim.data.qpos[qadr] * k + c
-        else:
+        elif kind == 4:
             valve[i] = math.degrees(float(sim.data.qpos[vadr])) % 360.0
+        else:  # what SimServoIO.read_joint_loads reports, unrounded
+            loads[i] = sim.torques_nm()[:N_JOINTS] / sim.stall_torque_nm[:N_JOINTS] * 1023
     be.close()
-    return Replay(joints, valve)
+    return Replay(joints, valve, loads)
 
 
 def replay_error(rec: Recording, rep: Replay) -> dict[str, Any]:
-    """RMS of recorded minus replayed: per joint in XL-320 steps, the valve in degrees."""
+    """RMS of recorded minus replayed: per joint in XL-320 steps, the valve in degrees, the loads
+    (where recorded) in XL-320 load units."""
     dj = rep.joint_step - rec.joint_step
     recorded_deg = np.asarray(xl330_step_to_deg(rec.valve_step), dtype=np.float64)
     dv = np.array([angular_distance_deg(a, b) for a, b in zip(rep.valve_deg, recorded_deg)])
+    dl = rep.joint_load - rec.joint_load
     return {
         "joint_rms_step": [round(float(v), 3) for v in np.sqrt(np.mean(dj**2, axis=0))] if len(dj) else [],
         "joints_rms_step": round(float(np.sqrt(np.mean(dj**2))), 3) if len(dj) else None,
         "valve_rms_deg": round(float(np.sqrt(np.mean(dv**2))), 3) if len(dv) else None,
+        "loads_rms": round(float(np.sqrt(np.mean(dl**2))), 3) if len(dl) else None,
     }
 
 
