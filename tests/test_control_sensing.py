@@ -250,3 +250,51 @@ def test_the_cli_trains_each_option_on_the_twin(tmp_path, control, observe):
     other = "position" if control == "velocity" else "velocity"
     code = main(args[:8] + [other] + args[9:] + ["--resume"])
     assert code == 2  # resuming under another control mode is refused: a run's identity includes it
+
+
+@pytest.mark.parametrize("world", ["mujoco", "kinematic"])
+def test_the_virtual_rigs_xl320s_emulate_wheel_mode(world):
+    """Control Mode 1 on the bus: Moving Speed turns the joint (bit 10 the direction), goals do nothing;
+    the mode is EEPROM (torque off to write it) and survives a reboot; joint mode holds the pose again.
+    The project's own velocity control stays in joint mode (twin/control.py); this is for code that does
+    not, such as the lab's."""
+    from hardware.protocol import ErrorNumber
+    from hardware.virtual.rig import make_world
+
+    w = make_world(world)
+    servo = VirtualRig(world=w).servo(1)  # finger 1's base joint: 100..900, home 512
+    reg = servo.table
+
+    def write(key, value):
+        r = reg[key]
+        return servo.write(r.address, r.encode(value))
+
+    def position():
+        servo.refresh()
+        return servo.peek("present_position")
+
+    assert write("torque_enable", 1) == ErrorNumber.NONE
+    assert write("operating_mode", 1) == ErrorNumber.ACCESS  # EEPROM is locked while torque is on
+    assert write("moving_speed", 1500) == ErrorNumber.DATA_RANGE  # joint mode: 0..1023
+    write("torque_enable", 0)
+    assert write("operating_mode", 1) == ErrorNumber.NONE
+    write("torque_enable", 1)
+    start = position()
+    assert write("moving_speed", 1024 + 200) == ErrorNumber.NONE  # CW at 20 %: towards lower positions
+    w.advance(0.2)
+    down = position()
+    write("goal_position", 900)  # ignored in wheel mode
+    w.advance(0.2)
+    assert down < start - 20 and position() < down - 20
+    write("moving_speed", 200)  # CCW
+    w.advance(0.4)
+    assert position() > down + 20
+    write("moving_speed", 0)
+    write("torque_enable", 0)
+    write("operating_mode", 2)
+    write("torque_enable", 1)
+    held = position()
+    w.advance(0.5)
+    assert abs(position() - held) <= 2  # joint mode again: it holds where it was
+    servo.boot()  # a REBOOT keeps the EEPROM's Control Mode
+    assert servo.peek("operating_mode") == 2

@@ -39,6 +39,7 @@ BUS_VOLTAGE_DECIVOLT_XL330 = 50
 IDLE_TEMPERATURE_C = 32
 MOVING_THRESHOLD_RAD_S = 0.02
 POSITION_MODE = 3  # the only XL330 operating mode the twin models (the rig uses it)
+XL320_WHEEL_MODE = 1  # XL-320 Control Mode(11): 1 wheel (Moving Speed is an output ratio), 2 joint
 FIRMWARE_VERSION = {350: 29, 1190: 47}  # plausible current firmware of each model
 
 
@@ -98,6 +99,7 @@ class EmulatedServo:
         present = self.peek("present_position")
         if self.is_xl320:
             self._poke(self.table["goal_position"], int(np.clip(present, 0, 1023)))
+            self.world.set_control_mode(self.index, self.peek("operating_mode"))  # EEPROM: kept over a boot
             self._poke(self.table["moving_speed"], 0)
             self._poke(self.table["torque_limit"], self.peek("max_torque"))  # e-Manual: copied at boot
             self.world.set_torque_limit_raw(self.index, self.peek("max_torque"))
@@ -171,7 +173,7 @@ class EmulatedServo:
             if reg.area is Area.EEPROM and torque_on:
                 return ErrorNumber.ACCESS, []  # EEPROM is locked while torque is on
             value = reg.decode(data[a - address : reg.end - address])
-            lo, hi = self._range(reg)
+            lo, hi = self._range(reg, writes)
             if lo is not None and hi is not None and not lo <= value <= hi:
                 limited = reg.key == "goal_position" and reg.minimum is not None and reg.minimum <= value <= reg.maximum
                 return (ErrorNumber.DATA_LIMIT if limited else ErrorNumber.DATA_RANGE), []
@@ -179,9 +181,12 @@ class EmulatedServo:
             a = reg.end
         return ErrorNumber.NONE, writes
 
-    def _range(self, reg: Register) -> tuple[int | None, int | None]:
+    def _range(self, reg: Register, earlier: tuple | list[tuple[Register, int]] = ()) -> tuple[int | None, int | None]:
         if reg.key == "operating_mode" and not self.is_xl320:
             return POSITION_MODE, POSITION_MODE  # the twin models position control only
+        if reg.key == "moving_speed" and self.is_xl320:
+            mode = dict((r.key, v) for r, v in earlier).get("operating_mode", self.peek("operating_mode"))
+            return (0, 2047) if mode == XL320_WHEEL_MODE else (0, 1023)  # joint mode: 0..1023 (e-Manual)
         if reg.key != "goal_position":
             return reg.minimum, reg.maximum
         return self.peek("min_position_limit"), self.peek("max_position_limit")
@@ -212,6 +217,8 @@ class EmulatedServo:
             self.world.set_torque_limit_raw(i, value)
         elif key == "moving_speed":
             self.world.set_moving_speed_raw(i, value)
+        elif key == "operating_mode" and self.is_xl320:
+            self.world.set_control_mode(i, value)
 
     def reg_write(self, address: int, data: bytes) -> int:
         err, _ = self.check_write(address, data)

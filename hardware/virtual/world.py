@@ -52,6 +52,8 @@ class ServoWorld(Protocol):
 
     def set_moving_speed_raw(self, index: int, raw: int) -> None: ...
 
+    def set_control_mode(self, index: int, mode: int) -> None: ...
+
     def joint_steps(self) -> NDArray[np.int64]: ...
 
     def valve_step(self) -> int: ...
@@ -86,6 +88,7 @@ class KinematicWorld:
         self._torque = np.zeros(N_SERVOS, dtype=bool)
         self._torque_frac = np.ones(N_SERVOS)
         self._speed_raw = np.zeros(N_SERVOS, dtype=np.int64)
+        self._wheel = np.zeros(N_SERVOS, dtype=bool)
         self._vel = np.zeros(N_SERVOS)
 
     def _max_step_per_s(self, i: int) -> float:
@@ -100,6 +103,12 @@ class KinematicWorld:
         before = self._pos.copy()
         for i in range(N_SERVOS):
             if not self._torque[i] or self._torque_frac[i] <= 0:
+                continue
+            if self._wheel[i]:  # an output ratio of the no-load speed, bit 10 the direction (CW: down)
+                raw = int(self._speed_raw[i])
+                rate = (raw & 1023) / 1023 * np.rad2deg(XL320_NO_LOAD_RAD_S) * XL320_STEPS_PER_DEG
+                lo, hi = self.rig.joint_min_step[i], self.rig.joint_max_step[i]  # the twin's hard stops
+                self._pos[i] = np.clip(self._pos[i] + (-rate if raw & 1024 else rate) * duration_s, lo, hi)
                 continue
             err = self._goal[i] - self._pos[i]
             step = np.clip(err, -self._max_step_per_s(i) * duration_s, self._max_step_per_s(i) * duration_s)
@@ -123,6 +132,10 @@ class KinematicWorld:
 
     def set_moving_speed_raw(self, index: int, raw: int) -> None:
         self._speed_raw[index] = int(raw)
+
+    def set_control_mode(self, index: int, mode: int) -> None:
+        self._wheel[index] = int(mode) == 1
+        self._goal[index] = self._pos[index]  # back in joint mode: hold where it is
 
     def joint_steps(self) -> NDArray[np.int64]:
         return np.clip(np.rint(self._pos[:N_JOINTS]), 0, XL320_STEP_MAX).astype(np.int64)

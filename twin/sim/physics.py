@@ -80,6 +80,7 @@ SETTLE_TICKS_MAX = 100  # reset() settles for at most 1 s of simulated time
 # inside that range: the joint-limit constraint never lets a joint overshoot that far.
 _DEG_PER_RAD = 180.0 / math.pi  # numpy's rad2deg factor
 CLIP_MARGIN_STEPS = 30
+WHEEL_MODE, JOINT_MODE = 1, 2  # XL-320 Control Mode (register 11)
 
 
 class ServoSim:
@@ -88,7 +89,8 @@ class ServoSim:
     Capabilities (all in raw servo units unless the name says otherwise):
       reset(valve_angle_rad=0.0)          joints at home and at rest, rig's torque/speed limits
       set_goal_steps(steps) / set_goal_step(i, step)
-      set_torque_enabled(i, on), set_torque_limit_raw(i, raw), set_speed_limit_raw(i, raw)
+      set_torque_enabled(i, on), set_torque_limit_raw(i, raw), set_speed_limit_raw(i, raw),
+      set_control_mode(i, mode)           XL-320 joint (2) or wheel (1) mode
       joint_steps() -> (9,) int           present positions, XL-320 steps
       valve_step() -> int                 present position, XL330 steps in 0..4095
       velocities_rad_s() -> (10,)         present speeds;  torques_nm() -> (10,) actuator torques
@@ -128,6 +130,7 @@ class ServoSim:
         for i in range(N_JOINTS):
             m.jnt_range[jids[i]] = (lo[i], hi[i])
             m.actuator_ctrlrange[i] = (lo[i], hi[i])
+        self._ctrlrange0 = m.actuator_ctrlrange[:N_SERVOS].copy()
         self._home_rad = xl320_step_to_rad(self.rig.home_step)
         self._clip_steps = (
             min(self.rig.joint_min_step) - XL320_STEP_MIN < CLIP_MARGIN_STEPS
@@ -170,6 +173,8 @@ class ServoSim:
         self._goal[VALVE_INDEX] = float(valve_angle_rad)
         self._setpoint = self._goal.copy()
         self._torque_on = np.zeros(N_SERVOS, dtype=bool)
+        self._wheel = np.zeros(N_SERVOS, dtype=bool)  # XL-320 Control Mode 1 (see set_control_mode)
+        self._speed_raw = np.zeros(N_SERVOS, dtype=np.int64)  # register 32 as written
         self._force_frac = np.ones(N_SERVOS)
         self._ramp_rad = np.full(N_SERVOS, np.inf)  # setpoint change per control tick
         self._valve_turn_rad = 0.0
@@ -180,6 +185,7 @@ class ServoSim:
         self._tick = 0
         self._next_arrival = math.inf
         for i in range(N_JOINTS):
+            self.set_control_mode(i, JOINT_MODE)
             self.set_torque_limit_raw(i, self.rig.torque_limit_raw)
             self.set_speed_limit_raw(i, self.rig.speed_limit_raw)
             self.set_torque_enabled(i, True)
@@ -207,7 +213,9 @@ class ServoSim:
         s = np.asarray(steps)
         if s.shape != (N_JOINTS,):
             raise ValueError(f"expected {N_JOINTS} joint goals, got shape {s.shape}")
-        self._goal[:N_JOINTS] = xl320_step_to_rad(self.rig.clamp_steps(s))  # NaN: ValueError; 1e30: the top end
+        goal = xl320_step_to_rad(self.rig.clamp_steps(s))  # NaN: ValueError; 1e30: the top end
+        joints = ~self._wheel[:N_JOINTS]  # in wheel mode a goal position does nothing
+        self._goal[:N_JOINTS][joints] = goal[joints]
         self._plan()
 
     def set_goal_step(self, index: int, step: int) -> None:
@@ -223,6 +231,8 @@ class ServoSim:
         else:
             if not XL320_STEP_MIN <= int(step) <= XL320_STEP_MAX:
                 raise ValueError(f"XL-320 goal position must be {XL320_STEP_MIN}..{XL320_STEP_MAX}, got {step}")
+            if self._wheel[i]:
+                return  # in wheel mode a goal position does nothing
             lo, hi = self.rig.joint_min_step[i], self.rig.joint_max_step[i]
             self._goal[i] = float(xl320_step_to_rad(min(max(int(step), lo), hi)))
         self._plan()
@@ -249,7 +259,7 @@ class ServoSim:
         i = self._index(index)
         m, d = self.model, self.data
         on = bool(enabled)
-        if on and not self._torque_on[i]:
+        if on and not self._torque_on[i] and not self._wheel[i]:
             q = float(d.qpos[self._qadr[i]])
             if i == VALVE_INDEX:
                 self._valve_turn_rad = 2.0 * math.pi * math.floor(q / (2.0 * math.pi))
@@ -257,9 +267,39 @@ class ServoSim:
             d.ctrl[i] = q
         self._torque_on[i] = on
         self._plan()
-        m.actuator_gainprm[i, 0] = self._gain0[i] if on else 0.0
-        m.actuator_biasprm[i, :3] = self._bias0[i] if on else 0.0
+        self._set_gains(i)
+
+    def _set_gains(self, i: int) -> None:
+        """The actuator of servo i as its mode and torque say: joint mode a position servo (the
+        model's gains), wheel mode an output ratio (force = ctrl x stall torque, ctrl in [-1, 1],
+        less the back-EMF damping: a DC motor at that duty), torque off no force at all."""
+        m, on, wheel = self.model, bool(self._torque_on[i]), bool(self._wheel[i])
+        m.actuator_gainprm[i, 0] = (self._stall_nm[i] if wheel else self._gain0[i]) if on else 0.0
+        m.actuator_biasprm[i, :3] = self._bias0[i] if on and not wheel else 0.0
+        m.actuator_ctrlrange[i] = (-1.0, 1.0) if wheel else self._ctrlrange0[i]
         m.dof_damping[self._vadr[i]] = self._damping_passive[i] + (self._damping_emf[i] if on else 0.0)
+
+    def set_control_mode(self, index: int, mode: int) -> None:
+        """XL-320 Control Mode (register 11): 2 joint (position control), 1 wheel (endless turn:
+        register 32 is an output ratio, 0..1023 turning CCW, i.e. towards higher positions,
+        1024..2047 CW, 0.1 % per unit; e-Manual "Moving Speed(32)"). Back in joint mode the servo
+        holds where it is. The rig writes it only with torque off (EEPROM); the twin does not check."""
+        i = self._index(index)
+        if i == VALVE_INDEX:
+            raise ValueError("the XL330 valve servo runs in position mode only in the twin")
+        if int(mode) not in (WHEEL_MODE, JOINT_MODE):
+            raise ValueError(f"XL-320 Control Mode must be {WHEEL_MODE} (wheel) or {JOINT_MODE} (joint), got {mode}")
+        wheel = int(mode) == WHEEL_MODE
+        if wheel == self._wheel[i]:
+            return
+        self._wheel[i] = wheel
+        if wheel:
+            self._goal[i] = self._setpoint[i] = _wheel_duty(int(self._speed_raw[i]))
+        else:
+            self._goal[i] = self._setpoint[i] = float(self.data.qpos[self._qadr[i]])
+        self.data.ctrl[i] = self._setpoint[i]
+        self._plan()
+        self._set_gains(i)
 
     def set_torque_limit_raw(self, index: int, raw: int) -> None:
         """XL-320 register 35 (0..1023, fraction of stall torque). The XL330 has none."""
@@ -272,12 +312,20 @@ class ServoSim:
         self._set_force_range(i)
 
     def set_speed_limit_raw(self, index: int, raw: int) -> None:
-        """XL-320 register 32 (0..1023, 0.111 rpm/unit, 0 = no limit: the motor's no-load speed)."""
+        """XL-320 register 32: in joint mode 0..1023, 0.111 rpm/unit, 0 = no limit (the motor's
+        no-load speed); in wheel mode 0..2047, the output ratio and its direction (set_control_mode)."""
         i = self._index(index)
         if i == VALVE_INDEX:
             raise ValueError("the sim's XL330 runs at profile velocity 0 (no limit); register 32 is the XL-320's")
-        if not 0 <= int(raw) <= 1023:
-            raise ValueError(f"moving speed must be 0..1023, got {raw}")
+        top = 2047 if self._wheel[i] else 1023
+        if not 0 <= int(raw) <= top:
+            raise ValueError(f"moving speed must be 0..{top} in {'wheel' if self._wheel[i] else 'joint'} mode, got {raw}")
+        self._speed_raw[i] = int(raw)
+        if self._wheel[i]:
+            self._goal[i] = self._setpoint[i] = _wheel_duty(int(raw))
+            self.data.ctrl[i] = self._setpoint[i]
+            self._plan()
+            return
         self._ramp_rad[i] = xl320_speed_raw_to_rad_s(int(raw), float(self._no_load_rad_s[i])) * self.control_dt_s
         self._plan()
 
@@ -385,6 +433,12 @@ class ServoSim:
         if np.dot(v, v) > REST_SPEED_RAD_S**2:
             return False
         return bool(np.dot(a, a) <= REST_ACCEL_RAD_S2**2)
+
+def _wheel_duty(speed_raw: int) -> float:
+    """Wheel mode's Moving Speed as a signed output ratio: bit 10 set turns CW (towards lower positions)."""
+    magnitude = (speed_raw & 1023) / 1023.0
+    return -magnitude if speed_raw & 1024 else magnitude
+
 
 def _view(array: NDArray[np.float64], index: NDArray[np.int64]) -> NDArray[np.float64]:
     """`array[index]` as a live view (the indices must be contiguous)."""
