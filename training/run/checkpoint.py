@@ -1,4 +1,5 @@
-"""Checkpoints written atomically, checked on load, with the previous good one kept as a fallback.
+"""Checkpoints written atomically, checked on load, with the previous good one kept as a fallback,
+and what a run's checkpoint holds (`run_payload`, `restore_run`).
 
 File format: a magic line, the SHA-256 of the payload, then the payload (torch.save of plain
 dicts, tensors and numbers; loaded with weights_only=True, so a foreign file cannot run code).
@@ -19,7 +20,8 @@ from typing import Any
 
 import torch
 
-from training.io import _fsync_dir, atomic_write_bytes, tmp_prefix
+from training.config import TrainConfig
+from training.io import _fsync_dir, atomic_write_bytes, read_csv, tmp_prefix
 
 log = logging.getLogger(__name__)
 
@@ -115,3 +117,42 @@ def load(run_dir: Path, expect: dict[str, Any], newest_only: bool = False) -> tu
         "no usable checkpoint: " + "; ".join(problems)
         + ". Start the run again in a new --run-dir (or delete this one)."
     )
+
+
+# --- what a run's checkpoint holds --------------------------------------------------------------
+def identity_of(cfg: TrainConfig) -> dict[str, Any]:
+    return {"algo": cfg.algo, "task": cfg.task, "backend": cfg.backend, "seed": cfg.seed, "impl": cfg.impl,
+            "hidden_sizes": list(cfg.hidden_sizes), "buffer_size": cfg.buffer_size}
+
+
+def run_payload(run: Any) -> dict[str, Any]:
+    """A run's checkpoint record (`run`: a training.run.loop.Trainer): its identity and config, the
+    learner, the replay buffer, torch's RNG, the counters, the commits it ran on, the best policy."""
+    return {
+        "identity": identity_of(run.cfg),
+        "config": run.cfg.to_dict(),
+        "agent": run.agent.state_dict(),
+        "buffer": run.buffer.state_dict(),
+        "rng": {"torch": torch.get_rng_state()},
+        "counters": run.counters.as_dict(),
+        "git_commits": list(run.commits),
+        "best_policy": run.best.state_dict(),
+    }
+
+
+def restore_run(run: Any, payload: dict[str, Any]) -> None:
+    """Put a run back where `payload` (run_payload's) left it; rows its logs hold beyond it belong to
+    episodes that are run again, so they are dropped."""
+    run.agent.load_state_dict(payload["agent"])
+    run.buffer.load_state_dict(payload["buffer"])
+    torch.set_rng_state(payload["rng"]["torch"])
+    run.counters = type(run.counters)(**payload["counters"])
+    if payload.get("best_policy") is not None:  # checkpoints from before it was kept have none
+        run.best.load_state_dict(payload["best_policy"])
+    # checkpoints from before the list was kept: the sessions before this one are unknown
+    run.commits = list(payload.get("git_commits", ["unknown (before git_commits were kept)"]))
+    run.train_log.truncate_to(run.counters.train_rows)
+    run.eval_log.truncate_to(run.counters.eval_rows)
+    kept = [r for r in read_csv(run.paths.train_csv) if r["fault"] != "1"]
+    for row in kept[-run.recent.maxlen:]:
+        run.recent.append((float(row["return"]), row["success"] == "1"))

@@ -42,6 +42,7 @@ from training.io import (
     read_csv,
 )
 from training.run import checkpoint as ckpt
+from training.run.checkpoint import identity_of, restore_run, run_payload
 from training.run.best import BestPolicy
 from training.run.curves import plot_run
 from training.run.env_worker import EnvProcess
@@ -110,11 +111,6 @@ class RunPaths:
     @property
     def faults(self) -> Path:
         return self.root / "faults.csv"
-
-
-def identity_of(cfg: TrainConfig) -> dict[str, Any]:
-    return {"algo": cfg.algo, "task": cfg.task, "backend": cfg.backend, "seed": cfg.seed, "impl": cfg.impl,
-            "hidden_sizes": list(cfg.hidden_sizes), "buffer_size": cfg.buffer_size}
 
 
 class Trainer:
@@ -205,7 +201,7 @@ class Trainer:
         self.train_log = CsvLog(self.paths.train_csv, TRAIN_COLUMNS)
         self.eval_log = CsvLog(self.paths.eval_csv, EVAL_COLUMNS)
         if payload is not None:
-            self._restore(payload)
+            restore_run(self, payload)
         else:
             self.train_log.truncate_to(0)
             self.eval_log.truncate_to(0)
@@ -233,37 +229,9 @@ class Trainer:
             return self.cfg.num_threads
         return max(1, min(self.cfg.num_threads, available_cores() - 1))
 
-    def _restore(self, payload: dict[str, Any]) -> None:
-        self.agent.load_state_dict(payload["agent"])
-        self.buffer.load_state_dict(payload["buffer"])
-        torch.set_rng_state(payload["rng"]["torch"])
-        self.counters = Counters(**payload["counters"])
-        if payload.get("best_policy") is not None:  # checkpoints from before it was kept have none
-            self.best.load_state_dict(payload["best_policy"])
-        # checkpoints from before the list was kept: the sessions before this one are unknown
-        self.commits = list(payload.get("git_commits", ["unknown (before git_commits were kept)"]))
-        # rows written after this checkpoint belong to episodes that are re-run now
-        self.train_log.truncate_to(self.counters.train_rows)
-        self.eval_log.truncate_to(self.counters.eval_rows)
-        kept = [r for r in read_csv(self.paths.train_csv) if r["fault"] != "1"]
-        for row in kept[-self.recent.maxlen:]:
-            self.recent.append((float(row["return"]), row["success"] == "1"))
-
-    def _payload(self) -> dict[str, Any]:
-        return {
-            "identity": identity_of(self.cfg),
-            "config": self.cfg.to_dict(),
-            "agent": self.agent.state_dict(),
-            "buffer": self.buffer.state_dict(),
-            "rng": {"torch": torch.get_rng_state()},
-            "counters": self.counters.as_dict(),
-            "git_commits": list(self.commits),
-            "best_policy": self.best.state_dict(),
-        }
-
     def save_checkpoint(self) -> None:
         t0 = time.perf_counter()
-        ckpt.save(self.paths.root, self._payload())
+        ckpt.save(self.paths.root, run_payload(self))
         self.timer.add("checkpoint", time.perf_counter() - t0)
 
     # --- episodes -----------------------------------------------------------------------------
