@@ -65,8 +65,10 @@ class DynamixelBackend(ServoBackend):
         """Options: any `hardware.config.BusConfig` field (max_recovery_attempts, reboot_interval_s,
         boot_timeout_s, manual_timeout_s, finger_leds, verify_writes, joint_read, ...), plus
         `operator` (a hardware.operator.Operator for manual mode; default: the terminal if stdin
-        is one, else nobody), `fault_log` (path of faults.csv or a run directory) and
-        `connect` (False: do not touch the bus until connect() is called).
+        is one, else nobody), `fault_log` (path of faults.csv or a run directory),
+        `touch_reader` (a twin.sensing.TouchReader for observe=("touch",); the rig as built has
+        none, the virtual rig offers one) and `connect` (False: do not touch the bus until
+        connect() is called).
         """
         super().__init__(rig)
         if "randomize" in options:

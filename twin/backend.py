@@ -242,7 +242,7 @@ class ServoBackend(Backend):
         rig, io = self.rig, self.io
         read, now, wait = io.read_joint_steps, io.now_s, io.wait_s
         t0 = now()
-        goal = np.asarray(rig.home_step, dtype=np.int64)
+        goal = self._goal_step  # what a fault before the first write reports
         try:
             goal, speed = velocity_command(action, read(), rig)
             io.write_moving_speeds_raw(speed)
