@@ -9,12 +9,13 @@ step limit or a hardware fault ends it as truncated.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from twin.backend import Backend, BackendClosedError, BackendFault, RigUnavailableError
+from twin.backend import Backend, BackendClosedError, BackendFault, RigUnavailableError, StepReport
 from twin.control import VELOCITY_PERIOD_S, check_control, clip_action
 from twin.observation import build_observation, canonical_observe
 from twin.sensing import TouchReader, contact_fraction
@@ -191,11 +192,7 @@ class ValveEpisode:
         self._check_open()
         if self._needs_reset:
             raise RuntimeError("the episode has ended (or never started): call reset() before step()")
-        config = self.config
-        if config.control == "velocity":
-            velocity = clip_action(action)
-        else:
-            targets_deg = action_to_targets_deg(action, self.rig)
+        move = self._move(action)  # checked here: a bad action is refused before anything is read or moved
         before_deg = self.valve_deg
         if self.definition.reread_valve_before_step:  # the lab's code reads yaw_before afresh
             self.backend.begin_step()
@@ -204,10 +201,7 @@ class ValveEpisode:
             except BackendFault as fault:  # the backend has recovered: end the episode, flagged
                 self.steps += 1
                 return self._faulted(str(fault), 0.0)
-        if config.control == "velocity":
-            report = self.backend.move_velocity(velocity, config.velocity_period_s)
-        else:
-            report = self.backend.move_joints(targets_deg)
+        report = move()
         self.steps += 1
         if report.fault is not None:
             return self._faulted(report.fault, report.duration_s)
@@ -216,14 +210,22 @@ class ValveEpisode:
         except BackendFault as fault:  # the backend has recovered: end the episode, flagged
             return self._faulted(str(fault), report.duration_s)
         r, success = self.definition.step_reward(before_deg, self.valve_deg, self.goal_deg)
-        if config.reward_contact:
-            r += config.reward_contact * contact_fraction(self.touch_n)
+        if self.config.reward_contact:
+            r += self.config.reward_contact * contact_fraction(self.touch_n)
         truncated = (not success) and self.steps >= self.config.max_episode_steps
         self._needs_reset = success or truncated
         return StepOutcome(
             self.observation(), r, success, truncated, success, False, self.valve_deg, self.goal_deg,
             {"step_duration_s": report.duration_s, "converged": report.converged, "before_deg": before_deg},
         )
+
+    def _move(self, action: ArrayLike) -> Callable[[], StepReport]:
+        """The backend call an action makes under the control mode (twin.control)."""
+        if self.config.control == "velocity":
+            speeds = clip_action(action)
+            return lambda: self.backend.move_velocity(speeds, self.config.velocity_period_s)
+        targets_deg = action_to_targets_deg(action, self.rig)
+        return lambda: self.backend.move_joints(targets_deg)
 
     def _faulted(self, fault: str, duration_s: float) -> StepOutcome:
         """A step a fault interrupted: the backend has recovered, but this episode's data is not
