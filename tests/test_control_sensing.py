@@ -298,3 +298,21 @@ def test_the_virtual_rigs_xl320s_emulate_wheel_mode(world):
     assert abs(position() - held) <= 2  # joint mode again: it holds where it was
     servo.boot()  # a REBOOT keeps the EEPROM's Control Mode
     assert servo.peek("operating_mode") == 2
+
+
+def test_loads_on_the_virtual_rig_are_the_twins_for_a_build_that_is_not_nominal():
+    """Present Load is the torque over the servo's own stall torque, in the twin and in the virtual
+    rig's firmware alike, so a weakened build (an overlay) reads the same load on both."""
+    from hardware.virtual.rig import make_world
+    from twin.sim.io import SimServoIO
+
+    weak = {"xl320": {"stall_torque": {"value": 0.312, "unit": "N m"}}}
+    world = make_world("mujoco", params=weak)
+    servo = VirtualRig(world=world).servo(2)  # finger 1's middle joint; it boots with torque off
+    for key, value in (("torque_enable", 1), ("goal_position", 450)):  # a fast lift: the servo works hard
+        servo.write(servo.table[key].address, servo.table[key].encode(value))
+    world.advance(0.03)
+    twin_loads = SimServoIO(world).read_joint_loads()
+    servo.refresh()
+    raw = servo.peek("present_load")
+    assert twin.units.xl320_load_to_signed([raw])[0] == twin_loads[1] and abs(twin_loads[1]) > 100

@@ -18,9 +18,7 @@ import numpy as np
 
 from hardware.control_table import (
     XL320,
-    XL320_STALL_NM,
     XL330_STALL_CURRENT_MA,
-    XL330_STALL_NM,
     XL330_VELOCITY_RPM_PER_UNIT,
     Access,
     Area,
@@ -126,12 +124,13 @@ class EmulatedServo:
         t = self.table
         vel = float(self.world.velocities_rad_s()[self.index])
         tau = float(self.world.torques_nm()[self.index])
+        stall = float(self.world.stall_torque_nm[self.index])  # the world's own (an overlay may weaken it)
         if self.is_xl320:
             self._poke(t["present_position"], int(self.world.joint_steps()[self.index]))
             rpm = abs(vel) * 60.0 / (2 * np.pi)
             speed = min(int(round(rpm / XL320_SPEED_RPM_PER_UNIT)), 1023)
             self._poke(t["present_speed"], speed + (1024 if vel < 0 else 0))  # bit 10: CW
-            load = min(int(round(abs(tau) / XL320_STALL_NM * 1023)), 1023)
+            load = min(int(round(abs(tau) / stall * 1023)), 1023)
             self._poke(t["present_load"], load + (1024 if tau < 0 else 0))
             self._poke(t["present_voltage"], BUS_VOLTAGE_DECIVOLT_XL320)
         else:
@@ -139,7 +138,7 @@ class EmulatedServo:
             self._poke(t["present_position"], step % XL330_STEPS_PER_REV)  # position mode: one turn
             rpm = vel * 60.0 / (2 * np.pi)
             self._poke(t["present_speed"], int(round(rpm / XL330_VELOCITY_RPM_PER_UNIT)))
-            current = tau / XL330_STALL_NM * XL330_STALL_CURRENT_MA
+            current = tau / stall * XL330_STALL_CURRENT_MA
             self._poke(t["present_load"], int(np.clip(round(current), -1750, 1750)))
             self._poke(t["present_voltage"], BUS_VOLTAGE_DECIVOLT_XL330)
         self._poke(t["present_temperature"], IDLE_TEMPERATURE_C)

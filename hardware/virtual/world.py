@@ -16,7 +16,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from hardware.control_table import XL320_NO_LOAD_RAD_S, XL330_NO_LOAD_RAD_S
+from hardware.control_table import XL320_NO_LOAD_RAD_S, XL320_STALL_NM, XL330_NO_LOAD_RAD_S, XL330_STALL_NM
 from twin.rig import N_JOINTS, RigConfig
 from twin.units import (
     XL320_STEP_MAX,
@@ -61,6 +61,9 @@ class ServoWorld(Protocol):
     def velocities_rad_s(self) -> NDArray[np.float64]: ...
 
     def torques_nm(self) -> NDArray[np.float64]: ...
+
+    @property
+    def stall_torque_nm(self) -> NDArray[np.float64]: ...
 
 
 class KinematicWorld:
@@ -151,3 +154,7 @@ class KinematicWorld:
 
     def torques_nm(self) -> NDArray[np.float64]:
         return np.zeros(N_SERVOS)
+
+    @property
+    def stall_torque_nm(self) -> NDArray[np.float64]:
+        return np.array([XL320_STALL_NM] * N_JOINTS + [XL330_STALL_NM])  # the datasheets'; it exerts none
