@@ -61,10 +61,10 @@ def test_reading_noise_and_action_latency():
     for be in (late, quiet):
         be.io.write_goal_steps(goal)
         be.io.wait_s(be.rig.poll_interval_s)
-    assert late.sim._setpoint[0] == pytest.approx(late.sim._home_rad[0])  # not yet moving: one poll late
-    assert quiet.sim._setpoint[0] != pytest.approx(quiet.sim._home_rad[0])
+    assert late.sim.firmware.setpoint[0] == pytest.approx(late.sim._home_rad[0])  # not yet moving: one poll late
+    assert quiet.sim.firmware.setpoint[0] != pytest.approx(quiet.sim._home_rad[0])
     late.io.wait_s(late.rig.poll_interval_s)
-    assert late.sim._setpoint[0] != pytest.approx(late.sim._home_rad[0])  # now it is
+    assert late.sim.firmware.setpoint[0] != pytest.approx(late.sim._home_rad[0])  # now it is
     for be in (quiet, noisy, late):
         be.close()
 
