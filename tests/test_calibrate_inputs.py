@@ -111,3 +111,13 @@ def test_a_fit_that_still_replays_badly_warns_in_the_log_and_the_report(recordin
     assert json.loads((tmp_path / "c.json").read_text())["warnings"] == result.warnings
     good = calibrate([recording], ["valve.frictionloss"], max_iters=1, workers=1)
     assert good.warnings == []
+
+
+def test_fit_loads_on_a_recording_without_loads_is_refused_naming_it(recording, tmp_path, capsys) -> None:
+    bare = _copy(recording, tmp_path, "no-loads")
+    arrays = _arrays(bare)
+    arrays["load_t"], arrays["joint_load"] = arrays["load_t"][:0], arrays["joint_load"][:0]
+    np.savez_compressed(bare / POLLS_NAME, **arrays)
+    code, err = _calibrate([bare], tmp_path, capsys, "--fit-loads")
+    assert code == 2 and "--fit-loads" in err and "no-loads" in err and "holds no loads" in err
+    assert "Traceback" not in err
