@@ -44,6 +44,7 @@ from hardware.health import BusHealth, RigEvents
 from hardware.operator import NoOperator, Operator, TerminalOperator
 from hardware.recovery import Recovery
 from hardware.rig_io import DynamixelIO
+from hardware.touch import TouchClient
 from twin.backend import BackendClosedError, BackendFault, RigUnavailableError, ServoBackend, StepReport
 from twin.rig import RigConfig
 from twin.sensing import TouchReader
@@ -67,7 +68,8 @@ class DynamixelBackend(ServoBackend):
         `operator` (a hardware.operator.Operator for manual mode; default: the terminal if stdin
         is one, else nobody), `fault_log` (path of faults.csv or a run directory),
         `touch_reader` (a twin.sensing.TouchReader for observe=("touch",); the rig as built has
-        none, the virtual rig offers one) and `connect` (False: do not touch the bus until
+        none, the virtual rig offers one) or `touch_port` (the port of a hardware.touch.TouchServer
+        on 127.0.0.1) and `connect` (False: do not touch the bus until
         connect() is called).
         """
         super().__init__(rig)
@@ -84,11 +86,16 @@ class DynamixelBackend(ServoBackend):
         # The fingertip sensors' reader (twin.sensing.TouchReader): none on the rig as built; the
         # virtual rig hands in one that reads its twin (hardware.virtual.VirtualRig.touch_reader).
         self._touch_reader: TouchReader | None = options.pop("touch_reader", None)
+        touch_port = options.pop("touch_port", None)
+        if touch_port is not None:
+            if self._touch_reader is not None:
+                raise ValueError("give touch_reader or touch_port, not both")
+            self._touch_reader = TouchClient(int(touch_port))
         fault_log = options.pop("fault_log", None)
         connect = bool(options.pop("connect", True))
         self.config, unknown = BusConfig.from_options(options, port=str(port), baudrate=int(baudrate))
         if unknown:
-            valid = sorted(BusConfig.field_names() + ["operator", "fault_log", "connect", "touch_reader"])
+            valid = sorted(BusConfig.field_names() + ["operator", "fault_log", "connect", "touch_reader", "touch_port"])
             raise ValueError(
                 f"unknown option(s) for the real backend: {', '.join(sorted(unknown))}; valid: {', '.join(valid)}"
             )
@@ -269,6 +276,8 @@ class DynamixelBackend(ServoBackend):
             if self.connected and self.bus.is_open and self.config.relax_on_close:
                 self._relax()
         finally:
+            if isinstance(self._touch_reader, TouchClient):
+                self._touch_reader.close()
             self.bus_health.end_episode()
             self.bus.close()
             self.connected = False

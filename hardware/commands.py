@@ -51,6 +51,7 @@ def _rig_check(args: argparse.Namespace) -> int:
 
 
 def _virtual_rig(args: argparse.Namespace) -> int:
+    from hardware.touch import TouchServer
     from hardware.virtual.faults import FaultSpec
     from hardware.virtual.rig import VirtualRig, make_world
 
@@ -64,9 +65,13 @@ def _virtual_rig(args: argparse.Namespace) -> int:
         done.set()
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    touch = None
     try:
         port = rig.start()
         print(port, flush=True)  # the first line of stdout is the device path, for scripts
+        if args.touch_port is not None:
+            touch = TouchServer(rig.touch_reader(), args.touch_port)
+            print(f"touch-port {touch.start()}", flush=True)  # the second: the touch sensors' port
         log.info("virtual rig on %s (%s world, %s clock%s); Ctrl-C to stop", port, args.world,
                  "realtime" if args.realtime else f"{args.sim_dt_per_poll} s per poll",
                  f", faults: {args.faults}" if args.faults else "")
@@ -76,6 +81,8 @@ def _virtual_rig(args: argparse.Namespace) -> int:
                 break
             done.wait(0.2)
     finally:
+        if touch is not None:
+            touch.stop()
         rig.stop()
         for s, h in old.items():
             signal.signal(s, h)
@@ -126,6 +133,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     v.add_argument("--params", default=None, metavar="FILE",
                    help="parameter overlay (TOML, the schema of models/gripper_params.toml, any subset of its "
                    "run-time entries): a rig whose build differs from the nominal twin")
+    v.add_argument("--touch-port", type=int, default=None, metavar="N",
+                   help="also serve the twin's fingertip touch sensors on 127.0.0.1:N (0: a free port; printed as "
+                        "the second line of stdout), for train --observe touch --touch-port N")
     v.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     v.set_defaults(handler=_virtual_rig)
 

@@ -316,3 +316,26 @@ def test_loads_on_the_virtual_rig_are_the_twins_for_a_build_that_is_not_nominal(
     servo.refresh()
     raw = servo.peek("present_load")
     assert twin.units.xl320_load_to_signed([raw])[0] == twin_loads[1] and abs(twin_loads[1]) > 100
+
+
+def test_touch_sensors_over_a_local_socket_reach_the_real_backend():
+    """hardware.touch: a TouchServer on 127.0.0.1 serves a reader (here the virtual rig's twin); the
+    real backend reads it with touch_port=; a server that goes away is a fault, not a crash."""
+    from hardware.touch import TouchClient, TouchFault, TouchServer
+
+    with VirtualRig() as rig, TouchServer(rig.touch_reader()) as server:
+        assert server.address[0] == "127.0.0.1"
+        env = twin.make_env("90", backend="real", seed=4, port=rig.port, observe=("touch",), touch_port=server.port,
+                            max_episode_steps=2, task_def="strict", **FAST)
+        try:
+            td = env.reset()
+            assert td["observation"].shape == (22,)
+            np.testing.assert_array_equal(env.episode.touch_n, rig.touch_reader().read_touch_n())
+            port = server.port
+        finally:
+            env.close()
+    client = TouchClient(port)
+    with pytest.raises(TouchFault, match=f"127.0.0.1:{port}"):
+        client.read_touch_n()  # the server is gone
+    with pytest.raises(ValueError, match="touch_port"):
+        TouchClient(0)

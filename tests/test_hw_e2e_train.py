@@ -268,7 +268,11 @@ def test_velocity_control_with_loads_trains_on_the_virtual_rig_with_faults(tmp_p
     cfg = tmp_path / "config.toml"
     cfg.write_text(CONFIG)
     run_dir = tmp_path / "run"
-    rig, port = start_rig("seed=5,overload=4@30,drop=2@60")
+    rig = subprocess.Popen([GRIPPER_TWIN, "virtual-rig", "--faults", "seed=5,overload=4@30,drop=2@60", "--touch-port", "0"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    port, touch_line = rig.stdout.readline().strip(), rig.stdout.readline().strip()
+    assert port.startswith("/dev/") and touch_line.startswith("touch-port "), rig.stderr.read()
+    touch_port = touch_line.split()[1]
     try:
         result = subprocess.run(
             [GRIPPER_TWIN, "train", "--algo", "td3", "--task", "90", "--backend", "real", "--port", port, "--steps", "40",
@@ -277,10 +281,17 @@ def test_velocity_control_with_loads_trains_on_the_virtual_rig_with_faults(tmp_p
         touch = subprocess.run(
             [GRIPPER_TWIN, "train", "--backend", "real", "--port", port, "--steps", "40", "--observe", "touch",
              "--run-dir", str(tmp_path / "touch"), "--no-progress"], capture_output=True, text=True, timeout=120)
+        with_sensors = subprocess.run(
+            [GRIPPER_TWIN, "train", "--algo", "td3", "--backend", "real", "--port", port, "--steps", "20",
+             "--observe", "touch", "--touch-port", touch_port, "--run-dir", str(tmp_path / "sensors"),
+             "--config", str(cfg), "--no-progress"], capture_output=True, text=True, timeout=600)
     finally:
         injected = stop_rig(rig)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert touch.returncode == 2 and "touch_reader" in touch.stderr and "Traceback" not in touch.stderr, touch.stderr
+    assert with_sensors.returncode == 0, with_sensors.stdout[-3000:] + with_sensors.stderr[-3000:]
+    sensors = json.loads((tmp_path / "sensors" / "config.json").read_text())["config"]
+    assert sensors["observe"] == ["touch"] and sensors["backend_options"]["touch_port"] == int(touch_port)
     config = json.loads((run_dir / "config.json").read_text())["config"]
     assert config["control"] == "velocity" and config["observe"] == ["load"]
     check_run(run_dir, injected, steps=40)

@@ -45,8 +45,10 @@ def _backend_options(args: argparse.Namespace) -> dict[str, Any]:
         options["port"] = args.port
     if getattr(args, "baudrate", None) is not None:
         options["baudrate"] = args.baudrate
+    if getattr(args, "touch_port", None) is not None:
+        options["touch_port"] = args.touch_port
     if options and getattr(args, "backend", "sim") == "sim":
-        raise ValueError("--port/--baudrate are options of the real rig; add --backend real")
+        raise ValueError("--port/--baudrate/--touch-port are options of the real rig; add --backend real")
     return options
 
 
@@ -111,6 +113,9 @@ def _add_backend_args(p: argparse.ArgumentParser, default: str | None = "sim") -
     p.add_argument("--backend", default=default, help="sim or real (default: sim, or the run's own with --resume)")
     p.add_argument("--port", default=None, help="serial port of the rig, e.g. /dev/ttyUSB0 (backend real)")
     p.add_argument("--baudrate", type=int, default=None, help="bus baud rate, e.g. 1000000 (backend real)")
+    p.add_argument("--touch-port", dest="touch_port", type=_count(1), default=None, metavar="N",
+                   help="the fingertip touch sensors' server on 127.0.0.1:N, for --observe touch (backend real; "
+                        "gripper-twin virtual-rig --touch-port serves the twin's)")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -240,7 +245,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         values["params"] = _overlay_table(args.params)
     if getattr(args, "randomize", None) is not None:
         values["randomize"] = _randomize_table(args.randomize)
-    options = _backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
+    options = _backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate, touch_port=args.touch_port,
                                                   backend=values.get("backend", "sim")))
     if options:
         values["backend_options"] = {**values.get("backend_options", {}), **options}
@@ -293,9 +298,10 @@ def cmd_train(args: argparse.Namespace) -> int:
             values["params"] = _overlay_table(args.params)
         if args.randomize is not None:
             values["randomize"] = _randomize_table(args.randomize)
-        if args.port is not None or args.baudrate is not None:
+        if args.port is not None or args.baudrate is not None or args.touch_port is not None:
             values["backend_options"] = {**values.get("backend_options", {}),
                                          **_backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
+                                                                               touch_port=args.touch_port,
                                                                                backend=values["backend"]))}
         cfg = TrainConfig.from_dict(values, origin=str(run_dir / "config.json")).resolved()
     else:

@@ -115,9 +115,10 @@ class ValveEpisode:
             if self.touch is None:
                 raise ValueError(
                     f"observe 'touch' (or reward_contact) needs fingertip touch sensors, and the "
-                    f"{type(backend).__name__} has no reader for them. The twin (backend 'sim') and the virtual "
-                    "rig have one; on the real rig hand one in (touch_reader=..., a twin.sensing.TouchReader); "
-                    "a reader for the rig's own fingertip sensors is the next step (docs/rig.md)"
+                    f"{type(backend).__name__} has no reader for them. The twin (backend 'sim') has them; on the "
+                    "real backend give --touch-port N (touch_port=N: a sensor server on 127.0.0.1, which "
+                    "`gripper-twin virtual-rig --touch-port` runs for the virtual rig) or touch_reader=... (a "
+                    "twin.sensing.TouchReader); a reader for the rig's own fingertip sensors is the next step (docs/rig.md)"
                 )
         self._needs_reset = True
         self.closed = False

@@ -75,13 +75,15 @@ def make_world(kind: str = "mujoco", rig: RigConfig | None = None, params: objec
 
 
 class _WorldTouch:
-    """twin.sensing.TouchReader over a world with touch sensors (ServoSim.touch_n)."""
+    """twin.sensing.TouchReader over a world with touch sensors (ServoSim.touch_n), read under the
+    rig's world lock: never while a packet moves the world."""
 
-    def __init__(self, world: ServoWorld) -> None:
-        self.world = world
+    def __init__(self, world: ServoWorld, lock: threading.Lock) -> None:
+        self.world, self.lock = world, lock
 
     def read_touch_n(self) -> NDArray[np.float64]:
-        return self.world.touch_n()  # type: ignore[attr-defined] - checked in VirtualRig.touch_reader
+        with self.lock:
+            return self.world.touch_n()  # type: ignore[attr-defined] - checked in VirtualRig.touch_reader
 
 
 class VirtualRig:
@@ -112,6 +114,7 @@ class VirtualRig:
                     f"encoder is ID {self.rig.valve_id}"
                 )
         self.realtime = bool(realtime)
+        self.world_lock = threading.Lock()  # held while a packet is served (it may move the world)
         self.sim_dt_per_poll_s = float(sim_dt_per_poll_s)
         self.boot_time_s = float(boot_time_s)
         self.baudrate = int(baudrate)
@@ -193,12 +196,13 @@ class VirtualRig:
     def touch_reader(self) -> TouchReader:
         """A fingertip touch reader over this rig's world (twin.sensing), to hand to the real
         backend: `make_env(..., backend="real", port=rig.port, touch_reader=rig.touch_reader())`.
-        It stands in for the rig's fingertip sensors, which are not on the bus: it reads the world
-        between packets (the world moves only while a packet is served), so it needs no lock."""
+        It stands in for the rig's fingertip sensors, which are not on the bus; it reads the world
+        under the lock the serving thread holds while a packet moves it. Another process reads it
+        through hardware.touch.TouchServer (`gripper-twin virtual-rig --touch-port`)."""
         if not hasattr(self.world, "touch_n"):
             raise ValueError(f"the virtual rig's {type(self.world).__name__} has no contacts to sense; "
                              "touch needs the mujoco world (make_world('mujoco'))")
-        return _WorldTouch(self.world)
+        return _WorldTouch(self.world, self.world_lock)
 
     # --- serving ------------------------------------------------------------------------------
     def _serve(self) -> None:
@@ -224,7 +228,8 @@ class VirtualRig:
                 self.stats.bytes_in += len(data)
                 for item in self._decoder.feed(data):
                     try:
-                        self.chain.handle(item)
+                        with self.world_lock:
+                            self.chain.handle(item)
                     except Exception:  # one bad packet must not take the bus down
                         log.exception("virtual rig: error handling %r", item)
                 self.stats.processing_s += time.perf_counter() - t0
