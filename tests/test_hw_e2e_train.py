@@ -14,6 +14,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hardware.fault_log import read_fault_log
@@ -79,8 +80,11 @@ def check_run(run_dir, injected, steps, every_fault_its_own=True):
     rows = read_csv(run_dir / "train.csv")
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
     assert sum(int(r["length"]) for r in rows) == int(rows[-1]["total_steps"]) == steps
+    # Each episode's total is the one before plus its own transitions. An episode whose first step
+    # faulted kept none (length 0, flagged): its total repeats the one before, as it should.
     totals = [int(r["total_steps"]) for r in rows]
-    assert totals == sorted(set(totals))
+    assert totals == list(np.cumsum([int(r["length"]) for r in rows]))
+    assert all(r["fault"] == "1" for r in rows if r["length"] == "0")
     flagged = sum(int(r["fault"]) for r in rows)
     for name in ("eval.csv", "final_test.csv"):
         if (run_dir / name).exists():
