@@ -23,11 +23,11 @@ from hardware.control_table import ControlTable, model_name
 from hardware.health import RigEvents
 from hardware.rig_io import DynamixelIO
 from twin.rig import JOINT_NAMES, JOINTS_PER_FINGER, RigConfig
+from twin.units import XL320_JOINT_MODE
 
 log = logging.getLogger("hardware.backend")
 
 POSITION_MODE = 3  # XL330 Operating Mode(11): position control within one turn
-XL320_JOINT_MODE = 2  # XL-320 Control Mode(11): 1 wheel, 2 joint
 PORT_POLL_S = 0.1  # while waiting for a vanished serial device to come back
 BOOT_POLL_S = 0.02  # while waiting for rebooted servos to answer
 

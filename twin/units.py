@@ -76,6 +76,15 @@ def xl320_load_to_signed(raw: ArrayLike) -> NDArray[np.int64]:
     return np.where(r & 1024, -(r & 1023), r & 1023)
 
 
+XL320_WHEEL_MODE, XL320_JOINT_MODE = 1, 2  # Control Mode (register 11)
+
+
+def xl320_wheel_ratio(speed_raw: int) -> float:
+    """Wheel mode's Moving Speed (register 32: 0..1023 of the maximum output, bit 10 set turning CW,
+    towards lower positions; the same encoding as Present Load) as a signed output ratio in [-1, 1]."""
+    return float(xl320_load_to_signed(speed_raw)) / 1023.0
+
+
 def wrap_deg(angle_deg: ArrayLike) -> NDArray[np.float64]:
     """Any angle to [0, 360)."""
     return np.mod(np.asarray(angle_deg, dtype=np.float64), 360.0)

@@ -28,7 +28,7 @@ from hardware.control_table import (
 )
 from hardware.protocol import ALERT_BIT, ErrorNumber
 from hardware.virtual.world import ServoWorld
-from twin.units import XL320_SPEED_RPM_PER_UNIT, XL330_STEPS_PER_REV
+from twin.units import XL320_SPEED_RPM_PER_UNIT, XL320_WHEEL_MODE, XL330_STEPS_PER_REV
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +37,6 @@ BUS_VOLTAGE_DECIVOLT_XL330 = 50
 IDLE_TEMPERATURE_C = 32
 MOVING_THRESHOLD_RAD_S = 0.02
 POSITION_MODE = 3  # the only XL330 operating mode the twin models (the rig uses it)
-XL320_WHEEL_MODE = 1  # XL-320 Control Mode(11): 1 wheel (Moving Speed is an output ratio), 2 joint
 FIRMWARE_VERSION = {350: 29, 1190: 47}  # plausible current firmware of each model
 
 
@@ -180,7 +179,7 @@ class EmulatedServo:
             a = reg.end
         return ErrorNumber.NONE, writes
 
-    def _range(self, reg: Register, earlier: tuple | list[tuple[Register, int]] = ()) -> tuple[int | None, int | None]:
+    def _range(self, reg: Register, earlier: list[tuple[Register, int]]) -> tuple[int | None, int | None]:
         if reg.key == "operating_mode" and not self.is_xl320:
             return POSITION_MODE, POSITION_MODE  # the twin models position control only
         if reg.key == "moving_speed" and self.is_xl320:

@@ -20,10 +20,12 @@ from hardware.control_table import XL320_NO_LOAD_RAD_S, XL320_STALL_NM, XL330_NO
 from twin.rig import N_JOINTS, RigConfig
 from twin.units import (
     XL320_STEP_MAX,
+    XL320_WHEEL_MODE,
     XL320_STEPS_PER_DEG,
     XL330_STEPS_PER_REV,
     xl320_speed_raw_to_rad_s,
     xl320_torque_raw_to_fraction,
+    xl320_wheel_ratio,
 )
 
 N_SERVOS = N_JOINTS + 1
@@ -107,11 +109,10 @@ class KinematicWorld:
         for i in range(N_SERVOS):
             if not self._torque[i] or self._torque_frac[i] <= 0:
                 continue
-            if self._wheel[i]:  # an output ratio of the no-load speed, bit 10 the direction (CW: down)
-                raw = int(self._speed_raw[i])
-                rate = (raw & 1023) / 1023 * np.rad2deg(XL320_NO_LOAD_RAD_S) * XL320_STEPS_PER_DEG
+            if self._wheel[i]:  # an output ratio of the no-load speed
+                rate = xl320_wheel_ratio(int(self._speed_raw[i])) * np.rad2deg(XL320_NO_LOAD_RAD_S) * XL320_STEPS_PER_DEG
                 lo, hi = self.rig.joint_min_step[i], self.rig.joint_max_step[i]  # the twin's hard stops
-                self._pos[i] = np.clip(self._pos[i] + (-rate if raw & 1024 else rate) * duration_s, lo, hi)
+                self._pos[i] = np.clip(self._pos[i] + rate * duration_s, lo, hi)
                 continue
             err = self._goal[i] - self._pos[i]
             step = np.clip(err, -self._max_step_per_s(i) * duration_s, self._max_step_per_s(i) * duration_s)
@@ -137,7 +138,7 @@ class KinematicWorld:
         self._speed_raw[index] = int(raw)
 
     def set_control_mode(self, index: int, mode: int) -> None:
-        self._wheel[index] = int(mode) == 1
+        self._wheel[index] = int(mode) == XL320_WHEEL_MODE
         self._goal[index] = self._pos[index]  # back in joint mode: hold where it is
 
     def joint_steps(self) -> NDArray[np.int64]:

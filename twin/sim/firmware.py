@@ -31,14 +31,15 @@ from twin.units import (
     XL320_STEP_MAX,
     XL320_STEP_MIN,
     XL320_TORQUE_LIMIT_MAX,
+    XL320_JOINT_MODE,
+    XL320_WHEEL_MODE,
     XL330_STEPS_PER_REV,
     xl320_speed_raw_to_rad_s,
     xl320_step_to_rad,
     xl320_torque_raw_to_fraction,
+    xl320_wheel_ratio,
     xl330_step_to_deg,
 )
-
-WHEEL_MODE, JOINT_MODE = 1, 2  # XL-320 Control Mode (register 11)
 
 
 class ServoFirmware:
@@ -76,9 +77,9 @@ class ServoFirmware:
         self.tick_count = 0
         self.next_arrival = math.inf
         for i in range(N_JOINTS):
-            self.set_control_mode(i, JOINT_MODE)
+            self.set_control_mode(i, XL320_JOINT_MODE)
             self.set_torque_limit_raw(i, self.rig.torque_limit_raw)
-            self.set_speed_limit_raw(i, self.rig.speed_limit_raw)
+            self.set_moving_speed_raw(i, self.rig.speed_limit_raw)
             self.set_torque_enabled(i, True)
         self.ramp_rad[VALVE_INDEX] = self._no_load_rad_s[VALVE_INDEX] * self.control_dt_s  # profile velocity 0
         self.set_force_range(VALVE_INDEX)
@@ -176,14 +177,14 @@ class ServoFirmware:
         i = self.index(index)
         if i == VALVE_INDEX:
             raise ValueError("the XL330 valve servo runs in position mode only in the twin")
-        if int(mode) not in (WHEEL_MODE, JOINT_MODE):
-            raise ValueError(f"XL-320 Control Mode must be {WHEEL_MODE} (wheel) or {JOINT_MODE} (joint), got {mode}")
-        wheel = int(mode) == WHEEL_MODE
+        if int(mode) not in (XL320_WHEEL_MODE, XL320_JOINT_MODE):
+            raise ValueError(f"XL-320 Control Mode must be {XL320_WHEEL_MODE} (wheel) or {XL320_JOINT_MODE} (joint), got {mode}")
+        wheel = int(mode) == XL320_WHEEL_MODE
         if wheel == self.wheel[i]:
             return
         self.wheel[i] = wheel
         if wheel:
-            self.goal[i] = self.setpoint[i] = _wheel_duty(int(self.speed_raw[i]))
+            self.goal[i] = self.setpoint[i] = xl320_wheel_ratio(int(self.speed_raw[i]))
         else:
             self.goal[i] = self.setpoint[i] = float(self.data.qpos[self._qadr[i]])
         self.data.ctrl[i] = self.setpoint[i]
@@ -200,7 +201,7 @@ class ServoFirmware:
         self.force_frac[i] = xl320_torque_raw_to_fraction(int(raw))
         self.set_force_range(i)
 
-    def set_speed_limit_raw(self, index: int, raw: int) -> None:
+    def set_moving_speed_raw(self, index: int, raw: int) -> None:
         """XL-320 register 32: in joint mode 0..1023, 0.111 rpm/unit, 0 = no limit (the motor's
         no-load speed); in wheel mode 0..2047, the output ratio and its direction (set_control_mode)."""
         i = self.index(index)
@@ -211,14 +212,13 @@ class ServoFirmware:
             raise ValueError(f"moving speed must be 0..{top} in {'wheel' if self.wheel[i] else 'joint'} mode, got {raw}")
         self.speed_raw[i] = int(raw)
         if self.wheel[i]:
-            self.goal[i] = self.setpoint[i] = _wheel_duty(int(raw))
+            self.goal[i] = self.setpoint[i] = xl320_wheel_ratio(int(raw))
             self.data.ctrl[i] = self.setpoint[i]
             self.plan()
             return
         self.ramp_rad[i] = xl320_speed_raw_to_rad_s(int(raw), float(self._no_load_rad_s[i])) * self.control_dt_s
         self.plan()
 
-    set_moving_speed_raw = set_speed_limit_raw  # the control table's name for register 32
 
     def set_force_range(self, i: int) -> None:
         f = self.force_frac[i] * self._stall_nm[i]
@@ -236,10 +236,3 @@ class ServoFirmware:
         self.step[arrived] = 0.0
         self.arrive_tick[arrived] = np.inf
         self.next_arrival = float(self.arrive_tick.min())
-
-
-
-def _wheel_duty(speed_raw: int) -> float:
-    """Wheel mode's Moving Speed as a signed output ratio: bit 10 set turns CW (towards lower positions)."""
-    magnitude = (speed_raw & 1023) / 1023.0
-    return -magnitude if speed_raw & 1024 else magnitude

@@ -191,8 +191,8 @@ class ServoSim:
         self.firmware.set_torque_limit_raw(index, raw)
 
     def set_moving_speed_raw(self, index: int, raw: int) -> None:
-        """XL-320 register 32 (ServoFirmware.set_speed_limit_raw: joint mode a speed limit, wheel mode an output ratio)."""
-        self.firmware.set_speed_limit_raw(index, raw)
+        """XL-320 register 32 (ServoFirmware.set_moving_speed_raw: joint mode a speed limit, wheel mode an output ratio)."""
+        self.firmware.set_moving_speed_raw(index, raw)
 
     set_speed_limit_raw = set_moving_speed_raw  # its meaning in joint mode
 
