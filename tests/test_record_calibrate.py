@@ -188,3 +188,24 @@ def test_loads_replay_in_the_twin_and_join_the_residual_on_request(tmp_path):
     rec.save(tmp_path / "no-loads")
     with pytest.raises(ValueError, match="holds no loads"):
         calibrate([tmp_path / "no-loads"], ["xl320.kp"], use_loads=True)
+
+
+def test_a_velocity_run_s_poll_log_keeps_its_speed_writes_and_replays_to_resolution(tmp_path):
+    """Velocity control changes Moving Speed every step; a poll log without those writes would replay
+    every move at the rig's speed limit."""
+    import twin as twin_pkg
+
+    env = twin_pkg.make_env("90", seed=3, control="velocity")
+    recorder = PollRecorder().attach(env.backend)
+    rng = np.random.default_rng(3)
+    env.episode.reset()
+    for _ in range(6):
+        env.episode.step(rng.uniform(-0.6, 0.6, 9))
+    recorder.detach()
+    rec = recorder.recording(recording_meta(env.backend, "sim", "complete"))
+    env.close()
+    rec.save(tmp_path / "rec")
+    again = Recording.load(tmp_path / "rec")
+    assert again.speed_raw.shape == (len(again.speed_t), 9) and len(again.speed_t) >= 12  # 2 per step
+    assert len(set(map(tuple, again.speed_raw.tolist()))) > 2  # the speeds changed with the actions
+    assert replay_error(again, replay(again))["joints_rms_step"] < 0.35

@@ -25,6 +25,7 @@ firmware settings, versions, what ended the recording).
     valve_t, valve_step (n,)      encoder readings          torque_t, torque_on (n,)   XL330 torque
     vgoal_t, vgoal_deg (n,)       XL330 goals               load_t, joint_load (n, 9)  present load at
                                                             each poll (signed, 1023 = max torque)
+    speed_t, speed_raw (n, 9)     Moving Speed Sync Writes (velocity control; absent: none were made)
 """
 
 from __future__ import annotations
@@ -70,10 +71,12 @@ class Recording:
     vgoal_deg: NDArray[np.float64]
     load_t: NDArray[np.float64]
     joint_load: NDArray[np.int64]
+    speed_t: NDArray[np.float64]
+    speed_raw: NDArray[np.int64]  # (n, 9) Moving Speed writes (velocity control changes them every step)
     meta: dict[str, Any] = field(default_factory=dict)
 
     ARRAYS = ("goal_t", "goal_step", "joint_t", "joint_step", "valve_t", "valve_step", "torque_t", "torque_on",
-              "vgoal_t", "vgoal_deg", "load_t", "joint_load")
+              "vgoal_t", "vgoal_deg", "load_t", "joint_load", "speed_t", "speed_raw")
 
     @property
     def duration_s(self) -> float:
@@ -110,6 +113,8 @@ class Recording:
                              "it is truncated or damaged: record it again") from exc
         arrays.setdefault("load_t", np.zeros(0))  # loads are optional (a backend that cannot read them)
         arrays.setdefault("joint_load", np.zeros((0, N_JOINTS), dtype=np.int64))
+        arrays.setdefault("speed_t", np.zeros(0))  # recordings from before speed writes were logged
+        arrays.setdefault("speed_raw", np.zeros((0, N_JOINTS), dtype=np.int64))
         missing = [name for name in cls.ARRAYS if name not in arrays]
         if missing:
             raise ValueError(f"{polls} lacks the array(s) {', '.join(missing)}: not a complete gripper-twin "
@@ -118,7 +123,8 @@ class Recording:
             if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
                 raise ValueError(f"{polls}: array {name} holds NaN or inf: the recording is damaged; record it again")
         for t_name, v_name, cols in (("goal_t", "goal_step", N_JOINTS), ("joint_t", "joint_step", N_JOINTS),
-                                     ("load_t", "joint_load", N_JOINTS), ("valve_t", "valve_step", None),
+                                     ("load_t", "joint_load", N_JOINTS), ("speed_t", "speed_raw", N_JOINTS),
+                                     ("valve_t", "valve_step", None),
                                      ("torque_t", "torque_on", None)):
             t, v = arrays[t_name], arrays[v_name]
             shape_ok = t.ndim == 1 and len(v) == len(t) and (v.ndim == 2 and v.shape[1] == cols if cols else v.ndim == 1)
@@ -150,6 +156,11 @@ class RecordingIO(ServoIOWrapper):
         self.inner.write_goal_steps(goal_step)
         self.rows["goal_t"].append(self.inner.now_s())
         self.rows["goal_step"].append(self.rig.clamp_steps(goal_step))
+
+    def write_moving_speeds_raw(self, speed_raw: NDArray[np.int64]) -> None:
+        self.inner.write_moving_speeds_raw(speed_raw)
+        self.rows["speed_t"].append(self.inner.now_s())
+        self.rows["speed_raw"].append(np.asarray(speed_raw, dtype=np.int64))
 
     def read_joint_steps(self) -> NDArray[np.int64]:
         rows, inner = self.rows, self.inner
@@ -206,7 +217,8 @@ class PollRecorder:
             backend.remove_io_wrapper(self._wrap)
 
     def recording(self, meta: dict[str, Any] | None = None) -> Recording:
-        shapes = {"goal_step": (0, N_JOINTS), "joint_step": (0, N_JOINTS), "joint_load": (0, N_JOINTS)}
+        shapes = {"goal_step": (0, N_JOINTS), "joint_step": (0, N_JOINTS), "joint_load": (0, N_JOINTS),
+                  "speed_raw": (0, N_JOINTS)}
         arrays: dict[str, NDArray] = {}
         for name in Recording.ARRAYS:
             dtype = np.float64 if name.endswith("_t") or name == "vgoal_deg" else np.int64
@@ -364,6 +376,7 @@ def replay(rec: Recording, params: Any = None, rig: RigConfig | None = None,
         [(t, 0, i) for i, t in enumerate(rec.goal_t)] + [(t, 1, i) for i, t in enumerate(rec.torque_t)]
         + [(t, 2, i) for i, t in enumerate(rec.vgoal_t)] + [(t, 3, i) for i, t in enumerate(rec.joint_t)]
         + [(t, 4, i) for i, t in enumerate(rec.valve_t)] + [(t, 5, i) for i, t in enumerate(rec.load_t)]
+        + [(t, 6, i) for i, t in enumerate(rec.speed_t)]
     )
     t_origin = min((e[0] for e in events), default=0.0)
     joints = np.empty((len(rec.joint_t), N_JOINTS))
@@ -388,8 +401,10 @@ def replay(rec: Recording, params: Any = None, rig: RigConfig | None = None,
             joints[i] = sim.data.qpos[qadr] * k + c
         elif kind == 4:
             valve[i] = math.degrees(float(sim.data.qpos[vadr])) % 360.0
-        else:  # what SimServoIO.read_joint_loads reports, unrounded
+        elif kind == 5:  # what SimServoIO.read_joint_loads reports, unrounded
             loads[i] = sim.torques_nm()[:N_JOINTS] / sim.stall_torque_nm[:N_JOINTS] * 1023
+        else:
+            be.io.write_moving_speeds_raw(rec.speed_raw[i])
     be.close()
     return Replay(joints, valve, loads)
 
