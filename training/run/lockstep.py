@@ -379,18 +379,15 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
     several: one env worker process with a lane per seed, which steps them one after the other
     (K worker processes, measured, were no faster on 2 cores: docs/results/training-redesign/)."""
     worker = None
-    for tr in trainers:
-        tr.group_seeds = [t.cfg.seed for t in trainers]
+    seeds = [tr.cfg.seed for tr in trainers]
     if len(trainers) > 1:
         _check_group(trainers)
         worker = EnvProcess([tr.cfg for tr in trainers])
-        for k, tr in enumerate(trainers):
-            tr.lane_env = worker.lane(k)
     try:
         started = []
-        for tr in trainers:
+        for k, tr in enumerate(trainers):
             try:
-                if tr.start():
+                if tr.start(lane_env=worker.lane(k) if worker is not None else None, group_seeds=seeds):
                     started.append(tr)
             except RigUnavailableError as exc:
                 tr.close()

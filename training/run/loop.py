@@ -119,7 +119,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
                  env_factory: Callable[[TrainConfig, Path | None], Any] | None = None) -> None:
         """`env_factory`: builds the env in this process instead of the default (the run's own env,
-        in a worker process in sim). training.run.lockstep sets `lane_env` for a seed of a group."""
+        in a worker process in sim); a seed of a lockstep group gets its env in `start`."""
         self.cfg = cfg.resolved()
         self.paths = RunPaths(Path(run_dir))
         self.resume = resume
@@ -138,8 +138,8 @@ class Trainer:
         self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
         self.updates_stacked = 0  # this session's gradient updates run in a stack of seeds (training.algorithms.fused.stack_seeds)
         self.polls = PollLogs(self.paths.root / "polls", self.cfg.backend, self.cfg.params) if self.cfg.log_polls else None
-        self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (training.run.lockstep)
-        self.group_seeds: list[int] | None = None  # the seeds trained together with this one (training.run.lockstep)
+        self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (start)
+        self.group_seeds: list[int] = [self.cfg.seed]  # the seeds trained together with this one (start)
         self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin (begin_session)
         self.best = BestPolicy()  # the paper's code's `best_` model (training.run.best)
         self._lock: RunLock | None = None  # held from start() to close(): one writer per run folder
@@ -278,8 +278,12 @@ class Trainer:
                         timer=self.timer, polls=self.polls)
 
     # --- the run ------------------------------------------------------------------------------
-    def start(self) -> bool:
-        """Resume checks and set-up; False (and closed) when the run has finished already."""
+    def start(self, lane_env: Any = None, group_seeds: list[int] | None = None) -> bool:
+        """Resume checks and set-up; False (and closed) when the run has finished already. A seed of
+        a lockstep group (training.run.lockstep) is given its env in the group's shared worker
+        (`lane_env`) and the group's seeds (`group_seeds`, for summary.json)."""
+        self.lane_env = lane_env
+        self.group_seeds = list(group_seeds) if group_seeds else [self.cfg.seed]
         payload = self._prepare_dir()
         self.commit = git_commit(Path(__file__).resolve().parent.parent)  # the code that runs, not the code at the end
         self._build(payload)

@@ -55,7 +55,7 @@ def run_summary(tr: Trainer, train_wall_s: float, steps: int, updates: int) -> d
             "env_beside_updates": tr.overlap,
             "steps_beside_updates": tr.steps_beside_updates,
             "updates_stacked": tr.updates_stacked,
-            "seeds_in_lockstep": tr.group_seeds or [tr.cfg.seed],
+            "seeds_in_lockstep": tr.group_seeds,
         },
         "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
         "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
