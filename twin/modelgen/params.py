@@ -67,6 +67,20 @@ class ParamError(ValueError):
     """The parameter file is malformed; the message names the entry and the fix."""
 
 
+def read_toml_file(path: Path, what: str, hint: str) -> dict[str, Any]:
+    """The table in the TOML file `path` (`what` it is, for the messages: "parameter overlay"), or a
+    clear error naming the file, the problem and `hint` (the fix): a folder, a missing file, not
+    TOML (or not UTF-8)."""
+    if path.is_dir():
+        raise ParamError(f"{what} {path} is a folder, not a file; {hint}")
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} {path} not found; {hint}")
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ParamError(f"{what} {path} is not valid TOML: {exc}") from None
+
+
 class GripperParams:
     """All parameters of the twin, in SI units: `params["xl320"]["stall_torque"]` -> 0.39."""
 
@@ -87,13 +101,7 @@ class GripperParams:
     @classmethod
     def load(cls, path: Path | str | None = None) -> "GripperParams":
         path = Path(path) if path is not None else PARAMS_TOML
-        if not path.is_file():
-            raise FileNotFoundError(f"parameter file {path} not found (the default is {PARAMS_TOML})")
-        with path.open("rb") as fh:
-            try:
-                raw = tomllib.load(fh)
-            except tomllib.TOMLDecodeError as exc:
-                raise ParamError(f"{path}: not valid TOML: {exc}") from None
+        raw = read_toml_file(path, "parameter file", f"the default is {PARAMS_TOML}")
         entries: dict[str, dict[str, Param]] = {}
         for section, table in raw.items():
             if not isinstance(table, dict):

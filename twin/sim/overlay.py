@@ -36,7 +36,6 @@ valve is 9):
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +44,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from twin.modelgen.params import UNIT_DIMENSION, UNIT_TO_SI, GripperParams, ParamError
+from twin.modelgen.params import UNIT_DIMENSION, UNIT_TO_SI, GripperParams, ParamError, read_toml_file
 
 N_JOINT_SERVOS = 9
 VALVE = 9
@@ -150,14 +149,7 @@ class ParamOverlay:
         if isinstance(source, (str, Path)):
             path = Path(source)
             hint = "give a TOML file in the schema of models/gripper_params.toml (any subset of its entries)"
-            if path.is_dir():
-                raise ParamError(f"parameter overlay {path} is a folder, not a file; {hint}")
-            if not path.is_file():
-                raise FileNotFoundError(f"parameter overlay {path} not found; {hint}")
-            try:
-                table = tomllib.loads(path.read_text(encoding="utf-8"))
-            except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-                raise ParamError(f"parameter overlay {path} is not valid TOML: {exc}") from exc
+            table = read_toml_file(path, "parameter overlay", hint)
             if not table:
                 raise ParamError(f"parameter overlay {path} is empty: it would change nothing; {hint}, or "
                                  "leave --params out for the nominal twin")

@@ -32,7 +32,6 @@ holds ranges a lab would start from, each with its reason.
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from models import MODELS_DIR
-from twin.modelgen.params import UNIT_DIMENSION, UNIT_TO_SI, GripperParams, ParamError
+from twin.modelgen.params import UNIT_DIMENSION, UNIT_TO_SI, GripperParams, ParamError, read_toml_file
 from twin.sim.overlay import RUNTIME_KEYS, ParamOverlay
 
 DEFAULT_RANDOMIZE_TOML = MODELS_DIR / "randomize.toml"
@@ -110,14 +109,7 @@ class Randomization:
             source = DEFAULT_RANDOMIZE_TOML
         if isinstance(source, (str, Path)):
             path = Path(source)
-            if path.is_dir():
-                raise ParamError(f"randomisation file {path} is a folder, not a file; start from {DEFAULT_RANDOMIZE_TOML}")
-            if not path.is_file():
-                raise FileNotFoundError(f"randomisation file {path} not found; start from {DEFAULT_RANDOMIZE_TOML}")
-            try:
-                table = tomllib.loads(path.read_text(encoding="utf-8"))
-            except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-                raise ParamError(f"randomisation file {path} is not valid TOML: {exc}") from exc
+            table = read_toml_file(path, "randomisation file", f"start from {DEFAULT_RANDOMIZE_TOML}")
             if not table:
                 raise ParamError(f"randomisation file {path} is empty: it would randomise nothing; start from "
                                  f"{DEFAULT_RANDOMIZE_TOML}, or leave --randomize out")
