@@ -17,7 +17,7 @@ from tensordict import TensorDict
 
 from training.algorithms.replay import ReplayBuffer
 from training.cli import main
-from training.config import TrainConfig, available_cores
+from training.config import TrainConfig
 from training.io import read_csv
 from training.reports.grid import GridSpec, find_runs, run_grid, write_report
 from training.run import checkpoint as ckpt
@@ -25,6 +25,7 @@ from training.run import loop as loop_module
 from training.run.lockstep import train
 from training.io import TEST_COLUMNS
 from training.run.loop import EVAL_COLUMNS, TRAIN_COLUMNS, Trainer
+from twin.machine import available_cores
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import tomllib
 import types
 import typing
@@ -30,6 +29,7 @@ from twin.backend import load_backend_class
 from twin.control import check_control
 from twin.observation import canonical_observe
 from twin.episode import DEFAULT_MAX_EPISODE_STEPS
+from twin.machine import available_cores
 from twin.task_def import DEFAULT_TASK_DEF, get_task_def, legacy_task_def
 from twin.tasks import TASKS
 
@@ -85,14 +85,6 @@ def profile_values(profile: str, algo: str) -> dict[str, Any]:
 
 
 MAX_DEFAULT_THREADS = 2  # 256-wide layers at batch 32 gain little beyond two (benchmarks/train_speed.py)
-
-
-def available_cores() -> int:
-    """The cores this process may use (its CPU affinity where the OS has one)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def default_num_threads() -> int:

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from twin.machine import available_cores
 from twin.modelgen.params import UNIT_TO_SI, GripperParams
 from twin.recording import POLLS_NAME, Recording, replay, replay_error
 from twin.sim.overlay import RUNTIME_KEYS, ParamOverlay
@@ -233,7 +234,7 @@ def calibrate(recording_dirs: list[Path], keys: list[str], max_iters: int = 30,
             lo, hi = max(lo, rule.lo_si / nominal_si), min(hi, rule.hi_si / nominal_si)
         params.add(sysid.Parameter(key, nominal=0.0 if additive else 1.0, min_value=lo, max_value=hi))
 
-    n_workers = workers if workers is not None else _available_cores()
+    n_workers = workers if workers is not None else available_cores()
     pool = None
     if n_workers > 1:
         import multiprocessing
@@ -287,15 +288,6 @@ def _check_pool(recording_dirs: list[Path], recs: list[Recording], pool_differen
                 raise ValueError(f"{d} is a recording of another rig than {recording_dirs[0]} (its meta.json differs "
                                  f"in {', '.join(differ)}): calibrate one rig at a time, or add "
                                  "--pool-different-rigs to fit one twin to both")
-
-
-def _available_cores() -> int:
-    import os
-
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:
-        return os.cpu_count() or 1
 
 
 def _fit(sysid: Any, params: Any, residual_fn: Any, recs: list[Recording], recording_dirs: list[Path],

@@ -25,13 +25,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from training.config import ALGOS, available_cores, profile_values
+from training.config import ALGOS, profile_values
 from training.io import atomic_write_text
 from training.paper import ALGO_LABELS, ALGO_ORDER, TASK_ORDER, paper_success
 from training.reports import stats
 from training.reports.plots import plot_grid, plot_profiles
 from training.reports.ray_grid import RayJob, RayOptions, run_on_ray
 from training.run.curves import load_curves
+from twin.machine import available_cores
 from twin.tasks import TASKS
 
 log = logging.getLogger(__name__)

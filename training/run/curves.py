@@ -7,6 +7,7 @@ training.reports.plots.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,8 +40,6 @@ def rolling_mean(x: np.ndarray, window: int) -> np.ndarray:
 
 
 def load_curves(run_dir: Path, label: str | None = None) -> Curves:
-    import json
-
     run_dir = Path(run_dir)
     rows = {}
     for name, columns in (("train.csv", TRAIN_COLUMNS), ("eval.csv", EVAL_COLUMNS)):

@@ -32,7 +32,7 @@ import torch
 
 from training.algorithms.agents import Agent, make_agent
 from training.algorithms.replay import ReplayBuffer
-from training.config import TrainConfig, available_cores
+from training.config import TrainConfig
 from training.io import (
     EVAL_COLUMNS,
     TRAIN_COLUMNS,
@@ -54,6 +54,7 @@ from training.run.summary import git_commit, run_summary
 from training.run.env_factory import default_env_factory
 from training.timing import Timer
 from twin.backend import RigUnavailableError, load_backend_class
+from twin.machine import available_cores
 
 log = logging.getLogger(__name__)
 
