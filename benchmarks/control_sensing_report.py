@@ -103,7 +103,7 @@ def main() -> None:
                      f"{per_seed('first_eval_success')} | {per_seed('learnt')} | {sp.get('env_steps_per_s', '-')} | "
                      f"{sp.get('simulated_s_per_step', '-')} |")
         table[name] = {"folder": modes[name], "seeds": figs, "env_speed": sp}
-    lines += ["", "Per-seed figures are seed 10 / 11 / 12. `-`: not yet. The env's speed is on the twin "
+    lines += ["", "Per-seed figures are seed 10 / 11 / 12. `-`: not reached in the steps done. The env's speed is on the twin "
               "(benchmarks/control_sensing_speed.py); s per step is the simulated time a step covers, the wall "
               "time it would take on the rig."]
     args.out.mkdir(parents=True, exist_ok=True)
