@@ -339,3 +339,36 @@ def test_touch_sensors_over_a_local_socket_reach_the_real_backend():
         client.read_touch_n()  # the server is gone
     with pytest.raises(ValueError, match="touch_port"):
         TouchClient(0)
+
+
+def test_the_velocity_period_is_a_recorded_setting_and_each_step_runs_it(tmp_path, capsys):
+    import json
+
+    from training.cli import main
+    from training.config import TrainConfig
+    from training.run.env_factory import default_env_factory
+
+    covered = {}
+    for period_s in (0.25, 0.5):
+        env = default_env_factory(TrainConfig(control="velocity", velocity_period_s=period_s).resolved(), None)
+        try:
+            env.reset()
+            sim = env.backend.sim
+            t0 = sim.time_s
+            env.episode.step(np.full(9, 0.5))
+            covered[period_s] = sim.time_s - t0
+        finally:
+            env.close()
+    # the speeds run for the period, then one control tick or so for the hold and the poll that end the step
+    assert covered[0.5] - covered[0.25] == pytest.approx(0.25, abs=0.02)
+    assert 0.25 <= covered[0.25] < 0.35
+
+    (tmp_path / "c.toml").write_text("exploration_steps = 20\nhidden_sizes = [32, 32]\nfinal_test_steps = 10\n"
+                                     "batch_size = 16\nmax_episode_steps = 10\n")
+    args = ["train", "--algo", "td3", "--task", "90", "--steps", "20", "--control", "velocity", "--no-progress",
+            "--config", str(tmp_path / "c.toml"), "--run-dir", str(tmp_path / "run")]
+    assert main(args + ["--velocity-period", "0.25"]) == 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["config"]["velocity_period_s"] == 0.25
+    with pytest.raises(SystemExit) as exc:
+        main(args[:-1] + [str(tmp_path / "other"), "--velocity-period", "0"])
+    assert exc.value.code == 2 and "--velocity-period: expected a number > 0" in capsys.readouterr().err

@@ -24,7 +24,8 @@ log = logging.getLogger(__name__)
 TRAIN_FLAGS = (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("steps", "total_steps"),
                ("seed", "seed"), ("threads", "num_threads"), ("impl", "impl"), ("overlap", "overlap_env"),
                ("log_polls", "log_polls"), ("task_def", "task_def"), ("profile", "profile"),
-               ("control", "control"), ("observe", "observe"), ("reward_contact", "reward_contact"))
+               ("control", "control"), ("observe", "observe"), ("reward_contact", "reward_contact"),
+               ("velocity_period_s", "velocity_period_s"))
 
 FULL_BENCHMARK_HINT = (
     "Full benchmark (the paper's grid, 60,000 steps per run, resumable):\n"
@@ -74,6 +75,13 @@ def _non_negative(text: str) -> float:
         value = float("nan")
     if not value >= 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _non_negative(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
     return value
 
 
@@ -154,6 +162,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--control", choices=CONTROL_MODES, default=None,
                    help="position (default, the paper's): the action is each joint's target; velocity: each joint's "
                         "speed, 0.5 s per step (twin/control.py)")
+    p.add_argument("--velocity-period", dest="velocity_period_s", type=_positive, default=None, metavar="S",
+                   help="with --control velocity: seconds each action's speeds run before the joints hold (default "
+                        "0.5, the lab's SLEEP_TIME)")
     p.add_argument("--observe", type=_observe_list, default=None, metavar="load,touch",
                    help="readings added to the paper's 19-value observation: load (the 9 servos' Present Load), "
                         "touch (3 fingertip forces; the twin and the virtual rig have them)")

@@ -26,7 +26,7 @@ from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 from training.io import atomic_write_text
 from twin.backend import load_backend_class
-from twin.control import check_control
+from twin.control import VELOCITY_PERIOD_S, check_control
 from twin.observation import canonical_observe
 from twin.episode import DEFAULT_MAX_EPISODE_STEPS
 from twin.machine import available_cores
@@ -172,6 +172,8 @@ SOURCES: dict[str, str] = {
     "observe": "empty: the paper's 19 values; load: + the 9 joints' Present Load, touch: + 3 fingertip forces "
                "(twin/observation.py)",
     "reward_contact": "0: off (the paper's reward); W: + W x the fraction of fingertips touching (twin/sensing.py)",
+    "velocity_period_s": "0.5 s: the lab's SLEEP_TIME between velocity commands (gripper_gym b379990; twin/control.py); "
+                         "read only under control = velocity",
     "log_polls": "every episode's poll log in <run>/polls/KIND-NNNNNN/ (gripper-twin calibrate reads them); "
                  "the env then steps in the trainer's process",
     "overlap_env": "run each env step beside the previous data's updates where that computes the same "
@@ -206,6 +208,7 @@ class EnvConfig:
     # Readings added to the observation (twin.observation.OBSERVABLES), kept in their canonical order.
     observe: Annotated[tuple[str, ...], Field(strict=False), AfterValidator(canonical_observe)] = ()
     reward_contact: NonNegative = 0.0  # reward per step x the fraction of fingertips touching
+    velocity_period_s: Rate = VELOCITY_PERIOD_S  # how long a velocity action runs (control="velocity")
 
 
 @pydantic_dataclass(config=_STRICT)
