@@ -161,7 +161,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       help="the earlier flag: paper = --task-def strict, goal-first = --task-def strict-goal-first")
     p.add_argument("--control", choices=CONTROL_MODES, default=None,
                    help="position (default, the paper's): the action is each joint's target; velocity: each joint's "
-                        "speed, 0.5 s per step (twin/control.py)")
+                        "speed for --velocity-period seconds per step (twin/control.py)")
     p.add_argument("--velocity-period", dest="velocity_period_s", type=_positive, default=None, metavar="S",
                    help="with --control velocity: seconds each action's speeds run before the joints hold (default "
                         "0.5, the lab's SLEEP_TIME)")

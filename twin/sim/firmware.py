@@ -28,10 +28,10 @@ from numpy.typing import ArrayLike, NDArray
 from twin.rig import N_JOINTS, RigConfig
 from twin.sim.model import N_SERVOS, VALVE_INDEX
 from twin.units import (
+    XL320_JOINT_MODE,
     XL320_STEP_MAX,
     XL320_STEP_MIN,
     XL320_TORQUE_LIMIT_MAX,
-    XL320_JOINT_MODE,
     XL320_WHEEL_MODE,
     XL330_STEPS_PER_REV,
     xl320_speed_raw_to_rad_s,
@@ -218,7 +218,6 @@ class ServoFirmware:
             return
         self.ramp_rad[i] = xl320_speed_raw_to_rad_s(int(raw), float(self._no_load_rad_s[i])) * self.control_dt_s
         self.plan()
-
 
     def set_force_range(self, i: int) -> None:
         f = self.force_frac[i] * self._stall_nm[i]
