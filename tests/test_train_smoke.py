@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs import Transform, TransformedEnv
 
 from training.algorithms.replay import ReplayBuffer
 from training.cli import main
@@ -22,6 +23,8 @@ from training.io import read_csv
 from training.reports.grid import GridSpec, find_runs, run_grid, write_report
 from training.run import checkpoint as ckpt
 from training.run import loop as loop_module
+from training.run.env_factory import default_env_factory
+from training.run.env_worker import EnvProcess
 from training.run.lockstep import train
 from training.io import TEST_COLUMNS
 from training.run.loop import EVAL_COLUMNS, TRAIN_COLUMNS, Trainer
@@ -116,28 +119,35 @@ def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkey
     cfg = sim_cfg(total_steps=260, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50)
     assert train(Trainer(cfg, tmp_path / "ref", progress=False)) == 0
     monkeypatch.setattr(loop_module, "git_commit", lambda path: "aaaa")  # the first session's code
-    victim = Trainer(cfg, tmp_path / "run", progress=False)
+    # the kill comes mid-episode, after a checkpoint (episodes 2 and 4 ended at steps 100 and 200),
+    # from the env the run steps: its worker process (the default) or, without a second core, the env itself
     calls = [0]
-    real_build = victim._build
 
-    def build(payload):
-        real_build(payload)
-        # every step starts in step_send when the env runs in its worker process (the default)
-        name = "step_send" if hasattr(victim.env, "step_send") else "step"
-        env_step = getattr(victim.env, name)
+    def count_or_die() -> None:
+        calls[0] += 1
+        if calls[0] == 187:
+            raise Killed
 
-        def step(td):
-            calls[0] += 1
-            if calls[0] == 187:  # mid-episode, after a checkpoint (episodes 2 and 4 ended at steps 100 and 200)
-                raise Killed
-            return env_step(td)
+    class DyingWorker(EnvProcess):
+        def step_send(self, td):
+            count_or_die()
+            return super().step_send(td)
 
-        setattr(victim.env, name, step)
+    class DieOnStep(Transform):
+        def _step(self, tensordict, next_tensordict):
+            count_or_die()
+            return next_tensordict
 
-    victim._build = build
+    def dying_env(cfg, fault_log):
+        return TransformedEnv(default_env_factory(cfg, fault_log), DieOnStep())
+
+    monkeypatch.setattr(loop_module, "EnvProcess", DyingWorker)
+    monkeypatch.setattr(loop_module, "default_env_factory", dying_env)
+    victim = Trainer(cfg, tmp_path / "run", progress=False)
     with pytest.raises(Killed):
         train(victim)
     victim.close()
+    monkeypatch.undo()  # the resumed session's env steps to the end
     monkeypatch.setattr(loop_module, "git_commit", lambda path: "bbbb")  # resumed on newer code
     assert train(Trainer(cfg, tmp_path / "run", resume=True, progress=False)) == 0
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
