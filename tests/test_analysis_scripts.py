@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from training.algorithms.agents import AgentWrapper
 from training.config import TrainConfig
 from training.io import read_csv
 from training.run.lockstep import train
@@ -25,7 +26,7 @@ def _script(name: str):
 
 
 @pytest.mark.heavy
-def test_noisy_test_at_sigma_zero_is_the_final_test(tmp_path: Path) -> None:
+def test_noisy_test_at_sigma_zero_is_the_final_test(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     run = tmp_path / "run"
     cfg = TrainConfig(algo="td3", total_steps=150, exploration_steps=100, hidden_sizes=(32, 32),
                       eval_every_episodes=10, checkpoint_every_episodes=1, final_test_steps=150)
@@ -45,13 +46,16 @@ def test_noisy_test_at_sigma_zero_is_the_final_test(tmp_path: Path) -> None:
     load = script.load_agent_from_run
     seen: list[torch.Tensor] = []
 
+    class Spy(AgentWrapper):
+        def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor:
+            seen.append(obs.clone())
+            return self.inner.act(obs, explore)
+
     def load_and_spy(run_dir):
         cfg, agent, info = load(run_dir)
-        act = agent.act
-        agent.act = lambda obs, explore: (seen.append(obs.clone()), act(obs, explore))[1]
-        return cfg, agent, info
+        return cfg, Spy(agent), info
 
-    script.load_agent_from_run = load_and_spy
+    monkeypatch.setattr(script, "load_agent_from_run", load_and_spy)
     read = script.noisy_test(run, [0.0, 3.0], episodes=len(final), on="joints")
     assert read["by_sigma"][0.0] == at_zero and read["noise_on"] == "joints"
     steps = int(50 * len(final))
