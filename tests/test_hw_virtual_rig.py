@@ -59,8 +59,10 @@ def test_reboot_restores_ram_keeps_eeprom_and_the_first_one_is_silent(bus):
     assert ph.reboot(port, 3)[0] == COMM_RX_TIMEOUT  # docs/sources.md: the first reboot reports no status...
     import time
 
-    time.sleep(rig.boot_time_s + 0.02)
-    assert ph.read1ByteTxRx(port, 3, XL320["led"].address)[:2] == (0, COMM_SUCCESS)  # ...but it rebooted
+    deadline = time.monotonic() + 10 * rig.boot_time_s + 5  # a booting servo answers nothing
+    while (led := ph.read1ByteTxRx(port, 3, XL320["led"].address))[1] != COMM_SUCCESS and time.monotonic() < deadline:
+        pass
+    assert led[:2] == (0, COMM_SUCCESS)  # ...but it rebooted
     assert ph.read1ByteTxRx(port, 3, XL320["return_delay_time"].address)[:2] == (0, COMM_SUCCESS)
     assert ph.reboot(port, 3) == (COMM_SUCCESS, 0)  # later reboots answer
 

@@ -397,7 +397,9 @@ def test_sigterm_to_the_grid_stops_its_runs(tmp_path: Path) -> None:
         assert _pids_running(run_dir), "the grid never started its run"
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=60)
-        time.sleep(0.5)
+        deadline = time.monotonic() + 30  # its children exit once they see the benchmark gone
+        while _pids_running(run_dir) and time.monotonic() < deadline:
+            time.sleep(0.1)
         assert _pids_running(run_dir) == []
     finally:
         proc.kill()
