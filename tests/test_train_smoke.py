@@ -114,9 +114,20 @@ class Killed(BaseException):
     pass
 
 
+def tensors_of(state: object, prefix: str = "") -> dict[str, torch.Tensor]:
+    """Every tensor of a nested state dict (an agent's: networks, targets, optimisers), by its path."""
+    if isinstance(state, torch.Tensor):
+        return {prefix: state}
+    items = state.items() if isinstance(state, dict) else enumerate(state) if isinstance(state, (list, tuple)) else ()
+    return {k: t for key, value in items for k, t in tensors_of(value, f"{prefix}/{key}").items()}
+
+
 @pytest.mark.heavy
-def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkeypatch) -> None:
-    cfg = sim_cfg(total_steps=260, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50)
+@pytest.mark.parametrize("impl", ["fused", "torchrl"])
+def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkeypatch, impl: str) -> None:
+    """Both update paths: the fused one draws from explicit generators, TorchRL's losses from torch's
+    global generator, which the checkpoint carries."""
+    cfg = sim_cfg(total_steps=260, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50, impl=impl)
     assert train(Trainer(cfg, tmp_path / "ref", progress=False)) == 0
     monkeypatch.setattr(loop_module, "git_commit", lambda path: "aaaa")  # the first session's code
     # the kill comes mid-episode, after a checkpoint (episodes 2 and 4 ended at steps 100 and 200),
@@ -156,7 +167,8 @@ def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkey
         assert rows_without_wall(tmp_path / "run" / name) == rows_without_wall(tmp_path / "ref" / name), name
     a, _ = ckpt.load(tmp_path / "ref", {})
     b, _ = ckpt.load(tmp_path / "run", {})
-    assert torch.equal(a["agent"]["actor"], b["agent"]["actor"]) and torch.equal(a["agent"]["critic"], b["agent"]["critic"])
+    assert tensors_of(a["agent"]) and tensors_of(a["agent"]).keys() == tensors_of(b["agent"]).keys()
+    assert all(torch.equal(t, tensors_of(b["agent"])[k]) for k, t in tensors_of(a["agent"]).items())
 
 
 def _assert_same_tensors(a, b, where: str = "") -> None:
