@@ -114,14 +114,6 @@ class Killed(BaseException):
     pass
 
 
-def tensors_of(state: object, prefix: str = "") -> dict[str, torch.Tensor]:
-    """Every tensor of a nested state dict (an agent's: networks, targets, optimisers), by its path."""
-    if isinstance(state, torch.Tensor):
-        return {prefix: state}
-    items = state.items() if isinstance(state, dict) else enumerate(state) if isinstance(state, (list, tuple)) else ()
-    return {k: t for key, value in items for k, t in tensors_of(value, f"{prefix}/{key}").items()}
-
-
 @pytest.mark.heavy
 @pytest.mark.parametrize("impl", ["fused", "torchrl"])
 def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkeypatch, impl: str) -> None:
@@ -167,8 +159,8 @@ def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkey
         assert rows_without_wall(tmp_path / "run" / name) == rows_without_wall(tmp_path / "ref" / name), name
     a, _ = ckpt.load(tmp_path / "ref", {})
     b, _ = ckpt.load(tmp_path / "run", {})
-    assert tensors_of(a["agent"]) and tensors_of(a["agent"]).keys() == tensors_of(b["agent"]).keys()
-    assert all(torch.equal(t, tensors_of(b["agent"])[k]) for k, t in tensors_of(a["agent"]).items())
+    assert a["agent"]  # networks, targets, optimisers: every tensor equal
+    _assert_same_tensors(a["agent"], b["agent"], "agent")
 
 
 def _assert_same_tensors(a, b, where: str = "") -> None:
