@@ -317,6 +317,8 @@ def test_grid_table_in_the_papers_layout(tmp_path: Path) -> None:
     assert "| TD3 | 0.80 (IQM 0.80, 95 % [0.70, 0.90], n=2; paper 1.00) | - (paper 0.93) |" in md
     assert ("| SAC | 0.30 (IQM 0.30, 95 % n/a (1 seed), n=1; paper 0.88) "  # no spread claimed from one seed ...
             "| 0.20 (IQM 0.20, all 2 seeds 0.20, no spread over seeds, n=2; paper 0.55) |") in md  # ... nor from equal ones
+    # TD3 ran task 90 alone: its IQM over the tasks says it covers fewer tasks than SAC's
+    assert "| 2 | 90 only (no run on 30-330) |" in md and "| SAC | 0.23 | [0.23, 0.23] | 3 | all |" in md
     # on task 90, the only one both ran, both TD3 seeds beat SAC's: no resample changes that, and the
     # table says so instead of printing [1.00, 1.00]
     assert ("| TD3 | SAC | 1.00 | no spread over resamples (on each task every seed of one beats every seed of "

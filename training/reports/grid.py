@@ -312,11 +312,16 @@ def write_report(spec: GridSpec, out: Path) -> None:
     if present:
         md += ["", "## Over the tasks", "",
                "IQM of all runs of all tasks, 95 % stratified-bootstrap interval (each task's seeds resampled "
-               "on their own, as rliable does).", "", "| Algorithm | IQM | 95 % interval | runs |", "|---|---|---|---|"]
+               "on their own, as rliable does). An algorithm with a task missing is averaged over the tasks "
+               "it ran, so its IQM is not comparable with a row over all of them: the last column names them.",
+               "", "| Algorithm | IQM | 95 % interval | runs | tasks |", "|---|---|---|---|---|"]
         for a in present:
             point, ci = stats.stratified_bootstrap(by_algo[a])
+            ran = [t for t in tasks if by_algo[a][t]]
+            missing = [t for t in tasks if not by_algo[a][t]]
+            covered = "all" if not missing else f"{', '.join(ran)} only (no run on {', '.join(missing)})"
             md.append(f"| {ALGO_LABELS[a]} | {point:.2f} | {stats.format_interval(ci)} | "
-                      f"{sum(len(v) for v in by_algo[a].values())} |")
+                      f"{sum(len(v) for v in by_algo[a].values())} | {covered} |")
         pairs = [(x, y) for i, x in enumerate(present) for y in present[i + 1:]]
         if pairs:
             md += ["", "Probability of improvement, P(X > Y) on a task averaged over the tasks both ran, 95 % "
