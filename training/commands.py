@@ -348,8 +348,10 @@ def _train_seeds(args: argparse.Namespace) -> int:
         cfg = base.replace(seed=seed)
         trainers.append(Trainer(cfg, root / run_name(cfg.algo, cfg.task, seed), resume=args.resume,
                                 progress=False))
+    who = (f"seed {args.seeds[0]}" if len(args.seeds) == 1
+           else f"seeds {','.join(map(str, args.seeds))} in lockstep")
     print(f"training {base.algo.upper()} on task {base.task} ({base.backend}), {base.total_steps} steps, "
-          f"seeds {','.join(map(str, args.seeds))} in lockstep -> {root}/", file=sys.stderr)
+          f"{who} -> {root}/", file=sys.stderr)
     code = run_seeds(trainers, progress=not args.no_progress)
     if code == 0:
         for tr in trainers:
