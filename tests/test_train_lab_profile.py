@@ -20,6 +20,7 @@ from training.algorithms.networks import LAB_LOG_STD_MAX, LAB_LOG_STD_MIN, Clamp
 from training.algorithms.torchrl_agents import TorchRLAgent
 from training.config import PROFILES, TrainConfig, profile_values
 from training.io import read_csv
+from training.run.curves import run_label
 from training.run.lockstep import train
 from training.run.loop import Trainer
 
@@ -97,6 +98,20 @@ def test_config_json_records_the_profile_and_every_value(tmp_path: Path) -> None
     doc = json.loads((tmp_path / "config.json").read_text())["config"]
     assert doc["profile"] == "lab" and doc["network"] == "lab-bn" and doc["alpha_init"] == 0.01
     assert TrainConfig.read(tmp_path / "config.json").resolved() == cfg
+
+
+def test_a_curves_label_names_a_profile_or_task_definition_that_is_not_the_default(tmp_path: Path) -> None:
+    """`gripper-twin compare` draws the lab profile beside today's learners: their legends must differ."""
+    labels = {}
+    for name, values in {"today": {}, "lab": {"profile": "lab"}, "strict": {"task_def": "strict"}}.items():
+        TrainConfig.from_dict({"algo": "td3", "seed": 10, **values}).resolved().write(tmp_path / f"{name}.json")
+        labels[name] = run_label(json.loads((tmp_path / f"{name}.json").read_text())["config"])
+    assert labels["today"] == "sim TD3 90 s10"
+    assert labels["lab"] == "sim TD3 90 s10 profile lab"
+    assert labels["strict"] == "sim TD3 90 s10 task-def strict"
+    # a config.json from before task definitions names its reward rule instead
+    assert run_label({"backend": "sim", "algo": "sac", "task": "30-330", "seed": 11, "reward_rule": "paper",
+                      "eps_deg": 5.0}) == "sim SAC 30-330 s11 task-def strict"
 
 
 # --- the networks -------------------------------------------------------------------------------

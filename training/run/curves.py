@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from training.io import EVAL_COLUMNS, TRAIN_COLUMNS, read_csv
+from twin.task_def import DEFAULT_TASK_DEF, legacy_task_def
 
 
 @dataclass
@@ -56,12 +57,24 @@ def load_curves(run_dir: Path, label: str | None = None) -> Curves:
     if cfg_path.exists():
         meta = json.loads(cfg_path.read_text()).get("config", {})
     if label is None:
-        twin = (" +params" if meta.get("params") else "") + (" +randomized" if meta.get("randomize") else "")
-        label = (f"{run_dir.name}: {meta.get('backend', '?')}{twin} {meta.get('algo', '?').upper()} "
-                 f"{meta.get('task', '?')} s{meta.get('seed', '?')}")
+        label = f"{run_dir.name}: {run_label(meta)}"
     f = lambda rows, k: np.array([float(r[k]) for r in rows], dtype=float)  # noqa: E731
     return Curves(label, f(train, "total_steps"), f(train, "return"), f(train, "success"),
                   f(ev, "total_steps"), f(ev, "mean_reward"), f(ev, "success"), meta)
+
+
+def run_label(meta: dict) -> str:
+    """What a run is, from its config.json: backend, twin overlays, algorithm, task and seed, and the
+    task definition and learner profile where they are not the defaults, so that curves of two
+    profiles or two task definitions on one figure can be told apart."""
+    twin = (" +params" if meta.get("params") else "") + (" +randomized" if meta.get("randomize") else "")
+    # a run from before task definitions existed records reward_rule instead (training.config)
+    task_def = meta.get("task_def") or (legacy_task_def(str(meta["reward_rule"])) if "reward_rule" in meta
+                                        else DEFAULT_TASK_DEF)
+    extras = (f" task-def {task_def}" if task_def != DEFAULT_TASK_DEF else "") + (
+        f" profile {meta['profile']}" if meta.get("profile", "standard") != "standard" else "")
+    return (f"{meta.get('backend', '?')}{twin} {meta.get('algo', '?').upper()} {meta.get('task', '?')} "
+            f"s{meta.get('seed', '?')}{extras}")
 
 
 def pyplot():
