@@ -136,3 +136,44 @@ def test_paper_acting_best_table_has_the_four_tests_and_where_the_best_was_kept(
     assert cells[8] == "3 / 0 / 0" and cells[9].split()[0] == "+0.13"  # the best's paper-acting gains
     assert cells[10] == "30,000 (20,000-40,000)" and cells[11] == "1.00"
     assert "| +0.65 n/a (1 seed) | 1 / 0 / 0 | +0.65 n/a (1 seed) | 45,000 (45,000-45,000) | 0.87 |" in ddpg
+
+
+def _write_rows(path: Path, header: str, rows: list[str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join([header, *rows]) + "\n")
+
+
+def test_variants_report_reads_learning_milestones_and_compares_at_the_common_horizon(tmp_path: Path) -> None:
+    """Two variants, two seeds each: one finished (final test), one still running; the report's
+    milestones come from the logs as hand-counted here."""
+    train_head, eval_head = "episode,total_steps,return,success,length,wall_s,fault", \
+        "episode,total_steps,mean_reward,return,success,length,fault"
+    for variant, last_step in (("done", 3000), ("running", 2000)):
+        for seed in (10, 11):
+            run = tmp_path / variant / f"td3-90-seed{seed}"
+            _write_rows(run / "train.csv", train_head,
+                        [f"{i},{i * 50},-40,{int(i == 3 + seed - 10)},50,{i}.0,0" for i in range(1, last_step // 50 + 1)])
+            # evaluations every 100 steps; successes from step 1000 on (seed 10) or 1500 on (seed 11)
+            first_win = 1000 if seed == 10 else 1500
+            _write_rows(run / "eval.csv", eval_head,
+                        [f"{i},{i * 100},-1,-50,{int(i * 100 >= first_win)},50,0" for i in range(1, last_step // 100 + 1)])
+            if variant == "done":
+                _write_rows(run / "final_test.csv", "episode,success", [f"{i},{int(i <= 3 * (seed - 9))}" for i in range(1, 11)])
+    lines, table = _script("variants_report").build_report({"done": tmp_path / "done", "running": tmp_path / "running"},
+                                                           seeds=(10, 11))
+    assert table["horizon_steps"] == 2000  # the fewest steps any run has done
+    done, running = table["modes"]["done"]["seeds"], table["modes"]["running"]["seeds"]
+    assert [done[s]["first_train_success"] for s in (10, 11)] == [150, 200]
+    assert [done[s]["first_eval_success"] for s in (10, 11)] == [1000, 1500]
+    # learnt: the first evaluation where 5 of the last 10 succeeded (the 10th eval at 1000 is too few wins)
+    assert [done[s]["learnt"] for s in (10, 11)] == [1400, 1900]
+    assert [done[s]["final_test"] for s in (10, 11)] == [0.3, 0.6]
+    assert [running[s]["final_test"] for s in (10, 11)] == [None, None]
+    # at the horizon (evaluations up to step 2000, the last 10): 10 and 6 wins of 10
+    assert [running[s]["eval_success_at_horizon"] for s in (10, 11)] == [1.0, 0.6]
+    assert [done[s]["eval_success_at_horizon"] for s in (10, 11)] == [1.0, 0.6]
+    rows = [line for line in lines if line.startswith("| done") or line.startswith("| running")]
+    assert "| 0.45, IQM 0.45, [0.30, 0.60] (0.30 / 0.60) |" in rows[0] and "| running |" in rows[1]
+    assert "env steps/s" not in lines[2]  # no speed file, no speed columns
+    with pytest.raises(FileNotFoundError, match="td3-90-seed12"):
+        _script("variants_report").build_report({"done": tmp_path / "done"})
