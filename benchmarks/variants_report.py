@@ -50,13 +50,17 @@ def _first(rows: list[dict[str, str]], test: Any) -> int | None:
     return None
 
 
+def _steps_done(train: list[dict[str, str]]) -> int:
+    return int(train[-1]["total_steps"]) if train else 0
+
+
 def seed_figures(run: Path, horizon: int | None) -> dict[str, Any]:
     train, evals, final = _rows(run / "train.csv"), _rows(run / "eval.csv"), _rows(run / "final_test.csv")
     wins = [int(r["success"]) for r in evals]
     learnt = _first(evals, lambda i, r: i + 1 >= LEARNT_WINDOW
                     and sum(wins[i + 1 - LEARNT_WINDOW: i + 1]) >= LEARNT_SUCCESSES)
     out = {
-        "steps": int(train[-1]["total_steps"]) if train else 0,
+        "steps": _steps_done(train),
         "first_train_success": _first(train, lambda i, r: r["success"] == "1"),
         "first_eval_success": _first(evals, lambda i, r: r["success"] == "1"),
         "learnt": learnt,
@@ -77,8 +81,7 @@ def build_report(modes: dict[str, Path], seeds: tuple[int, ...] = DEFAULT_SEEDS,
     if missing:
         raise FileNotFoundError(f"no training run (train.csv) in {', '.join(missing)}: pass --mode NAME=FOLDER with "
                                 f"a folder holding {cell}-seed<S> for each of --seeds {','.join(map(str, seeds))}")
-    horizon = min(int(_rows(p / "train.csv")[-1]["total_steps"]) if _rows(p / "train.csv") else 0
-                  for seeds_ in runs.values() for p in seeds_.values())
+    horizon = min(_steps_done(_rows(p / "train.csv")) for seeds_ in runs.values() for p in seeds_.values())
     speed = speed or {}
     speed_head, speed_rule = (" env steps/s (twin) | s per step |", "---|---|") if speed else ("", "")
     table: dict[str, Any] = {}
