@@ -157,6 +157,17 @@ def test_same_seed_same_initial_weights_in_both_paths() -> None:
     assert not torch.equal(learner.seed_flat("actor", 0), learner.seed_flat("actor", 1))
 
 
+@pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
+def test_torchrls_agent_gives_the_critic_check_the_fused_paths_value(algo: str) -> None:
+    """summary.json's critic check reads q_of_policy: Q1(s, pi(s)) of the first critic, the same in both paths."""
+    _, agents, refs = _stack(algo)
+    obs = torch.rand(6, OBS) * 2 - 1
+    for agent, ref in zip(agents, refs):
+        q = ref.q_of_policy(obs)
+        assert q.shape == (6,)
+        torch.testing.assert_close(q, agent.q_of_policy(obs), rtol=1e-5, atol=1e-6)
+
+
 # --- losses and gradients, per seed of a stack ------------------------------------------------------
 def _batches():
     """One batch per seed, (K, B, .) each, and the per-seed rows."""

@@ -276,6 +276,26 @@ def test_the_actor_acts_on_running_statistics_and_trains_on_batch_statistics(alg
     assert agent.actor.training  # acting leaves the actor in train mode for the next update
 
 
+@pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
+def test_the_critic_check_values_states_as_the_critic_sees_them_and_changes_nothing(algo: str) -> None:
+    agent = lab_agent(algo)
+    agent.update(torch.randn(4, B, 2 * OBS + ACT + 2))  # the actor's running statistics leave their initial values
+    before = [{k: v.clone() for k, v in p.flatten_keys().items()}
+              for p in (agent.loss.actor_network_params, critic_params(agent, 0))]
+    obs = torch.randn(6, OBS)
+    q = agent.q_of_policy(obs)
+    with torch.no_grad():  # Q1 on the acting policy's actions, BatchNorm over these 6 states
+        expected = run(agent.critics[0], critic_params(agent, 0), obs, agent.policy(obs))[:, 0]
+    torch.testing.assert_close(q, expected)
+    assert not torch.allclose(agent.q_of_policy(obs[:3]), q[:3])  # the batch's statistics, not running ones
+    for p, was in zip((agent.loss.actor_network_params, critic_params(agent, 0)), before):
+        for k, v in p.flatten_keys().items():
+            assert torch.equal(v, was[k]), k
+    assert agent.actor.training  # the next update's forward passes use batch statistics again
+    with pytest.raises(ValueError, match="at least 2 states"):
+        agent.q_of_policy(obs[:1])
+
+
 def test_lab_ddpg_explores_without_noise() -> None:
     agent = lab_agent("ddpg")
     obs = torch.randn(OBS)
@@ -296,3 +316,5 @@ def test_the_lab_profile_trains_and_resumes(tmp_path: Path) -> None:
     longer = TrainConfig.from_dict({**saved, "total_steps": 200})
     assert train(Trainer(longer, run_dir, resume=True, progress=False)) == 0
     assert int(read_csv(run_dir / "train.csv")[-1]["total_steps"]) == 200
+    critic = json.loads((run_dir / "summary.json").read_text())["critic"]
+    assert critic["states"] > 0 and critic["q_min"] <= critic["q_mean"] <= critic["q_max"]

@@ -172,6 +172,19 @@ class TorchRLAgent:
     def random_action(self) -> torch.Tensor:
         return torch.rand(self.act_dim, generator=self.gen) * 2.0 - 1.0
 
+    @torch.no_grad()
+    def q_of_policy(self, obs: torch.Tensor) -> torch.Tensor:
+        """The first critic's value of the deterministic action, Q1(s, pi(s)): (B, obs_dim) -> (B,),
+        as the fused path's (summary.json's critic check). The actor acts as it does in an episode
+        (eval mode); the lab's critics keep no running statistics (training.algorithms.networks), so
+        their BatchNorm normalises over the B states given, as in every update: value many together."""
+        if self.cfg.network == "lab-bn" and obs.shape[0] < 2:
+            raise ValueError("the lab's critics normalise over the batch (BatchNorm without running "
+                             f"statistics): give q_of_policy at least 2 states, not {obs.shape[0]}")
+        action = self.policy(obs)
+        with self._critic_params(False)[0].to_module(self.critics[0]):
+            return self.critics[0].module(obs, action).reshape(-1)
+
     # updates ---------------------------------------------------------------------------------
     @staticmethod
     def batch_td(rows: torch.Tensor, obs_dim: int, act_dim: int) -> TensorDict:

@@ -73,7 +73,7 @@ def run_summary(tr: Trainer, train_wall_s: float, steps: int, updates: int) -> d
 def critic_check(agent: Any, buffer: Any, obs_dim: int, task_def: str, gamma: float) -> dict[str, Any] | None:
     """The final critic's Q1(s, pi(s)) over (up to 4096, evenly spaced) replay states, against
     the most any return can be (TaskDefinition.value_upper_bound); a warning when it is above.
-    None where the agent has no such method (impl torchrl)."""
+    None for an empty buffer or an agent without q_of_policy (a test's stand-in)."""
     q_fn = getattr(agent, "q_of_policy", None)
     if q_fn is None or len(buffer) == 0:
         return None
