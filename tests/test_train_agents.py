@@ -345,6 +345,36 @@ def test_denormal_optimiser_state_leaves_parameters_unchanged(algo: str) -> None
     assert not torch.equal(a.learner.critic_opt.exp_avg, b.learner.critic_opt.exp_avg), "the flush did not happen"
 
 
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_torchrl_updates_flush_denormal_moments_and_leave_parameters_unchanged(algo: str) -> None:
+    """The TorchRL path (the lab's profile) flushes as the fused path does, to the same parameters."""
+    agents = []
+    for _ in range(2):
+        torch.manual_seed(6)
+        agent = make_agent(_cfg(algo, "torchrl"), OBS, ACT)
+        torch.manual_seed(7)  # TorchRL's losses draw from the global generator
+        agent.update(_rows(10))
+        for opt in (agent.actor_opt, agent.critic_opt):
+            for state in opt.state.values():
+                for key in ("exp_avg", "exp_avg_sq"):
+                    flat = state[key].view(-1)
+                    flat[: flat.numel() // 2] = 3e-39 if key == "exp_avg" else 2e-39
+        agents.append(agent)
+    a, b = agents
+    rows = _rows(11)
+    torch.manual_seed(8)
+    a.update(rows)  # flushed
+    torch.manual_seed(8)
+    td = TorchRLAgent.batch_td(rows, OBS, ACT)
+    for i in range(rows.shape[0]):
+        b.update_one(td[i])  # IEEE denormals
+    assert torch.equal(a.policy_fingerprint(), b.policy_fingerprint())
+    for pa, pb in zip(a.loss.qvalue_network_params.values(True, True), b.loss.qvalue_network_params.values(True, True)):
+        assert torch.equal(pa, pb)
+    moments = [torch.cat([o.state[p]["exp_avg"].view(-1) for p in o.state]) for o in (a.critic_opt, b.critic_opt)]
+    assert not torch.equal(*moments), "the flush did not happen"
+
+
 def test_flat_adam_is_torch_adam_fused_bit_for_bit() -> None:
     """FlatAdam calls torch's private fused kernel for speed (benchmarks/adam_speed.py); this pins
     it to the public optimiser, so a torch upgrade that changes either fails here."""

@@ -22,7 +22,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import DDPGLoss, SACLoss, SoftUpdate, TD3Loss, ValueEstimators
 
-from training.algorithms.flat import MLPSpec, check_policy_size
+from training.algorithms.flat import MLPSpec, check_policy_size, flush_denormals
 from training.algorithms.losses import MinQTD3Loss
 from training.algorithms.networks import CLAMPED_EXP, ClampedExpScale, QNet, actor_body, critic_body, initialise, linears
 from training.algorithms.replay import split_rows
@@ -267,9 +267,12 @@ class TorchRLAgent:
         return {"loss_actor": la.detach(), "loss_qvalue": lq.detach(), "loss_alpha": lalpha.detach()}
 
     def update(self, rows: torch.Tensor) -> None:
+        """G updates, rows (G, B, width), with denormals flushed as the fused path's (flat.flush_denormals:
+        the same parameters, without x86's slow arithmetic on the Adam moments that decay there)."""
         td = self.batch_td(rows, self.obs_dim, self.act_dim)
-        for i in range(rows.shape[0]):
-            self.last_losses = self.update_one(td[i])
+        with flush_denormals():
+            for i in range(rows.shape[0]):
+                self.last_losses = self.update_one(td[i])
 
     # state -----------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
