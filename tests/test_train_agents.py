@@ -253,7 +253,7 @@ def test_g_updates_match_torchrl_loop(algo: str) -> None:
         if algo == "sac":  # per update: next-state draws, then the actor's
             draws = [torch.empty(B, ACT).normal_() for _ in range(2 * G)]
             given.append(torch.stack([torch.stack(draws[0::2]), torch.stack(draws[1::2])]))
-        torch.manual_seed(21 + k)
+        ref.loss_rng_state = torch.manual_seed(21 + k).get_state()  # the draws its updates take
         ref.update(rows[k])
     learner.update(torch.stack(rows), draws=torch.stack(given) if given else None)  # DDPG draws nothing
     tol = {"rtol": 1e-4, "atol": 2e-6}
@@ -352,7 +352,6 @@ def test_torchrl_updates_flush_denormal_moments_and_leave_parameters_unchanged(a
     for _ in range(2):
         torch.manual_seed(6)
         agent = make_agent(_cfg(algo, "torchrl"), OBS, ACT)
-        torch.manual_seed(7)  # TorchRL's losses draw from the global generator
         agent.update(_rows(10))
         for opt in (agent.actor_opt, agent.critic_opt):
             for state in opt.state.values():
@@ -362,7 +361,7 @@ def test_torchrl_updates_flush_denormal_moments_and_leave_parameters_unchanged(a
         agents.append(agent)
     a, b = agents
     rows = _rows(11)
-    torch.manual_seed(8)
+    a.loss_rng_state = torch.manual_seed(8).get_state()  # the draws of TorchRL's losses: the same in both
     a.update(rows)  # flushed
     torch.manual_seed(8)
     td = TorchRLAgent.batch_td(rows, OBS, ACT)
@@ -373,6 +372,34 @@ def test_torchrl_updates_flush_denormal_moments_and_leave_parameters_unchanged(a
         assert torch.equal(pa, pb)
     moments = [torch.cat([o.state[p]["exp_avg"].view(-1) for p in o.state]) for o in (a.critic_opt, b.critic_opt)]
     assert not torch.equal(*moments), "the flush did not happen"
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_a_torchrl_agents_draws_are_its_own_whatever_else_draws(algo: str) -> None:
+    """TorchRL's losses draw from torch's global generator; each agent keeps its own state of it,
+    so other draws between its updates (another seed's, in a lockstep group) change nothing."""
+    def agent() -> TorchRLAgent:
+        torch.manual_seed(6)
+        return make_agent(_cfg(algo, "torchrl"), OBS, ACT)
+
+    def params(ag: TorchRLAgent) -> torch.Tensor:
+        return torch.cat([v.reshape(-1) for v in ag.loss.state_dict().values()])
+
+    quiet, busy = agent(), agent()
+    r0, r1 = _rows(10), _rows(11)
+    quiet.update(r0)
+    quiet.update(r1)
+    busy.update(r0)
+    torch.randn(1000)  # someone else's draws
+    outer = torch.get_rng_state()
+    busy.update(r1)
+    assert torch.equal(torch.get_rng_state(), outer)  # the updates leave the process's generator alone
+    assert torch.equal(params(quiet), params(busy))
+    resumed = make_agent(_cfg(algo, "torchrl"), OBS, ACT)
+    resumed.load_state_dict(quiet.state_dict())
+    quiet.update(r0)
+    resumed.update(r0)
+    assert torch.equal(params(quiet), params(resumed))
 
 
 def test_flat_adam_is_torch_adam_fused_bit_for_bit() -> None:

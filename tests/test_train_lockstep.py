@@ -114,6 +114,22 @@ def test_a_seed_in_a_group_trains_as_it_does_alone(tmp_path: Path, algo: str, ex
         assert noise_gap > 0.01
 
 
+def test_a_torchrl_seed_in_a_group_trains_as_it_does_alone(tmp_path: Path) -> None:
+    """The TorchRL path (the lab profile's) updates each seed of a group on its own, with the lone
+    run's kernels and shapes, and on its own state of torch's global generator (TorchRLAgent): so
+    its seed is the lone run's. When the seeds shared the generator it was 4 % apart here."""
+    alone = tmp_path / "alone"
+    assert train(Trainer(lane_cfg(11, impl="torchrl"), alone, progress=False)) == 0
+    group = [Trainer(lane_cfg(s, impl="torchrl"), tmp_path / f"seed{s}", progress=False) for s in (10, 11)]
+    assert run_seeds(group, progress=False) == 0
+    pa, pb = (ckpt.load(run, {})[0] for run in (alone, tmp_path / "seed11"))
+    assert torch.equal(pa["agent"]["loss_rng_state"], pb["agent"]["loss_rng_state"])  # as many draws
+    assert torch.equal(pa["buffer"]["generator"], pb["buffer"]["generator"])
+    flat_a, flat_b = (torch.cat([v.reshape(-1) for v in p["agent"]["loss"].values()]) for p in (pa, pb))
+    assert _rel(flat_a, flat_b) < 1e-6
+    assert rows_without_wall(alone / "train.csv") == rows_without_wall(tmp_path / "seed11" / "train.csv")
+
+
 class Killed(BaseException):
     """Stands in for SIGKILL: nothing in the loop catches it."""
 

@@ -9,6 +9,7 @@ from the same weights.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -90,6 +91,10 @@ class TorchRLAgent:
         self.n_updates = 0
         self.timer = Timer()
         self.last_losses: dict[str, torch.Tensor] = {}
+        # TorchRL's losses draw from torch's global generator (TD3's target-policy noise, SAC's
+        # samples), which a process shares: each agent keeps its own state of it, swapped in around
+        # its updates, so that a seed's draws are its own beside other seeds (a lockstep group)
+        self.loss_rng_state = torch.get_rng_state()
 
     def _make_loss(self, spec: Bounded):
         c = self.cfg
@@ -267,12 +272,15 @@ class TorchRLAgent:
         return {"loss_actor": la.detach(), "loss_qvalue": lq.detach(), "loss_alpha": lalpha.detach()}
 
     def update(self, rows: torch.Tensor) -> None:
-        """G updates, rows (G, B, width), with denormals flushed as the fused path's (flat.flush_denormals:
-        the same parameters, without x86's slow arithmetic on the Adam moments that decay there)."""
+        """G updates, rows (G, B, width), on the agent's own state of torch's global generator, with
+        denormals flushed as the fused path's (flat.flush_denormals: the same parameters, without
+        x86's slow arithmetic on the Adam moments that decay there)."""
         td = self.batch_td(rows, self.obs_dim, self.act_dim)
-        with flush_denormals():
+        with torch.random.fork_rng(devices=[]), flush_denormals():
+            torch.set_rng_state(self.loss_rng_state)
             for i in range(rows.shape[0]):
                 self.last_losses = self.update_one(td[i])
+            self.loss_rng_state = torch.get_rng_state()
 
     # state -----------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -280,11 +288,15 @@ class TorchRLAgent:
             "algo": self.algo,
             "impl": "torchrl",
             "loss": {k: v.clone() for k, v in self.loss.state_dict().items()},
-            "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
-            "alpha_opt": None if self.alpha_opt is None else self.alpha_opt.state_dict(),
+            # copies: torch's optimiser state_dict holds the live moment and step tensors, and
+            # Optimizer.load_state_dict keeps them, so an agent loaded from another in the same process
+            # would step the other's (its steps counted twice)
+            "actor_opt": copy.deepcopy(self.actor_opt.state_dict()),
+            "critic_opt": copy.deepcopy(self.critic_opt.state_dict()),
+            "alpha_opt": None if self.alpha_opt is None else copy.deepcopy(self.alpha_opt.state_dict()),
             "n_updates": self.n_updates,
             "generator": self.gen.get_state(),
+            "loss_rng_state": self.loss_rng_state.clone(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -298,6 +310,8 @@ class TorchRLAgent:
             self.alpha_opt.load_state_dict(state["alpha_opt"])
         self.n_updates = int(state["n_updates"])
         self.gen.set_state(state["generator"])
+        # checkpoints from before agents kept their own: the run's global generator, restored before this
+        self.loss_rng_state = state.get("loss_rng_state", torch.get_rng_state()).clone()
 
     def policy_fingerprint(self) -> torch.Tensor:
         return torch.cat([p.detach().reshape(-1).clone() for p in self.loss.actor_network_params.values(True, True)])

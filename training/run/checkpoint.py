@@ -143,9 +143,9 @@ def run_payload(run: Any) -> dict[str, Any]:
 def restore_run(run: Any, payload: dict[str, Any]) -> None:
     """Put a run back where `payload` (run_payload's) left it; rows its logs hold beyond it belong to
     episodes that are run again, so they are dropped."""
+    torch.set_rng_state(payload["rng"]["torch"])  # first: an older TorchRL agent's checkpoint takes its draws from it
     run.agent.load_state_dict(payload["agent"])
     run.buffer.load_state_dict(payload["buffer"])
-    torch.set_rng_state(payload["rng"]["torch"])
     run.counters = type(run.counters)(**payload["counters"])
     if payload.get("best_policy") is not None:  # checkpoints from before it was kept have none
         run.best.load_state_dict(payload["best_policy"])
