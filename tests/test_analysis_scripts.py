@@ -177,3 +177,17 @@ def test_variants_report_reads_learning_milestones_and_compares_at_the_common_ho
     assert "env steps/s" not in lines[2]  # no speed file, no speed columns
     with pytest.raises(FileNotFoundError, match="td3-90-seed12"):
         _script("variants_report").build_report({"done": tmp_path / "done"})
+
+
+def test_critic_check_reads_summarys_figures_from_the_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    run = tmp_path / "lab"
+    cfg = TrainConfig.from_dict(dict(algo="td3", profile="lab", hidden_sizes=[32, 32], total_steps=120,
+                                     exploration_steps=60, max_episode_steps=20, eval_every_episodes=3,
+                                     checkpoint_every_episodes=2, final_test_steps=20, batch_size=16))
+    assert train(Trainer(cfg, run, progress=False)) == 0
+    script = _script("critic_check")
+    got = script.critic_of_run(run)
+    assert got["steps"] == 120
+    assert got["critic"] == json.loads((run / "summary.json").read_text())["critic"]
+    assert script.main([str(tmp_path / "nothing")]) == 2
+    assert "no config.json" in capsys.readouterr().err
