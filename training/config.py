@@ -136,7 +136,8 @@ SOURCES: dict[str, str] = {
     "exploration_steps": "paper",
     "total_steps": "paper (training steps)",
     "eval_every_episodes": "paper: 1 evaluation episode of 50 steps every 10 training episodes",
-    "final_test_steps": "paper: final test of 1000 steps with the last policy",
+    "final_test_steps": "this project's final test: 1000 // 50 = 20 episodes of up to 50 steps with the last "
+                        "policy, deterministic; the paper's final test is a different protocol (--protocol paper)",
     "task_def": "the paper's lab's code, UoA-CARES/gripper_gym b379990 (lab: success within 10 deg, +10 added, "
                 "5 s steps); strict / strict-goal-first: this project's earlier definitions (twin/task_def.py; "
                 "config.json's task_definition has every value)",
