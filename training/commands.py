@@ -186,7 +186,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("evaluate", help="rerun the final test of a run's last (or best) policy on any backend")
     p.add_argument("run_dir", type=Path, help="a training run folder")
-    p.add_argument("--steps", type=_count(1), default=1000, help="test steps (default 1000 = 20 episodes of 50)")
+    p.add_argument("--steps", type=_count(1), default=1000,
+                   help="test steps (default 1000: 20 episodes of 50; with --protocol paper the step budget)")
     _add_backend_args(p, default=None)
     p.add_argument("--seed", type=_count(0), default=None, help="seed of the test episodes (default: the run's)")
     p.add_argument("--params", type=Path, default=None, metavar="FILE",
@@ -203,13 +204,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="render the test episodes headless (sim: the twin; a rig: the twin replaying its poll log)")
     p.add_argument("--video-seconds", type=float, default=120.0, metavar="S", help="length of the video (default 120)")
     p.add_argument("--protocol", choices=TEST_PROTOCOLS, default="deterministic",
-                   help="deterministic: this project's final test (default); paper-acting: acting as the paper's own code "
-                        "acted in its final evaluation (TD3 with decaying action noise 0.1, SAC sampling, DDPG "
-                        "deterministic)")
-    p.add_argument("--policy", choices=TEST_POLICIES, default="last",
-                   help="last: the run's last policy (default, as its final test); best: the actor kept where a "
-                        "training episode's running return beat every earlier one, as the paper's code kept its "
-                        "best_ model")
+                   help="deterministic: this project's final test (default); paper: the paper's own final test, "
+                        "the lab's evaluate_at_end (the best policy acting as the lab's code acted, episodes until "
+                        "1000 steps are used, success over the last <= 100 of them; every run writes it as "
+                        "paper_test.csv); paper-acting: this project's 20 episodes, acting as the lab's code acted "
+                        "(TD3 with decaying action noise 0.1, SAC sampling, DDPG deterministic)")
+    p.add_argument("--policy", choices=TEST_POLICIES, default=None,
+                   help="last: the run's last policy (the default, but for --protocol paper); best: the actor kept "
+                        "where a training episode's running return beat every earlier one, as the paper's code kept "
+                        "its best_ model (the default of --protocol paper)")
     p.set_defaults(handler=cmd_evaluate)
 
     p = subparsers.add_parser("benchmark", help="run the paper's grid (algorithms x tasks x seeds) and tabulate")

@@ -35,9 +35,11 @@ from twin.tasks import TASKS
 
 ALGOS = ("td3", "ddpg", "sac")
 IMPLS = ("fused", "torchrl")
-# How `gripper-twin evaluate` acts: this project's deterministic final test, or as the paper's own
-# code acted in its final test (training/run/evaluate.py)
-TEST_PROTOCOLS = ("deterministic", "paper-acting")
+# How `gripper-twin evaluate` tests (training/run/evaluate.py): this project's final test
+# (deterministic episodes), the paper's own final test (paper: its best policy, its acting, 1000 steps,
+# success over the last <= 100 episodes; training/run/paper_test.py), or this project's final test
+# with the paper's acting (paper-acting)
+TEST_PROTOCOLS = ("deterministic", "paper", "paper-acting")
 # Which of a run's policies `gripper-twin evaluate` tests: the last one, or the best one kept as the
 # paper's own code kept its `best_` model (training/run/best.py)
 TEST_POLICIES = ("last", "best")
@@ -138,6 +140,8 @@ SOURCES: dict[str, str] = {
     "eval_every_episodes": "paper: 1 evaluation episode of 50 steps every 10 training episodes",
     "final_test_steps": "this project's final test: 1000 // 50 = 20 episodes of up to 50 steps with the last "
                         "policy, deterministic; the paper's final test is a different protocol (--protocol paper)",
+    "paper_test_steps": "the paper's lab's code, gripper_gym b379990 evaluate_at_end: max_steps_evaluation = 1000 "
+                        "(training/run/paper_test.py)",
     "task_def": "the paper's lab's code, UoA-CARES/gripper_gym b379990 (lab: success within 10 deg, +10 added, "
                 "5 s steps); strict / strict-goal-first: this project's earlier definitions (twin/task_def.py; "
                 "config.json's task_definition has every value)",
@@ -259,6 +263,7 @@ class ScheduleConfig:
     eval_every_episodes: Count = 10
     eval_episodes: Amount = 1
     final_test_steps: Amount = 1_000
+    paper_test_steps: Amount = 1_000  # the paper's own final test (training/run/paper_test.py); 0: none
     checkpoint_every_episodes: Count = 5
     rolling_window_episodes: Count = 20
 

@@ -17,6 +17,9 @@ EVAL_COLUMNS = ("episode", "total_steps", "mean_reward", "return", "success", "l
 TEST_COLUMNS = ("test_episode", "return", "success", "length", "fault", "final_error_deg")
 # <test>_steps.csv beside each test's CSV: the valve after the reset (step 0) and after every step
 TEST_STEP_COLUMNS = ("test_episode", "step", "valve_deg", "goal_deg", "reward")
+# paper_test.csv, the paper's own final test (training/run/paper_test.py): the steps of the budget
+# each episode used, whether it reached the goal, and whether it was scored (complete, no fault)
+PAPER_TEST_COLUMNS = ("test_episode", "steps", "success", "complete", "fault", "return", "final_error_deg")
 
 
 NO_SPACE_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
@@ -103,6 +106,12 @@ class CsvLog:
     that rows written after the last checkpoint are not counted twice). A torn last line (the
     process died inside a write) is dropped on open.
     """
+
+    @classmethod
+    def fresh(cls, path: Path, columns: Sequence[str]) -> "CsvLog":
+        """A new log in place of any earlier file at `path` (a test written again)."""
+        Path(path).unlink(missing_ok=True)
+        return cls(path, columns)
 
     def __init__(self, path: Path, columns: Sequence[str]) -> None:
         self.path = Path(path)

@@ -21,8 +21,8 @@ from training.timing import Timer
 from twin.recording import PollRecorder, recording_meta
 from twin.units import angular_distance_deg
 
-KIND_TRAIN, KIND_EVAL, KIND_TEST = 0, 1, 2
-KIND_NAMES = ("train", "eval", "test")
+KIND_TRAIN, KIND_EVAL, KIND_TEST, KIND_PAPER_TEST = 0, 1, 2, 3
+KIND_NAMES = ("train", "eval", "test", "paper-test")
 
 
 class Policy(Protocol):
@@ -40,6 +40,7 @@ class EpisodeResult:
     length: int = 0
     success: bool = False
     fault: bool = False
+    ended: bool = False  # the env said done (success, or its own end), not the caller's step limit
     final_error_deg: float = float("nan")
     goal_deg: float = float("nan")
     # the valve angle at the reset and after each good step, and each step's reward (for rescoring a
@@ -119,11 +120,31 @@ def run_episode(env: Any, policy: Policy, run_seed: int, kind: int, index: int, 
             break
         res.add_step(nxt)
         if bool(nxt["done"]):
+            res.ended = True
             break
         td = nxt
     if recorder is not None:
         polls.save(env, recorder, kind, index)
     return res
+
+
+class TestStepLog:
+    """`<test>_steps.csv` beside a test's CSV: each episode's valve angle after the reset (step 0)
+    and after every step, with the goal and the step's reward (training/reports/rescore.py reads it)."""
+
+    def __init__(self, csv_path: Path) -> None:
+        self.log = CsvLog.fresh(csv_path.with_name(csv_path.stem + "_steps.csv"), TEST_STEP_COLUMNS)
+
+    def episode(self, k: int, res: EpisodeResult) -> None:
+        for step, valve in enumerate(res.valve_deg):
+            reward = f"{res.rewards[step - 1]:.6g}" if step else ""
+            self.log.append((k, step, f"{valve:.4f}", f"{res.goal_deg:.4f}", reward))
+
+    def __enter__(self) -> "TestStepLog":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.log.close()
 
 
 def run_test(env: Any, policy: Policy, run_seed: int, n_episodes: int, max_steps: int, csv_path: Path,
@@ -132,19 +153,13 @@ def run_test(env: Any, policy: Policy, run_seed: int, n_episodes: int, max_steps
     its per-step valve angles to `<csv_path stem>_steps.csv`; returns the summary of it."""
     if n_episodes == 0:
         return {"episodes": 0, "success_rate": None}
-    steps_path = csv_path.with_name(csv_path.stem + "_steps.csv")
-    for path in (csv_path, steps_path):
-        if path.exists():
-            path.unlink()
     results = []
-    with CsvLog(csv_path, TEST_COLUMNS) as out, CsvLog(steps_path, TEST_STEP_COLUMNS) as per_step:
+    with CsvLog.fresh(csv_path, TEST_COLUMNS) as out, TestStepLog(csv_path) as per_step:
         for k in range(n_episodes):
             res = run_episode(env, policy, run_seed, KIND_TEST, k, max_steps, timer=timer, polls=polls)
             results.append(res)
             out.append((k, f"{res.ret:.6g}", int(res.success), res.length, int(res.fault), f"{res.final_error_deg:.3f}"))
-            for step, valve in enumerate(res.valve_deg):  # step 0: the reading after the reset
-                reward = f"{res.rewards[step - 1]:.6g}" if step else ""
-                per_step.append((k, step, f"{valve:.4f}", f"{res.goal_deg:.4f}", reward))
+            per_step.episode(k, res)
     valid = [r for r in results if not r.fault]
     rate = sum(r.success for r in valid) / len(valid) if valid else None
     return {

@@ -1,5 +1,9 @@
 """`gripper-twin evaluate RUN_DIR`: the final test (deterministic last policy) again, on any backend.
 
+`--protocol paper` is the paper's own final test instead (training/run/paper_test.py: the lab's
+`evaluate_at_end`, the best policy acting as the lab's code acted, 1000 steps, success over the
+last <= 100 episodes), the one every run also writes as paper_test.csv.
+
 `--protocol paper-acting` tests the same policy acting the way the paper's own code acted in its
 final 1000-step evaluation (UoA-CARES/gripper_gym, `GripperTrainer.evaluate_at_end`, September
 2023, with UoA-CARES/cares_reinforcement_learning of that month; docs/sources.md, "The paper's
@@ -15,7 +19,6 @@ the same way (training/run/best.py; runs trained before it was kept have none).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,56 +29,25 @@ from training.io import atomic_write_text
 from training.run.env_factory import default_env_factory
 from training.run.episodes import KIND_TEST, PollLogs, run_test
 from training.run.loop import load_agent_from_run
+from training.run.paper_test import (  # noqa: F401 - PaperActingNoise: evaluate's name for it too
+    PAPER_TEST_POLICY, PaperActingNoise, PaperActingPolicy, run_paper_test,
+)
 from training.run.run_lock import RunLock
 from twin.recording import PollRecorder, VideoWriter, render_recording
 from twin.servo_io import AfterWait
-
-
-@dataclass(frozen=True)
-class PaperActingNoise:
-    """TD3's action noise in the paper's code, final evaluation included: before each action the
-    scale becomes max(min_noise, scale * noise_decay), starting from noise_scale (so the first
-    action already has 0.1 * 0.9999). The values are the lab's example learning configuration
-    (gripper_gym `scripts/config_examples/learning_config_example.json`); the paper prints none."""
-
-    noise_scale: float = 0.1
-    noise_decay: float = 0.9999
-    min_noise: float = 0.01
-
-
-class PaperActingPolicy:
-    """Acts as the paper's code acted in its final evaluation (see the module docstring): TD3 the
-    deterministic action plus N(0, sigma_t) noise, clipped to [-1, 1], sigma_t decaying over the
-    whole test and not reset between episodes; SAC a sample of its policy; DDPG its deterministic
-    action. Seeded, so a rerun repeats."""
-
-    def __init__(self, agent: Any, algo: str, seed: int, noise: PaperActingNoise = PaperActingNoise()) -> None:
-        self.agent, self.algo, self.noise = agent, algo, noise
-        self.sigma = noise.noise_scale
-        self.gen = torch.Generator().manual_seed(int(seed))
-        if algo == "sac":
-            agent.gen.manual_seed(int(seed))  # SAC's samples come from its own generator
-
-    def act(self, obs: torch.Tensor, explore: bool = False) -> torch.Tensor:
-        if self.algo == "sac":
-            return self.agent.act(obs, explore=True)
-        a = self.agent.act(obs, explore=False)
-        if self.algo != "td3":
-            return a
-        # step by step, as the paper's code did (TrainConfig.exploration_noise_at is the closed form
-        # training needs for resume; the two differ in the last bits)
-        self.sigma = max(self.noise.min_noise, self.sigma * self.noise.noise_decay)
-        return (a + self.sigma * torch.randn(a.shape, generator=self.gen)).clamp_(-1.0, 1.0)
 
 
 def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, seed: int | None = None,
                  backend_options: dict[str, Any] | None = None,
                  params: dict[str, Any] | None = None, label: str | None = None,
                  video: Path | None = None, video_s: float = 120.0, log_polls: bool = False,
-                 protocol: str = "deterministic", policy: str = "last", task_def: str | None = None,
+                 protocol: str = "deterministic", policy: str | None = None, task_def: str | None = None,
                  allow_older_checkpoint: bool = False) -> dict[str, Any]:
     """Run `steps // max_episode_steps` test episodes with the run's newest checkpointed policy
-    (`policy` "last"), or with the best policy that checkpoint kept ("best").
+    (`policy` "last", the default but for the paper protocol), or with the best policy that
+    checkpoint kept ("best", the paper protocol's default); the paper protocol plays episodes until
+    `steps` steps are used (training/run/paper_test.py). A run without a checkpoint is tested from
+    its policy.pt (training/run/policy_file.py).
 
     In sim with the run's own seed this reproduces the run's final test episode for episode.
     Writes evaluate-<backend>[-<label>].csv and .json into the run folder and returns the summary
@@ -92,6 +64,8 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
         raise ValueError(f"--steps must be >= 1, got {steps}")
     if protocol not in TEST_PROTOCOLS:
         raise ValueError(f"unknown test protocol {protocol!r}: use one of {', '.join(TEST_PROTOCOLS)}")
+    if policy is None:
+        policy = PAPER_TEST_POLICY if protocol == "paper" else "last"
     if policy not in TEST_POLICIES:
         raise ValueError(f"unknown policy {policy!r}: use one of {', '.join(TEST_POLICIES)}")
     if not (run_dir / "config.json").is_file():
@@ -137,7 +111,10 @@ def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
     name = f"evaluate-{eval_cfg.backend}" + (f"-{label}" if label else "")
     name += f"-{eval_cfg.task_def}" if "task_def" in changes else ""
     name += f"-{protocol}" if protocol != "deterministic" else ""
-    name += "-best" if policy == "best" else ""
+    if protocol == "paper":  # the paper's test is of the best policy; say so only when it is not
+        name += "-last" if policy != PAPER_TEST_POLICY else ""
+    else:
+        name += "-best" if policy == "best" else ""
     polls = PollLogs(run_dir / "polls" / name, eval_cfg.backend, eval_cfg.params) if log_polls else None
     recorder = frames = None
     if video is not None:
@@ -148,8 +125,12 @@ def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
         else:
             recorder = PollRecorder().attach(backend)
     try:
-        result = run_test(env, acting, eval_cfg.seed, n, eval_cfg.max_episode_steps, run_dir / f"{name}.csv",
-                          polls=polls)
+        if protocol == "paper":
+            result = run_paper_test(env, acting, eval_cfg.seed, run_dir / f"{name}.csv", steps,
+                                    eval_cfg.max_episode_steps, polls=polls)
+        else:
+            result = run_test(env, acting, eval_cfg.seed, n, eval_cfg.max_episode_steps, run_dir / f"{name}.csv",
+                              polls=polls)
     finally:
         if frames is not None:
             backend.remove_io_wrapper(film)

@@ -5,7 +5,9 @@ several in lockstep, is training.run.lockstep's (act, step, store, G updates per
 1000 random exploration steps; the env beside the updates where that computes the same). Every
 10 training episodes one 50-step evaluation episode with the frozen deterministic policy
 (`evaluate_now`); a checkpoint every few episodes and at the end; a final test of 1000 steps
-(20 episodes) with the last policy (`final_test`). The real rig steps in this process, one thing
+(20 episodes) with the last policy (`final_test`), and the paper's own final test, 1000 steps of the
+best policy acting as the lab's code acted (`paper_test`, training/run/paper_test.py); the actors
+of both in `policy.pt` (training/run/policy_file.py). The real rig steps in this process, one thing
 after the other, since its steps can fault and a faulted step is followed by no updates.
 
 Reproducibility: every episode starts with `env.set_seed(seed for (run seed, kind, index))`; in
@@ -52,6 +54,8 @@ from training.run.episodes import (  # noqa: F401 - EpisodeResult, episode_seed:
 from training.run.run_lock import RunLock
 from training.run.summary import git_commit, run_summary
 from training.run.env_factory import default_env_factory
+from training.run.paper_test import PAPER_TEST_POLICY, PaperActingPolicy, policy_swapped, run_paper_test
+from training.run.policy_file import read_policy_file, write_policy_file
 from training.timing import Timer
 from twin.backend import RigUnavailableError, load_backend_class
 from twin.machine import available_cores
@@ -102,6 +106,10 @@ class RunPaths:
         return self.root / "final_test.csv"
 
     @property
+    def paper_test_csv(self) -> Path:
+        return self.root / "paper_test.csv"
+
+    @property
     def summary(self) -> Path:
         return self.root / "summary.json"
 
@@ -131,6 +139,7 @@ class Trainer:
         self.recent: deque[tuple[float, bool]] = deque(maxlen=self.cfg.rolling_window_episodes)
         self.env: Any = None
         self.final: dict[str, Any] | None = None
+        self.paper: dict[str, Any] | None = None  # the paper's final test (paper_test)
         self._episode_steps_in_flight: int | None = None  # total steps when the training episode began
         self.overlap = False  # env steps beside the updates (set in _build, see _make_env)
         self.update_threads = self.cfg.num_threads
@@ -278,6 +287,21 @@ class Trainer:
         return run_test(self.env, self.agent, cfg.seed, n, cfg.max_episode_steps, self.paths.test_csv,
                         timer=self.timer, polls=self.polls)
 
+    def paper_test(self) -> dict[str, Any] | None:
+        """The paper's own final test (training/run/paper_test.py) of the best policy; the agent is
+        the last one again afterwards, its generator as it was."""
+        cfg = self.cfg
+        if not cfg.paper_test_steps:
+            return None
+        if self.best.policy is None:
+            return {"success": None, "episodes": 0, "steps": cfg.paper_test_steps, "policy": PAPER_TEST_POLICY,
+                    "protocol": "paper", "note": "no best policy: no training step has run"}
+        with policy_swapped(self.agent, self.best.policy):
+            acting = PaperActingPolicy(self.agent, cfg.algo, cfg.seed)
+            result = run_paper_test(self.env, acting, cfg.seed, self.paths.paper_test_csv, cfg.paper_test_steps,
+                                    cfg.max_episode_steps, timer=self.timer, polls=self.polls)
+        return {**result, "policy": PAPER_TEST_POLICY, "best_policy": self.best.summary()}
+
     # --- the run ------------------------------------------------------------------------------
     def start(self, lane_env: Any = None, group_seeds: list[int] | None = None) -> bool:
         """Resume checks and set-up; False (and closed) when the run has finished already. A seed of
@@ -304,9 +328,11 @@ class Trainer:
         steps_done, updates_done = c.total_steps - steps0, self.agent.n_updates - updates0
         try:
             self.final = self.final_test()
+            self.paper = self.paper_test()
         except RigUnavailableError as exc:
             return self.stop_for_rig(exc)
         c.wall_s = time.perf_counter() - wall0
+        write_policy_file(self.paths.root, self.cfg, self.agent, self.best, c.total_steps, self.obs_dim, self.act_dim)
         self._write_summary(train_wall_s, steps_done, updates_done)
         plot_run(self.paths.root)
         self.close()
@@ -348,13 +374,24 @@ class Trainer:
 
 def load_agent_from_run(run_dir: Path, newest_only: bool = False) -> tuple[TrainConfig, Agent, dict[str, Any]]:
     """The config and the agent of the newest good checkpoint of a run (for `evaluate`; `newest_only`:
-    checkpoint.pt or an error, never an older one). The payload's "loaded_from" names the file."""
+    checkpoint.pt or an error, never an older one), or, where the run keeps no checkpoint (a
+    committed results run), of its policy.pt: the last and best actors, all a test needs. The
+    payload's "loaded_from" names the file."""
     run_dir = Path(run_dir)
     paths = RunPaths(run_dir)
     if not paths.config.exists():
         raise FileNotFoundError(f"{run_dir} is not a training run (no config.json)")
     cfg = TrainConfig.read(paths.config).resolved()
-    payload, path = ckpt.load(run_dir, identity_of(cfg), newest_only=newest_only)
+    try:
+        payload, path = ckpt.load(run_dir, identity_of(cfg), newest_only=newest_only)
+    except FileNotFoundError:
+        policies = read_policy_file(run_dir, identity_of(cfg))
+        if policies is None:
+            raise FileNotFoundError(f"{run_dir} has neither a checkpoint nor a policy.pt: nothing to test") from None
+        torch.manual_seed(cfg.seed)
+        agent = make_agent(cfg, policies["obs_dim"], policies["act_dim"])
+        agent.load_policy(policies["last"])
+        return cfg, agent, {**policies, "loaded_from": "policy.pt"}
     payload["loaded_from"] = path.name
     return cfg, payload_agent(cfg, payload), payload
 

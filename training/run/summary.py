@@ -41,6 +41,7 @@ def run_summary(tr: Trainer, train_wall_s: float, steps: int, updates: int) -> d
         "algo": cfg.algo, "task": cfg.task, "backend": cfg.backend, "seed": cfg.seed, "impl": cfg.impl,
         "final_success_rate": tr.final["success_rate"] if tr.final else None,
         "final_test": tr.final,
+        "paper_test": tr.paper,  # the paper's own final test (training/run/paper_test.py)
         "paper_real_rig_success_rate": paper_success(cfg.algo, cfg.task),
         "total_steps": c.total_steps, "episodes": c.episodes, "evaluations": c.evals,
         "fault_episodes": c.fault_episodes, "gradient_updates": tr.agent.n_updates,
