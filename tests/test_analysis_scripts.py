@@ -29,7 +29,7 @@ def _script(name: str):
 def test_noisy_test_at_sigma_zero_is_the_final_test(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     run = tmp_path / "run"
     cfg = TrainConfig(algo="td3", total_steps=150, exploration_steps=100, hidden_sizes=(32, 32),
-                      eval_every_episodes=10, checkpoint_every_episodes=1, final_test_steps=150)
+                      eval_every_episodes=10, checkpoint_every_episodes=1, final_test_steps=150, paper_test_steps=150)
     assert train(Trainer(cfg, run, progress=False)) == 0
     final = read_csv(run / "final_test.csv")
     noisy = _script("noisy_test").noisy_test(run, [0.0, 0.5], episodes=len(final))
@@ -183,7 +183,7 @@ def test_critic_check_reads_summarys_figures_from_the_checkpoint(tmp_path: Path,
     run = tmp_path / "lab"
     cfg = TrainConfig.from_dict(dict(algo="td3", profile="lab", hidden_sizes=[32, 32], total_steps=120,
                                      exploration_steps=60, max_episode_steps=20, eval_every_episodes=3,
-                                     checkpoint_every_episodes=2, final_test_steps=20, batch_size=16))
+                                     checkpoint_every_episodes=2, final_test_steps=20, paper_test_steps=20, batch_size=16))
     assert train(Trainer(cfg, run, progress=False)) == 0
     script = _script("critic_check")
     got = script.critic_of_run(run)

@@ -65,7 +65,7 @@ def _records(rewards: list[float], lengths: list[int]) -> tuple[float, int, int]
 
 
 def test_a_run_keeps_the_actor_of_its_best_running_return(tmp_path: Path) -> None:
-    cfg = small_cfg(final_test_steps=0)
+    cfg = small_cfg(final_test_steps=0, paper_test_steps=0)
     assert train(Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory())) == 0
     payload, _ = ckpt.load(tmp_path / "run", {})
     best = payload["best_policy"]
@@ -114,7 +114,7 @@ def test_a_lane_of_a_stack_keeps_its_actor_from_the_stack() -> None:
 def test_evaluate_tests_the_best_policy_and_says_when_a_run_has_none(tmp_path: Path,
                                                                      capsys: pytest.CaptureFixture) -> None:
     run = tmp_path / "run"
-    cfg = TrainConfig(algo="td3", total_steps=120, exploration_steps=60, final_test_steps=50,
+    cfg = TrainConfig(algo="td3", total_steps=120, exploration_steps=60, final_test_steps=50, paper_test_steps=50,
                       hidden_sizes=(32, 32), checkpoint_every_episodes=1, seed=5)
     assert train(Trainer(cfg, run, progress=False)) == 0
     best = ckpt.load(run, {})[0]["best_policy"]

@@ -205,7 +205,7 @@ def _small_cfg(**kw):
     from training.config import TrainConfig
 
     base = dict(algo="td3", task="90", total_steps=60, exploration_steps=30, hidden_sizes=(32, 32),
-                max_episode_steps=10, eval_every_episodes=100, checkpoint_every_episodes=2, final_test_steps=10,
+                max_episode_steps=10, eval_every_episodes=100, checkpoint_every_episodes=2, final_test_steps=10, paper_test_steps=10,
                 batch_size=16, updates_per_step=1, task_def="strict")
     base.update(kw)
     return TrainConfig(**base)
@@ -242,7 +242,7 @@ def test_the_cli_trains_each_option_on_the_twin(tmp_path, control, observe):
             str(tmp_path / "run"), "--no-progress", "--config", str(tmp_path / "c.toml")]
     if observe:
         args += ["--observe", ",".join(observe)]
-    (tmp_path / "c.toml").write_text("exploration_steps = 20\nhidden_sizes = [32, 32]\nfinal_test_steps = 10\n"
+    (tmp_path / "c.toml").write_text("exploration_steps = 20\nhidden_sizes = [32, 32]\nfinal_test_steps = 10\npaper_test_steps = 10\n"
                                      "batch_size = 16\nmax_episode_steps = 10\n")
     assert main(args) == 0
     config = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
@@ -363,7 +363,7 @@ def test_the_velocity_period_is_a_recorded_setting_and_each_step_runs_it(tmp_pat
     assert covered[0.5] - covered[0.25] == pytest.approx(0.25, abs=0.02)
     assert 0.25 <= covered[0.25] < 0.35
 
-    (tmp_path / "c.toml").write_text("exploration_steps = 20\nhidden_sizes = [32, 32]\nfinal_test_steps = 10\n"
+    (tmp_path / "c.toml").write_text("exploration_steps = 20\nhidden_sizes = [32, 32]\nfinal_test_steps = 10\npaper_test_steps = 10\n"
                                      "batch_size = 16\nmax_episode_steps = 10\n")
     args = ["train", "--algo", "td3", "--task", "90", "--steps", "20", "--control", "velocity", "--no-progress",
             "--config", str(tmp_path / "c.toml"), "--run-dir", str(tmp_path / "run")]

@@ -12,7 +12,7 @@ import training.io as tio
 from training.cli import main
 from training.run import checkpoint as ckpt
 
-SMALL = ("exploration_steps = 20\nmax_episode_steps = 10\nfinal_test_steps = 10\nhidden_sizes = [8, 8]\n"
+SMALL = ("exploration_steps = 20\nmax_episode_steps = 10\nfinal_test_steps = 10\npaper_test_steps = 10\nhidden_sizes = [8, 8]\n"
          "checkpoint_every_episodes = 1\neval_every_episodes = 100\noverlap_env = false\n")
 
 

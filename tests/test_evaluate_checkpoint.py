@@ -14,7 +14,7 @@ from training.run import checkpoint as ckpt
 def test_a_truncated_checkpoint_stops_evaluate_unless_an_older_one_is_allowed(tmp_path: Path,
                                                                              capsys: pytest.CaptureFixture) -> None:
     cfg = tmp_path / "small.toml"
-    cfg.write_text("exploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 6\nhidden_sizes = [8, 8]\n"
+    cfg.write_text("exploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 6\npaper_test_steps = 6\nhidden_sizes = [8, 8]\n"
                    "checkpoint_every_episodes = 1\neval_every_episodes = 100\noverlap_env = false\n")
     run = tmp_path / "run"
     assert main(["train", "--steps", "18", "--config", str(cfg), "--run-dir", str(run), "--no-progress"]) == 0

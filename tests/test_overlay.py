@@ -139,7 +139,7 @@ def test_make_env_train_and_the_virtual_rig_take_an_overlay(tmp_path, capsys):
     overlay = tmp_path / "rig.toml"
     overlay.write_text(ParamOverlay.load(table).to_toml())
     cfg = tmp_path / "small.toml"
-    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 0\n"
+    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 0\npaper_test_steps = 0\n"
                    "hidden_sizes = [8, 8]\noverlap_env = false\n")
     code = main(["train", "--params", str(overlay), "--config", str(cfg), "--run-dir", str(tmp_path / "run"),
                  "--no-progress"])

@@ -60,7 +60,7 @@ def test_sac_samples_its_policy_and_ddpg_acts_deterministically() -> None:
 
 def _tiny_run(tmp_path: Path, algo: str) -> Path:
     cfg = tmp_path / f"{algo}.toml"
-    cfg.write_text("total_steps = 30\nexploration_steps = 10\nmax_episode_steps = 6\nfinal_test_steps = 12\n"
+    cfg.write_text("total_steps = 30\nexploration_steps = 10\nmax_episode_steps = 6\nfinal_test_steps = 12\npaper_test_steps = 12\n"
                    "hidden_sizes = [8, 8]\neval_every_episodes = 100\noverlap_env = false\n")
     run = tmp_path / algo
     assert main(["train", "--algo", algo, "--config", str(cfg), "--run-dir", str(run), "--no-progress"]) == 0

@@ -101,7 +101,7 @@ def test_train_with_randomize_records_its_ranges_and_the_rig_refuses_it(tmp_path
     with pytest.raises(ValueError, match="train on the sim backend with --randomize"):
         twin.make_env("90", backend="real", port="/dev/null", randomize="default")
     cfg = tmp_path / "small.toml"
-    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 0\n"
+    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 0\npaper_test_steps = 0\n"
                    "hidden_sizes = [8, 8]\n")
     code = main(["train", "--randomize", "default", "--config", str(cfg), "--run-dir", str(tmp_path / "run"),
                  "--no-progress"])

@@ -88,7 +88,7 @@ def test_grid_on_a_two_node_ray_cluster_survives_a_killed_worker(tmp_path: Path,
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
     cluster.add_node(num_cpus=1)
     settings = tmp_path / "small.toml"
-    settings.write_text("exploration_steps = 50\nfinal_test_steps = 50\nhidden_sizes = [32, 32]\n"
+    settings.write_text("exploration_steps = 50\nfinal_test_steps = 50\npaper_test_steps = 50\nhidden_sizes = [32, 32]\n"
                         "checkpoint_every_episodes = 1\neval_every_episodes = 4\n")
     steps = 1000  # 20 episodes: long enough to be killed mid-run
     spec = GridSpec.parse("td3", "90", "1,2,3", steps=steps, config=settings, seeds_per_job=2)

@@ -127,7 +127,7 @@ def test_evaluate_renders_a_video_in_sim_and_of_a_rig_through_its_poll_log(tmp_p
     from training.cli import main
 
     cfg = tmp_path / "small.toml"
-    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 0\n"
+    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 0\npaper_test_steps = 0\n"
                    "hidden_sizes = [8, 8]\noverlap_env = false\n")
     assert main(["train", "--config", str(cfg), "--run-dir", str(tmp_path / "run"), "--no-progress"]) == 0
     sim_video = tmp_path / "sim.mp4"
@@ -147,7 +147,7 @@ def test_log_polls_writes_every_episodes_poll_log_for_calibrate(tmp_path):
     from training.cli import main
 
     cfg = tmp_path / "small.toml"
-    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 6\n"
+    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 6\npaper_test_steps = 6\n"
                    "hidden_sizes = [8, 8]\neval_every_episodes = 100\n")
     assert main(["train", "--log-polls", "--config", str(cfg), "--run-dir", str(tmp_path / "run"), "--no-progress"]) == 0
     logs = sorted(p.name for p in (tmp_path / "run" / "polls").iterdir())
@@ -163,7 +163,7 @@ def test_log_polls_with_randomisation_records_the_episodes_own_twin(tmp_path):
     from training.cli import main
 
     cfg = tmp_path / "small.toml"
-    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 0\n"
+    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 0\npaper_test_steps = 0\n"
                    "hidden_sizes = [8, 8]\neval_every_episodes = 100\n")
     assert main(["train", "--log-polls", "--randomize", "default", "--config", str(cfg),
                  "--run-dir", str(tmp_path / "run"), "--no-progress"]) == 0

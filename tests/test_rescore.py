@@ -68,7 +68,7 @@ def test_evaluate_under_another_definition_names_it_and_rescores_back(tmp_path: 
     from training.cli import main
 
     cfg = tmp_path / "small.toml"
-    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 12\n"
+    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 12\npaper_test_steps = 12\n"
                    "hidden_sizes = [8, 8]\noverlap_env = false\n")
     run = tmp_path / "run"
     assert main(["train", "--config", str(cfg), "--run-dir", str(run), "--no-progress"]) == 0

@@ -27,7 +27,7 @@ def test_evaluate_refuses_a_folder_a_training_holds(tmp_path: Path, capsys: pyte
     from training.cli import main
 
     cfg = tmp_path / "small.toml"
-    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 6\n"
+    cfg.write_text("total_steps = 12\nexploration_steps = 12\nmax_episode_steps = 6\nfinal_test_steps = 6\npaper_test_steps = 6\n"
                    "hidden_sizes = [8, 8]\noverlap_env = false\n")
     run = tmp_path / "run"
     assert main(["train", "--config", str(cfg), "--run-dir", str(run), "--no-progress"]) == 0
@@ -42,7 +42,7 @@ def test_evaluate_refuses_a_folder_a_training_holds(tmp_path: Path, capsys: pyte
 @pytest.mark.heavy
 def test_two_trainings_started_at_the_same_instant_on_one_folder(tmp_path: Path) -> None:
     cfg = tmp_path / "small.toml"
-    cfg.write_text("exploration_steps = 40\nmax_episode_steps = 10\nfinal_test_steps = 20\nhidden_sizes = [16, 16]\n")
+    cfg.write_text("exploration_steps = 40\nmax_episode_steps = 10\nfinal_test_steps = 20\npaper_test_steps = 20\nhidden_sizes = [16, 16]\n")
     run = tmp_path / "run"
     cmds = [[sys.executable, "-m", "training.cli", "train", "--algo", algo, "--seed", seed, "--steps", "200",
              "--config", str(cfg), "--run-dir", str(run), "--no-progress"] for algo, seed in (("td3", "10"), ("ddpg", "11"))]

@@ -49,3 +49,24 @@ def test_performance_profile_falls_from_one_to_zero():
     point, band = stats.performance_profile({"90": [0.2, 0.6, 1.0], "180": [0.4, 0.8, 0.9]}, taus)
     assert point[0] == 1.0 and point[-1] == 0.0 and np.all(np.diff(point) <= 0)
     assert band.shape == (2, 11) and np.all(band[0] <= point + 1e-12) and np.all(point <= band[1] + 1e-12)
+
+
+def test_the_interval_of_a_cell_counts_its_seeds_and_each_tests_episodes():
+    # three seeds that all scored 20 of 20: the bootstrap over seeds alone has no spread; 20
+    # episodes a seed cannot make 1.0 certain
+    assert stats.cell_interval([1.0, 1.0, 1.0]) == (1.0, 1.0)
+    lo, hi = stats.seed_episode_interval([(20, 20)] * 3)
+    assert hi == pytest.approx(1.0, abs=5e-3) and 0.9 < lo < 0.99
+    # more episodes per seed narrow it (the episode level); so do more seeds (the seed level)
+    spread = [(10, 20), (14, 20), (18, 20)]
+    width = lambda ci: ci[1] - ci[0]  # noqa: E731
+    assert width(stats.seed_episode_interval([(5 * a, 5 * b) for a, b in spread])) < width(stats.seed_episode_interval(spread))
+    assert width(stats.seed_episode_interval(spread * 4)) < width(stats.seed_episode_interval(spread))
+    # wider than the seeds' own bootstrap: it adds the episodes' noise to the seeds'
+    lo2, hi2 = stats.seed_episode_interval(spread)
+    blo, bhi = stats.cell_interval([0.5, 0.7, 0.9])
+    assert lo2 < blo and hi2 > bhi - 0.02 and lo2 < 0.7 < hi2
+    # one seed: its episodes alone (a binomial's spread), none without a scored episode
+    lo1, hi1 = stats.seed_episode_interval([(10, 20)])
+    assert lo1 == pytest.approx(0.29, abs=0.03) and hi1 == pytest.approx(0.71, abs=0.03)
+    assert stats.seed_episode_interval([(0, 0)]) is None

@@ -306,7 +306,7 @@ def test_lab_ddpg_explores_without_noise() -> None:
 def test_the_lab_profile_trains_and_resumes(tmp_path: Path) -> None:
     cfg = TrainConfig.from_dict(dict(algo="td3", profile="lab", hidden_sizes=[32, 32], total_steps=160,
                                      exploration_steps=60, max_episode_steps=20, eval_every_episodes=3,
-                                     checkpoint_every_episodes=2, final_test_steps=20, batch_size=16))
+                                     checkpoint_every_episodes=2, final_test_steps=20, paper_test_steps=20, batch_size=16))
     run_dir = tmp_path / "lab"
     assert train(Trainer(cfg, run_dir, progress=False)) == 0
     rows = read_csv(run_dir / "train.csv")

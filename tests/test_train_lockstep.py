@@ -40,7 +40,7 @@ pytestmark = pytest.mark.heavy  # whole training runs (make test-all)
 
 def lane_cfg(seed: int, **kw) -> TrainConfig:
     base = dict(algo="td3", total_steps=240, exploration_steps=60, eval_every_episodes=2,
-                checkpoint_every_episodes=2, final_test_steps=50, hidden_sizes=(64, 64), seed=seed)
+                checkpoint_every_episodes=2, final_test_steps=50, paper_test_steps=50, hidden_sizes=(64, 64), seed=seed)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -191,7 +191,7 @@ def test_train_seeds_on_the_command_line(tmp_path: Path, capsys: pytest.CaptureF
 
 def _small_config(tmp_path: Path) -> Path:
     path = tmp_path / "small.toml"
-    path.write_text("exploration_steps = 40\nfinal_test_steps = 50\nhidden_sizes = [32, 32]\n"
+    path.write_text("exploration_steps = 40\nfinal_test_steps = 50\npaper_test_steps = 50\nhidden_sizes = [32, 32]\n"
                     "eval_every_episodes = 2\ncheckpoint_every_episodes = 2\n")
     return path
 
@@ -207,7 +207,8 @@ def test_the_grid_runs_seed_groups_in_lockstep(tmp_path: Path) -> None:
     for s in (10, 11, 12):
         summary = json.loads((tmp_path / "g" / f"td3-90-seed{s}" / "summary.json").read_text())
         assert summary["total_steps"] == 100 and summary["seed"] == s
-    assert len(read_csv(tmp_path / "g" / "success_table.csv")) == 1
+    assert [(r["test"], r["n_seeds"]) for r in read_csv(tmp_path / "g" / "success_table.csv")] == \
+        [("paper", "3"), ("final", "3")]
     assert run_grid(spec, tmp_path / "g", jobs=1) == 0  # all finished: nothing is started
     with pytest.raises(ValueError, match="seeds-per-job"):
         GridSpec.parse("td3", "90", "10", seeds_per_job=0)

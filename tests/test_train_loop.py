@@ -90,7 +90,7 @@ def toy_factory(**backend_kw):
 
 def small_cfg(**kw) -> TrainConfig:
     base = dict(total_steps=240, exploration_steps=60, hidden_sizes=(32, 32), max_episode_steps=20,
-                eval_every_episodes=3, checkpoint_every_episodes=2, final_test_steps=40, batch_size=16)
+                eval_every_episodes=3, checkpoint_every_episodes=2, final_test_steps=40, paper_test_steps=40, batch_size=16)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -252,7 +252,7 @@ def test_bookkeeping_of_a_short_run(tmp_path: Path) -> None:
 
 
 def test_a_faulted_step_is_dropped_and_the_steps_before_it_are_kept(tmp_path: Path) -> None:
-    cfg = small_cfg(total_steps=100, exploration_steps=100, final_test_steps=0)
+    cfg = small_cfg(total_steps=100, exploration_steps=100, final_test_steps=0, paper_test_steps=0)
     tr = Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory(fault_steps=(25, 67)))
     assert train(tr) == 0
     rows = read_csv(tmp_path / "run" / "train.csv")
@@ -268,7 +268,7 @@ def test_a_faulted_step_is_dropped_and_the_steps_before_it_are_kept(tmp_path: Pa
 
 
 def test_rig_unavailable_saves_a_checkpoint_and_resume_continues(tmp_path: Path) -> None:
-    cfg = small_cfg(total_steps=120, exploration_steps=40, final_test_steps=0)
+    cfg = small_cfg(total_steps=120, exploration_steps=40, final_test_steps=0, paper_test_steps=0)
     factory = toy_factory(unavailable_step=75)
     tr = Trainer(cfg, tmp_path / "run", progress=False, env_factory=factory)
     assert train(tr) == 3
@@ -284,7 +284,7 @@ def test_rig_unavailable_saves_a_checkpoint_and_resume_continues(tmp_path: Path)
 
 
 def test_evaluation_does_not_change_the_policy_or_the_training_stream(tmp_path: Path) -> None:
-    cfg = small_cfg(total_steps=100, exploration_steps=40, final_test_steps=0, eval_every_episodes=100)
+    cfg = small_cfg(total_steps=100, exploration_steps=40, final_test_steps=0, paper_test_steps=0, eval_every_episodes=100)
     tr = Trainer(cfg, tmp_path / "a", progress=False, env_factory=toy_factory())
     train(tr)
     before = (tr.agent.policy_fingerprint(), tr.agent.gen.get_state(), tr.buffer.gen.get_state(), len(tr.buffer),
@@ -299,7 +299,7 @@ def test_evaluation_does_not_change_the_policy_or_the_training_stream(tmp_path: 
     assert torch.equal(before[1], after[1]) and torch.equal(before[2], after[2]) and torch.equal(before[5], after[5])
     assert before[3:5] == after[3:5]
     # and a run with evaluations trains exactly as one without them
-    with_eval = Trainer(small_cfg(total_steps=100, exploration_steps=40, final_test_steps=0, eval_every_episodes=1),
+    with_eval = Trainer(small_cfg(total_steps=100, exploration_steps=40, final_test_steps=0, paper_test_steps=0, eval_every_episodes=1),
                         tmp_path / "b", progress=False, env_factory=toy_factory())
     train(with_eval)
     assert rows_without_wall(tmp_path / "a" / "train.csv") == rows_without_wall(tmp_path / "b" / "train.csv")

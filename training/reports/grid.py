@@ -3,8 +3,9 @@
 Each run lives in OUT/<algo>-<task>-seed<seed>/ and is started as its own `gripper-twin train
 --resume` process (J at a time, one torch thread each by default), so a killed grid picks up where
 it stopped: finished runs (summary.json present) are skipped, unfinished ones resume from their
-last checkpoint. success_table.md/.csv hold the mean and spread over seeds of the final test's
-success rate in the paper's layout (algorithms x tasks), with the paper's real-rig numbers beside.
+last checkpoint. success_table.md/.csv hold, for the paper's test and for this project's final test,
+the mean and interval over seeds of each cell's success rate in the paper's layout (algorithms x
+tasks), with the paper's real-rig numbers beside.
 """
 
 from __future__ import annotations
@@ -60,10 +61,16 @@ class GridSpec:
         bad = [x for x in t if x not in TASKS]
         if bad:
             raise ValueError(f"unknown task(s) {', '.join(bad)} in --tasks; valid: {', '.join(TASKS)}")
+        parts = [x.strip() for x in seeds.split(",")]
         try:
-            s = tuple(int(x) for x in seeds.split(",") if x.strip())
+            s = tuple(int(x) for x in parts)
         except ValueError:
-            raise ValueError(f"--seeds takes comma-separated integers, got {seeds!r}") from None
+            raise ValueError(f"--seeds takes comma-separated integers with none left empty, e.g. 10,11,12; "
+                             f"got {seeds!r}") from None
+        if len(set(s)) != len(s):
+            twice = sorted({x for x in s if s.count(x) > 1})
+            raise ValueError(f"--seeds names seed {', '.join(map(str, twice))} more than once ({seeds!r}): a run "
+                             "counted twice is not two seeds; name each seed once")
         if not (a and t and s):
             raise ValueError("--algos, --tasks and --seeds must each name at least one value")
         if steps is not None and steps < 1:
@@ -147,6 +154,9 @@ def run_grid(spec: GridSpec, out: Path, jobs: int | None = None, report_only: bo
     if executor not in ("local", "ray"):
         raise ValueError(f"unknown --executor {executor!r}; valid: local, ray")
     out = Path(out)
+    if report_only and not any((out / run_name(a, t, s) / "summary.json").exists() for a, t, s in spec.runs()):
+        raise ValueError(f"--report-only: {out} holds no finished run of this grid (no "
+                         f"{run_name(*spec.runs()[0])}/summary.json or the like): check --out and --algos/--tasks/--seeds")
     out.mkdir(parents=True, exist_ok=True)
     todo = [(a, t, s) for a, t, s in spec.runs() if not is_finished(out / run_name(a, t, s), spec.steps)]
     if executor == "ray" and not report_only and todo:
@@ -254,66 +264,96 @@ def _drive(queue: list, running: list, failed: list[str], bar: Any, spec: "GridS
         running[:] = still
 
 
-def collect(spec: GridSpec, out: Path) -> dict[tuple[str, str], list[tuple[int, float]]]:
-    results: dict[tuple[str, str], list[tuple[int, float]]] = {}
+# The grid's tests, the paper's first: it is the one the paper's table reports (training/run/paper_test.py)
+TESTS = ("paper", "final")
+TEST_TITLES = {
+    "paper": "The paper's test: the lab's evaluate_at_end (the best policy acting as the lab's code acted, "
+             "episodes until 1000 steps are used, success over the last <= 100 of them)",
+    "final": "This project's final test: 20 deterministic episodes of 50 steps with the last policy",
+}
+
+
+@dataclass(frozen=True)
+class SeedScore:
+    """One run's score in one test: its rate, and the successes among the scored episodes it came
+    from (None for a summary that predates the counts)."""
+
+    seed: int
+    rate: float
+    successes: int | None = None
+    scored: int | None = None
+
+
+def seed_score(summary: dict[str, Any], seed: int, test: str) -> SeedScore | None:
+    """The run's score in `test` ("paper" or "final") from its summary.json, None if it has none."""
+    if test == "paper":
+        paper = summary.get("paper_test") or {}
+        if paper.get("success") is None:
+            return None
+        return SeedScore(seed, float(paper["success"]), int(paper["window_successes"]), int(paper["window_episodes"]))
+    rate = summary.get("final_success_rate")
+    if rate is None:
+        return None
+    final = summary.get("final_test") or {}
+    if "successes" not in final or "episodes" not in final:
+        return SeedScore(seed, float(rate))
+    return SeedScore(seed, float(rate), int(final["successes"]), int(final["episodes"]) - int(final.get("fault_episodes") or 0))
+
+
+def collect(spec: GridSpec, out: Path, test: str = "final") -> dict[tuple[str, str], list[SeedScore]]:
+    results: dict[tuple[str, str], list[SeedScore]] = {}
     for a, t, s in spec.runs():
         path = out / run_name(a, t, s) / "summary.json"
         if not path.exists():
             continue
-        rate = json.loads(path.read_text()).get("final_success_rate")
-        if rate is not None:
-            results.setdefault((a, t), []).append((s, float(rate)))
+        score = seed_score(json.loads(path.read_text()), s, test)
+        if score is not None:
+            results.setdefault((a, t), []).append(score)
     return results
 
 
-def write_report(spec: GridSpec, out: Path) -> None:
-    """success_table.md/.csv (per cell: mean, IQM, 95 % bootstrap interval, seeds, the paper's
-    value; per algorithm over the tasks: IQM with a stratified-bootstrap interval; probability of
-    improvement between algorithms), learning curves and a performance profile (training.reports.stats)."""
-    results = collect(spec, out)
-    algos = [a for a in ALGO_ORDER if a in spec.algos]
-    tasks = [t for t in TASK_ORDER if t in spec.tasks]
-    rows = ["algo,task,n_seeds,seeds,mean,iqm,ci95_low,ci95_high,std,min,max,paper_real_rig"]
-    md = [
-        "# Success rate of the final policies (final test: 20 episodes of 50 steps)",
-        "",
-        "Per cell: mean over seeds, interquartile mean (IQM), 95 % percentile-bootstrap interval of the mean "
-        "(scipy.stats.bootstrap; n/a below two seeds; where every seed scored the same the bootstrap over seeds "
-        "has no spread to show, and the cell says so rather than claim certainty), n seeds. The paper's value "
-        "(Cutler et al., one run per cell on the real rig) beside it. Empty: no finished run.",
-        "",
-        "| Algorithm | " + " | ".join(tasks) + " |",
-        "|---|" + "---|" * len(tasks),
-    ]
+def cell_interval(scores: list[SeedScore]) -> tuple[tuple[float, float] | None, str]:
+    """A cell's 95 % interval and what it counts: seeds and each test's episodes (stats.seed_episode_interval),
+    or, for summaries without episode counts, the seeds alone (a percentile bootstrap)."""
+    if all(sc.scored is not None for sc in scores):
+        return stats.seed_episode_interval([(sc.successes, sc.scored) for sc in scores]), \
+            ("seeds and episodes" if len(scores) > 1 else "1 seed: its episodes only")
+    return stats.cell_interval([sc.rate for sc in scores]), "seeds only (no episode counts)"
+
+
+def _test_section(test: str, results: dict[tuple[str, str], list[SeedScore]], algos: list[str],
+                  tasks: list[str]) -> tuple[list[str], list[str], dict[str, dict[str, list[float]]]]:
+    """The markdown and CSV rows of one test's table, and its scores by algorithm and task."""
+    md = [f"## {TEST_TITLES[test]}", "", "| Algorithm | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    rows = []
     for a in algos:
         cells = []
         for t in tasks:
-            vals = [v for _, v in results.get((a, t), [])]
-            seeds = [s for s, _ in results.get((a, t), [])]
+            scores = results.get((a, t), [])
             ref = paper_success(a, t)
             ref_txt = "n/a" if ref is None else f"{ref:.2f}"
-            if vals:
-                m, q = float(np.mean(vals)), stats.iqm(vals)
-                ci = stats.cell_interval(vals)
-                sd = float(np.std(vals, ddof=1)) if len(vals) > 1 else None
-                ci_txt = (f"all {len(vals)} seeds {vals[0]:.2f}, no spread over seeds" if len(vals) > 1 and len(set(vals)) == 1
-                          else f"95 % {stats.format_interval(ci)}")
-                cells.append(f"{m:.2f} (IQM {q:.2f}, {ci_txt}, n={len(vals)}; paper {ref_txt})")
-                rows.append(f"{a},{t},{len(vals)},{' '.join(map(str, seeds))},{m:.4f},{q:.4f},"
-                            f"{'' if ci is None else f'{ci[0]:.4f}'},{'' if ci is None else f'{ci[1]:.4f}'},"
-                            f"{'' if sd is None else f'{sd:.4f}'},{min(vals):.4f},{max(vals):.4f},"
-                            f"{'' if ref is None else ref}")
-            else:
+            if not scores:
                 cells.append(f"- (paper {ref_txt})")
-                rows.append(f"{a},{t},0,,,,,,,,,{'' if ref is None else ref}")
+                rows.append(f"{test},{a},{t},0,,,,,,,,,,{'' if ref is None else ref}")
+                continue
+            vals = [sc.rate for sc in scores]
+            m, q = float(np.mean(vals)), stats.iqm(vals)
+            ci, counts = cell_interval(scores)
+            sd = float(np.std(vals, ddof=1)) if len(vals) > 1 else None
+            per_seed = " / ".join(f"{v:.2f}" for v in vals)
+            cells.append(f"{m:.2f} {stats.format_interval(ci)} ({per_seed}; IQM {q:.2f}; paper {ref_txt})")
+            rows.append(f"{test},{a},{t},{len(vals)},{' '.join(str(sc.seed) for sc in scores)},{m:.4f},{q:.4f},"
+                        f"{'' if ci is None else f'{ci[0]:.4f}'},{'' if ci is None else f'{ci[1]:.4f}'},{counts},"
+                        f"{'' if sd is None else f'{sd:.4f}'},{min(vals):.4f},{max(vals):.4f},"
+                        f"{'' if ref is None else ref}")
         md.append(f"| {ALGO_LABELS[a]} | " + " | ".join(cells) + " |")
-    by_algo = {a: {t: [v for _, v in results.get((a, t), [])] for t in tasks} for a in algos}
+    by_algo = {a: {t: [sc.rate for sc in results.get((a, t), [])] for t in tasks} for a in algos}
     present = [a for a in algos if any(by_algo[a].values())]
     if present:
-        md += ["", "## Over the tasks", "",
-               "IQM of all runs of all tasks, 95 % stratified-bootstrap interval (each task's seeds resampled "
-               "on their own, as rliable does). An algorithm with a task missing is averaged over the tasks "
-               "it ran, so its IQM is not comparable with a row over all of them: the last column names them.",
+        md += ["", "Over the tasks: IQM of all runs of all tasks, 95 % stratified-bootstrap interval over seeds "
+               "(each task's seeds resampled on their own, as rliable does). An algorithm with a task missing is "
+               "averaged over the tasks it ran, so its IQM is not comparable with a row over all of them: the "
+               "last column names them.",
                "", "| Algorithm | IQM | 95 % interval | runs | tasks |", "|---|---|---|---|---|"]
         for a in present:
             point, ci = stats.stratified_bootstrap(by_algo[a])
@@ -341,7 +381,43 @@ def write_report(spec: GridSpec, out: Path) -> None:
                            if all(p in (0.0, 1.0) for p in by_task.values()) else "every resample gives the same value")
                     interval = f"no spread over resamples ({why}): a few seeds cannot make it certain"
                 md.append(f"| {ALGO_LABELS[x]} | {ALGO_LABELS[y]} | {point:.2f} | {interval} | {each} |")
-        plot_profiles(by_algo, out / "performance_profile.png")
+    return md + [""], rows, by_algo
+
+
+def write_report(spec: GridSpec, out: Path) -> None:
+    """success_table.md/.csv, for each test (the paper's first, then this project's final test): per
+    cell the mean over seeds, a 95 % interval counting the seeds and each test's episodes, the
+    seeds' own values, the IQM and the paper's value; per algorithm over the tasks, the IQM with a
+    stratified-bootstrap interval; the probability of improvement between algorithms. Learning
+    curves and a performance profile (of the paper's test where the runs have it)."""
+    algos = [a for a in ALGO_ORDER if a in spec.algos]
+    tasks = [t for t in TASK_ORDER if t in spec.tasks]
+    rows = ["test,algo,task,n_seeds,seeds,mean,iqm,ci95_low,ci95_high,interval_counts,std,min,max,paper_real_rig"]
+    md = [
+        "# Success rate of the final policies",
+        "",
+        "Per cell: mean over seeds [95 % interval] (each seed's value; interquartile mean; the paper's value). "
+        "The interval counts both the seeds and each seed's own test (seeds resampled, each one's rate drawn "
+        "from the Jeffreys posterior of its scored episodes: training/reports/stats.py, seed_episode_interval). "
+        "The paper's value is one run per cell on the real rig (Cutler et al.), from the lab's evaluate_at_end: "
+        "the paper's test is the like-for-like comparison. Empty: no finished run.",
+        "",
+    ]
+    profiled = None
+    for test in TESTS:
+        results = collect(spec, out, test)
+        if test == "paper" and not results:
+            md += [f"## {TEST_TITLES[test]}", "", "No run of this grid has it (runs from before the paper's test "
+                   "was written at the end of training: `gripper-twin evaluate RUN --protocol paper` adds it "
+                   "to a run that keeps its checkpoint or policy.pt).", ""]
+            continue
+        section, csv_rows, by_algo = _test_section(test, results, algos, tasks)
+        md += section
+        rows += csv_rows
+        if profiled is None and any(any(v.values()) for v in by_algo.values()):
+            profiled = by_algo
+    if profiled is not None:
+        plot_profiles(profiled, out / "performance_profile.png")
     atomic_write_text(out / "success_table.md", "\n".join(md) + "\n")
     atomic_write_text(out / "success_table.csv", "\n".join(rows) + "\n")
     groups: dict[tuple[str, str], list] = {}

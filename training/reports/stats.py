@@ -7,8 +7,12 @@ is a few functions on arrays of at most tens of runs, and `scipy.stats.bootstrap
 dependency) gives the per-cell intervals. The stratified bootstrap (resample the seeds of each
 task on their own, so that every task keeps its weight) is written out below, as rliable does it.
 
-Scores are success rates in [0, 1] (the final test's), so no normalisation is needed. With fewer
-than two seeds a cell has no interval: None, printed as such, never a spread of zero.
+Scores are success rates in [0, 1] (a test's), so no normalisation is needed. With fewer than two
+seeds a cell has no interval over seeds: None, printed as such, never a spread of zero.
+
+A cell's rate is uncertain twice: over seeds (3-5 of them) and within each seed's test (20
+episodes: +-0.2 at 0.5). `seed_episode_interval` counts both; a bootstrap over the seeds' rates
+alone is about their min-max and claims certainty when they agree.
 """
 
 from __future__ import annotations
@@ -42,6 +46,23 @@ def cell_interval(values: ArrayLike, statistic: Callable[[NDArray], float] = np.
     res = sps.bootstrap((v,), lambda x, axis=-1: np.apply_along_axis(statistic, axis, x), confidence_level=CONFIDENCE,
                         n_resamples=N_RESAMPLES, method="percentile", random_state=np.random.default_rng(seed))
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def seed_episode_interval(counts: Sequence[tuple[int, int]], n_resamples: int = N_RESAMPLES,
+                          seed: int = 0) -> tuple[float, float] | None:
+    """95 % interval of a cell's mean success rate over its seeds, given each seed's (successes,
+    scored episodes), that counts both levels: the seeds resampled with replacement, and each drawn
+    seed's rate drawn from the Jeffreys posterior Beta(s + 1/2, n - s + 1/2) of its own test (so 20
+    of 20 is not read as certainly 1.0). One seed: its episodes alone. None: nothing scored."""
+    s = np.asarray([c[0] for c in counts if c[1] > 0], dtype=np.float64)
+    n = np.asarray([c[1] for c in counts if c[1] > 0], dtype=np.float64)
+    if s.size == 0:
+        return None
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(s.size, size=(n_resamples, s.size))
+    means = rng.beta(s[idx] + 0.5, n[idx] - s[idx] + 0.5).mean(axis=1)
+    alpha = (1.0 - CONFIDENCE) / 2
+    return float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha))
 
 
 def stratified_bootstrap(scores: Mapping[str, ArrayLike], statistic: Callable[[NDArray], float] = iqm,
@@ -132,5 +153,5 @@ def format_interval(ci: tuple[float, float] | None) -> str:
     return "n/a (1 seed)" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
 
 
-__all__ = ["cell_interval", "format_interval", "improvement_by_task", "iqm", "mean_band", "performance_profile", "probability_of_improvement",
+__all__ = ["seed_episode_interval", "cell_interval", "format_interval", "improvement_by_task", "iqm", "mean_band", "performance_profile", "probability_of_improvement",
            "stratified_bootstrap"]

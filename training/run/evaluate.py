@@ -22,7 +22,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import torch
 
 from training.config import TEST_POLICIES, TEST_PROTOCOLS
 from training.io import atomic_write_text
