@@ -33,7 +33,7 @@ def critic_of_run(run_dir: Path) -> dict[str, Any]:
     buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, torch.Generator())
     buffer.load_state_dict(payload["buffer"])
     return {"run": str(run_dir), "steps": int(payload["counters"]["total_steps"]),
-            "critic": critic_check(agent, buffer, obs_dim, cfg.task_def, cfg.gamma)}
+            "critic": critic_check(agent, buffer, obs_dim, cfg.task_def, cfg.gamma, cfg.reward_contact)}
 
 
 def main(argv: list[str] | None = None) -> int:

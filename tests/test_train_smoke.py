@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -35,7 +36,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 def sim_cfg(algo: str = "td3", **kw) -> TrainConfig:
     base = dict(algo=algo, total_steps=200, exploration_steps=100, eval_every_episodes=2,
-                checkpoint_every_episodes=2, final_test_steps=50)
+                checkpoint_every_episodes=2, final_test_steps=50, paper_test_steps=50)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -87,10 +88,26 @@ def test_a_critic_above_the_return_bound_is_flagged(tmp_path: Path, caplog) -> N
     assert "has diverged" in caplog.text
 
 
+def test_the_critic_bound_counts_the_envs_contact_reward() -> None:
+    from training.run.summary import critic_check
+
+    buffer = ReplayBuffer(100, 19, 9, torch.Generator().manual_seed(0))
+    buffer.add(torch.zeros(19), torch.zeros(9), 0.0, torch.zeros(19), False)
+
+    class Healthy:  # a critic of a run with --reward-contact 30, touching throughout: 31 a step at most
+        def q_of_policy(self, obs: torch.Tensor) -> torch.Tensor:
+            return torch.full((obs.shape[0],), 1500.0)
+
+    # gamma 0.99: (1 + 30) / 0.01 + 10 = 3110; without the contact reward the bound would be 110
+    out = critic_check(Healthy(), buffer, 19, "lab", 0.99, reward_contact=30.0)
+    assert out["q_upper_bound"] == pytest.approx(3110.0) and out["overestimated"] is False
+    assert critic_check(Healthy(), buffer, 19, "lab", 0.99)["overestimated"] is True
+
+
 @pytest.mark.heavy
 def test_cli_train_then_evaluate_reproduces_the_final_test(tmp_path: Path, capsys) -> None:
     settings = tmp_path / "quick.toml"
-    settings.write_text("exploration_steps = 60\neval_every_episodes = 2\nfinal_test_steps = 100\nhidden_sizes = [64, 64]\n")
+    settings.write_text("exploration_steps = 60\neval_every_episodes = 2\nfinal_test_steps = 100\npaper_test_steps = 100\nhidden_sizes = [64, 64]\n")
     run = tmp_path / "run"
     assert main(["train", "--algo", "td3", "--task", "30-330", "--steps", "120", "--seed", "3", "--config",
                  str(settings), "--run-dir", str(run), "--no-progress"]) == 0
@@ -119,7 +136,7 @@ class Killed(BaseException):
 def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkeypatch, impl: str) -> None:
     """Both update paths: the fused one draws from explicit generators, TorchRL's losses from torch's
     global generator, which the checkpoint carries."""
-    cfg = sim_cfg(total_steps=260, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50, impl=impl)
+    cfg = sim_cfg(total_steps=260, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50, paper_test_steps=50, impl=impl)
     assert train(Trainer(cfg, tmp_path / "ref", progress=False)) == 0
     monkeypatch.setattr(loop_module, "git_commit", lambda path: "aaaa")  # the first session's code
     # the kill comes mid-episode, after a checkpoint (episodes 2 and 4 ended at steps 100 and 200),
@@ -188,7 +205,7 @@ def test_env_beside_the_updates_computes_what_the_serial_loop_does(tmp_path: Pat
     # one update thread in both: beside the env worker the updates get the cores less one (1 here),
     # and torch's second thread does not flush denormals, so 1 and 2 threads differ in Adam moments
     # below 1.2e-38 (never in a parameter)
-    cfg = sim_cfg(algo, total_steps=300, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50,
+    cfg = sim_cfg(algo, total_steps=300, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50, paper_test_steps=50,
                   num_threads=1)
     runs = {}
     for name, overlap in (("serial", False), ("beside", True)):
@@ -276,7 +293,7 @@ def test_the_real_backend_keeps_its_steps_in_the_main_process() -> None:
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path: Path) -> None:
     """A real SIGKILL of the training process at a random moment, then --resume."""
     settings = tmp_path / "s.toml"
-    settings.write_text("exploration_steps = 100\ncheckpoint_every_episodes = 1\nfinal_test_steps = 50\n")
+    settings.write_text("exploration_steps = 100\ncheckpoint_every_episodes = 1\nfinal_test_steps = 50\npaper_test_steps = 50\n")
     args = ["train", "--steps", "600", "--config", str(settings), "--no-progress"]
     assert main([*args, "--run-dir", str(tmp_path / "ref")]) == 0
     proc = subprocess.Popen([sys.executable, "-m", "training.cli", *args, "--run-dir", str(tmp_path / "run")],
@@ -292,7 +309,8 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path: Path) -> None:
         assert rows_without_wall(tmp_path / "run" / name) == rows_without_wall(tmp_path / "ref" / name), name
 
 
-def _fake_run(root: Path, algo: str, task: str, seed: int, rate: float) -> None:
+def _fake_run(root: Path, algo: str, task: str, seed: int, rate: float, paper: tuple[int, int] | None = None,
+              counts: bool = True) -> None:
     d = root / f"{algo}-{task}-seed{seed}"
     d.mkdir(parents=True)
     (d / "config.json").write_text(json.dumps({"config": {"algo": algo, "task": task, "seed": seed, "backend": "sim"}}))
@@ -302,34 +320,54 @@ def _fake_run(root: Path, algo: str, task: str, seed: int, rate: float) -> None:
     ev = ["episode,total_steps,mean_reward,return,success,length,fault"]
     ev += [f"{i},{50 * i},{-1 + i * rate / 40},{-50 + i},0,50,0" for i in range(10, 41, 10)]
     (d / "eval.csv").write_text("\n".join(ev) + "\n")
-    (d / "summary.json").write_text(json.dumps({"final_success_rate": rate, "total_steps": 2000}))
+    summary = {"final_success_rate": rate, "total_steps": 2000}
+    if counts:
+        summary["final_test"] = {"episodes": 20, "successes": round(20 * rate), "fault_episodes": 0}
+    if paper is not None:  # (successes, scored episodes) of the last <= 100
+        summary["paper_test"] = {"success": paper[0] / paper[1], "window_successes": paper[0],
+                                 "window_episodes": paper[1], "steps": 1000, "policy": "best"}
+    (d / "summary.json").write_text(json.dumps(summary))
 
 
 @pytest.mark.heavy
 def test_grid_table_in_the_papers_layout(tmp_path: Path) -> None:
     spec = GridSpec.parse("td3,sac", "90,30-330", "10,11")
-    for algo, task, seed, rate in [("td3", "90", 10, 0.9), ("td3", "90", 11, 0.7), ("sac", "30-330", 10, 0.2),
-                                   ("sac", "30-330", 11, 0.2), ("sac", "90", 11, 0.3)]:
-        _fake_run(tmp_path, algo, task, seed, rate)
+    for algo, task, seed, rate, paper in [("td3", "90", 10, 0.9, (95, 100)), ("td3", "90", 11, 0.7, (60, 80)),
+                                          ("sac", "30-330", 10, 0.2, (20, 100)), ("sac", "30-330", 11, 0.2, None),
+                                          ("sac", "90", 11, 0.3, (30, 100))]:
+        _fake_run(tmp_path, algo, task, seed, rate, paper)
     write_report(spec, tmp_path)
     md = (tmp_path / "success_table.md").read_text()
-    assert "| Algorithm | 90 | 30-330 |" in md
-    assert "| TD3 | 0.80 (IQM 0.80, 95 % [0.70, 0.90], n=2; paper 1.00) | - (paper 0.93) |" in md
-    assert ("| SAC | 0.30 (IQM 0.30, 95 % n/a (1 seed), n=1; paper 0.88) "  # no spread claimed from one seed ...
-            "| 0.20 (IQM 0.20, all 2 seeds 0.20, no spread over seeds, n=2; paper 0.55) |") in md  # ... nor from equal ones
+    paper_at, final_at = md.index("## The paper's test"), md.index("## This project's final test")
+    assert paper_at < final_at  # the like-for-like comparison first
+    paper_md, final_md = md[paper_at:final_at], md[final_at:]
+    assert "| Algorithm | 90 | 30-330 |" in paper_md and "| Algorithm | 90 | 30-330 |" in final_md
+    # per cell: the mean, its interval over seeds and episodes, each seed's value, the IQM, the paper's
+    assert re.search(r"\| TD3 \| 0\.85 \[0\.7\d, 0\.9\d\] \(0\.95 / 0\.75; IQM 0\.85; paper 1\.00\) \| "
+                     r"- \(paper 0\.93\) \|", paper_md), paper_md
+    assert re.search(r"\| TD3 \| 0\.80 \[0\.6\d, 0\.9\d\] \(0\.90 / 0\.70; IQM 0\.80; paper 1\.00\)", final_md)
+    # a run without a paper test is left out of that table only; two seeds that agree still have an interval
+    assert re.search(r"\| 0\.20 \[0\.1\d, 0\.2\d\] \(0\.20; IQM 0\.20; paper 0\.55\) \|", paper_md)
+    assert re.search(r"\| 0\.20 \[0\.1\d, 0\.3\d\] \(0\.20 / 0\.20; IQM 0\.20; paper 0\.55\) \|", final_md)
     # TD3 ran task 90 alone: its IQM over the tasks says it covers fewer tasks than SAC's
-    assert "| 2 | 90 only (no run on 30-330) |" in md and "| SAC | 0.23 | [0.23, 0.23] | 3 | all |" in md
+    assert "| 2 | 90 only (no run on 30-330) |" in final_md and "| SAC | 0.23 | [0.23, 0.23] | 3 | all |" in final_md
     # on task 90, the only one both ran, both TD3 seeds beat SAC's: no resample changes that, and the
     # table says so instead of printing [1.00, 1.00]
     assert ("| TD3 | SAC | 1.00 | no spread over resamples (on each task every seed of one beats every seed of "
-            "the other): a few seeds cannot make it certain | 90: 1.00 |") in md
+            "the other): a few seeds cannot make it certain | 90: 1.00 |") in final_md
     csv_rows = read_csv(tmp_path / "success_table.csv")
-    assert {(r["algo"], r["task"], r["n_seeds"]) for r in csv_rows} >= {("td3", "90", "2"), ("sac", "90", "1")}
-    one_seed = next(r for r in csv_rows if (r["algo"], r["task"]) == ("sac", "90"))
-    assert one_seed["std"] == "" and one_seed["mean"] == "0.3000" and one_seed["ci95_low"] == ""
+    assert {(r["test"], r["algo"], r["task"], r["n_seeds"]) for r in csv_rows} >= \
+        {("final", "td3", "90", "2"), ("final", "sac", "90", "1"), ("paper", "sac", "30-330", "1")}
+    one_seed = next(r for r in csv_rows if (r["test"], r["algo"], r["task"]) == ("final", "sac", "90"))
+    assert one_seed["std"] == "" and one_seed["mean"] == "0.3000" and one_seed["interval_counts"].startswith("1 seed")
+    # a summary from before the episode counts: the seeds' interval alone, and the table says so
+    _fake_run(tmp_path, "sac", "90", 10, 0.5, counts=False)
+    write_report(spec, tmp_path)
+    old = next(r for r in read_csv(tmp_path / "success_table.csv") if (r["test"], r["algo"], r["task"]) == ("final", "sac", "90"))
+    assert old["interval_counts"] == "seeds only (no episode counts)" and old["n_seeds"] == "2"
     assert (tmp_path / "performance_profile.png").stat().st_size > 10_000
     assert (tmp_path / "learning_curves_grid.png").stat().st_size > 20_000
-    assert len(find_runs(tmp_path)) == 5
+    assert len(find_runs(tmp_path)) == 6
     # finished runs are skipped: nothing is started, the report is rebuilt
     assert run_grid(GridSpec.parse("td3", "90", "10,11"), tmp_path, jobs=2) == 0
     with pytest.raises(ValueError, match="valid: td3, ddpg, sac"):
@@ -341,10 +379,12 @@ def test_grid_table_in_the_papers_layout(tmp_path: Path) -> None:
 @pytest.mark.heavy
 def test_grid_runs_processes_and_resumes(tmp_path: Path) -> None:
     settings = tmp_path / "s.toml"
-    settings.write_text("exploration_steps = 50\nfinal_test_steps = 50\nhidden_sizes = [32, 32]\n")
+    settings.write_text("exploration_steps = 50\nfinal_test_steps = 50\npaper_test_steps = 50\nhidden_sizes = [32, 32]\n")
     spec = GridSpec.parse("td3,ddpg", "90", "10", steps=100, config=settings)
     assert run_grid(spec, tmp_path / "g", jobs=2) == 0
-    assert len(read_csv(tmp_path / "g" / "success_table.csv")) == 2
+    rows = read_csv(tmp_path / "g" / "success_table.csv")
+    assert sorted((r["test"], r["algo"]) for r in rows) == [("final", "ddpg"), ("final", "td3"), ("paper", "ddpg"),
+                                                            ("paper", "td3")]
     assert run_grid(spec, tmp_path / "g", jobs=2) == 0  # all finished: skipped
 
 
@@ -357,7 +397,7 @@ def test_train_on_the_virtual_rig_through_the_real_backend(tmp_path: Path) -> No
         port = rig.stdout.readline().strip()
         assert port.startswith("/dev/"), port
         settings = tmp_path / "s.toml"
-        settings.write_text("exploration_steps = 30\nfinal_test_steps = 20\nmax_episode_steps = 10\n"
+        settings.write_text("exploration_steps = 30\nfinal_test_steps = 20\npaper_test_steps = 20\nmax_episode_steps = 10\n"
                             "eval_every_episodes = 2\nhidden_sizes = [32, 32]\n"
                             "task_def = \"strict\"\n")  # stall rule: no 5 s wall-time waits on blocked steps
         run = tmp_path / "real"
@@ -411,3 +451,15 @@ def test_sigterm_to_the_grid_stops_its_runs(tmp_path: Path) -> None:
         proc.kill()
         for pid in _pids_running(run_dir):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_grid_seeds_are_each_named_once_and_a_report_needs_a_run(tmp_path: Path, capsys) -> None:
+    with pytest.raises(ValueError, match="seed 10 more than once"):
+        GridSpec.parse("td3", "90", "10,10")
+    with pytest.raises(ValueError, match="none left empty"):
+        GridSpec.parse("td3", "90", "10,,11")
+    # a report of a folder with no finished run of the grid (an empty or mistyped --out) is an error,
+    # not a table of dashes
+    assert main(["benchmark", "--algos", "td3", "--tasks", "90", "--seeds", "10", "--out", str(tmp_path / "typo"),
+                 "--report-only"]) == 2
+    assert "holds no finished run" in capsys.readouterr().err and not (tmp_path / "typo").exists()

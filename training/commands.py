@@ -171,6 +171,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--reward-contact", dest="reward_contact", type=_non_negative, default=None, metavar="W",
                    help="add W x the fraction of fingertips touching to every step's reward (default 0: off)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
+    p.add_argument("--start-over", action="store_true",
+                   help="start the run in --run-dir from the beginning, replacing its logs, result and checkpoints "
+                        "(they are lost); without it a folder holding a run is refused, and --resume refuses one whose "
+                        "logs have no checkpoint to continue from")
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
                         "one core less, which the env worker steps on)")
     p.add_argument("--impl", choices=IMPLS, default=None, help="update path: fused (default) or torchrl")
@@ -283,6 +287,40 @@ def default_run_dir(cfg: TrainConfig) -> Path:
     return Path("runs") / f"{cfg.algo}-{cfg.task}-seed{cfg.seed}{suffix}"
 
 
+def resumed_config(args: argparse.Namespace, run_dir: Path, seed: int | None = None) -> TrainConfig:
+    """The settings of the run in `run_dir` resumed: its own config.json, with what the command line
+    names explicitly on top; an identity it names otherwise (algorithm, task, backend, seed, profile)
+    is refused. `seed`: the seed of a lockstep group's run (`--seeds`), which is its identity there.
+    A single run and each run of a group resume by this one rule."""
+    saved = TrainConfig.read(run_dir / "config.json")
+    values = saved.to_dict()
+    asked_identity = {"algo": args.algo, "task": args.task, "backend": args.backend,
+                      "seed": seed if seed is not None else args.seed, "profile": args.profile}
+    for key, asked in asked_identity.items():
+        if asked is not None and asked != values[key]:
+            arg = "seeds" if key == "seed" and seed is not None else key
+            raise ValueError(
+                f"--resume continues the run in {run_dir} as it was made, and its {key} is {values[key]!r}, "
+                f"not {asked!r}: leave out --{arg} to resume it, or start the new run in another --run-dir"
+            )
+    for arg, key in TRAIN_FLAGS:
+        v = getattr(args, arg, None)
+        if v is not None and key != "seed":
+            values[key] = v
+    if args.config is not None:
+        values.update(load_overrides(args.config))
+    if args.params is not None:
+        values["params"] = _overlay_table(args.params)
+    if args.randomize is not None:
+        values["randomize"] = _randomize_table(args.randomize)
+    if args.port is not None or args.baudrate is not None or args.touch_port is not None:
+        values["backend_options"] = {**values.get("backend_options", {}),
+                                     **_backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
+                                                                           touch_port=args.touch_port,
+                                                                           backend=values["backend"]))}
+    return TrainConfig.from_dict(values, origin=str(run_dir / "config.json")).resolved()
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from training.run.lockstep import train
     from training.run.loop import Trainer
@@ -291,39 +329,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         return _train_seeds(args)
     run_dir = args.run_dir
     if args.resume and run_dir is not None and (run_dir / "config.json").exists():
-        # a resumed run keeps its own settings; only what the command line names explicitly is checked
-        saved = TrainConfig.read(run_dir / "config.json")
-        values = saved.to_dict()
-        for arg, key in (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("seed", "seed"),
-                         ("profile", "profile")):
-            asked = getattr(args, arg, None)
-            if asked is not None and asked != values[key]:
-                raise ValueError(
-                    f"--resume continues the run in {run_dir} as it was made, and its {key} is {values[key]!r}, "
-                    f"not {asked!r}: leave out --{arg} to resume it, or start the new run in another --run-dir"
-                )
-        for arg, key in TRAIN_FLAGS:
-            v = getattr(args, arg, None)
-            if v is not None:
-                values[key] = v
-        if args.config is not None:
-            values.update(load_overrides(args.config))
-        if args.params is not None:
-            values["params"] = _overlay_table(args.params)
-        if args.randomize is not None:
-            values["randomize"] = _randomize_table(args.randomize)
-        if args.port is not None or args.baudrate is not None or args.touch_port is not None:
-            values["backend_options"] = {**values.get("backend_options", {}),
-                                         **_backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
-                                                                               touch_port=args.touch_port,
-                                                                               backend=values["backend"]))}
-        cfg = TrainConfig.from_dict(values, origin=str(run_dir / "config.json")).resolved()
+        cfg = resumed_config(args, run_dir)
     else:
         cfg = config_from_args(args)
     run_dir = run_dir or default_run_dir(cfg)
     print(f"training {cfg.algo.upper()} on task {cfg.task} ({cfg.backend}), {cfg.total_steps} steps, "
           f"seed {cfg.seed} -> {run_dir}", file=sys.stderr)
-    trainer = Trainer(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
+    trainer = Trainer(cfg, run_dir, resume=args.resume, progress=not args.no_progress, start_over=args.start_over)
     code = train(trainer)
     if code == 0 and trainer.final is not None:
         rate = trainer.final.get("success_rate")
@@ -348,12 +360,15 @@ def _train_seeds(args: argparse.Namespace) -> int:
     root = args.run_dir or Path("runs")
     trainers = []
     for seed in args.seeds:
-        cfg = base.replace(seed=seed)
-        trainers.append(Trainer(cfg, root / run_name(cfg.algo, cfg.task, seed), resume=args.resume,
-                                progress=False))
+        run_dir = root / run_name(base.algo, base.task, seed)
+        if args.resume and (run_dir / "config.json").exists():  # as a single run resumes: from its own record
+            cfg = resumed_config(args, run_dir, seed=seed)
+        else:
+            cfg = base.replace(seed=seed)
+        trainers.append(Trainer(cfg, run_dir, resume=args.resume, progress=False, start_over=args.start_over))
     who = (f"seed {args.seeds[0]}" if len(args.seeds) == 1
            else f"seeds {','.join(map(str, args.seeds))} in lockstep")
-    print(f"training {base.algo.upper()} on task {base.task} ({base.backend}), {base.total_steps} steps, "
+    print(f"training {base.algo.upper()} on task {base.task} ({base.backend}), {trainers[0].cfg.total_steps} steps, "
           f"{who} -> {root}/", file=sys.stderr)
     code = run_seeds(trainers, progress=not args.no_progress)
     if code == 0:

@@ -123,10 +123,11 @@ class TaskDefinition:
             r += self.goal_bonus
         return r, reached
 
-    def value_upper_bound(self, gamma: float) -> float:
+    def value_upper_bound(self, gamma: float, step_reward_extra: float = 0.0) -> float:
         """No discounted return of an episode can exceed this: every step but the last earns at most
-        1 (the progress ratio <= 1), the last at most 1 + the bonus. A critic above it overestimates."""
-        return 1.0 / (1.0 - gamma) + self.goal_bonus
+        1 (the progress ratio <= 1) plus `step_reward_extra` (what the env adds to every step's reward
+        at most: reward_contact, twin.episode), the last that + the bonus. A critic above it overestimates."""
+        return (1.0 + step_reward_extra) / (1.0 - gamma) + self.goal_bonus
 
     # --- records ---------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

@@ -64,6 +64,9 @@ log = logging.getLogger(__name__)
 
 
 EXIT_RIG_UNAVAILABLE = 3
+# The files of a finished run's result: what an extension sets aside and a fresh start would replace
+RESULT_FILES = ("summary.json", "final_test.csv", "final_test_steps.csv", "paper_test.csv", "paper_test_steps.csv",
+                "policy.pt")
 
 
 class RunExistsError(ValueError):
@@ -126,12 +129,15 @@ class Trainer:
     """Runs (or resumes) one training run in `run_dir`."""
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
-                 env_factory: Callable[[TrainConfig, Path | None], Any] | None = None) -> None:
+                 env_factory: Callable[[TrainConfig, Path | None], Any] | None = None, start_over: bool = False) -> None:
         """`env_factory`: builds the env in this process instead of the default (the run's own env,
-        in a worker process in sim); a seed of a lockstep group gets its env in `start`."""
+        in a worker process in sim); a seed of a lockstep group gets its env in `start`.
+        `start_over`: the run starts from the beginning, replacing whatever the folder holds (logs,
+        result, checkpoints); without it a folder with a run's logs and no checkpoint is refused."""
         self.cfg = cfg.resolved()
         self.paths = RunPaths(Path(run_dir))
         self.resume = resume
+        self.start_over = start_over
         self.progress = progress
         self.env_factory = env_factory or default_env_factory
         self.timer = Timer()
@@ -168,10 +174,18 @@ class Trainer:
 
     def _check_dir(self, root: Path) -> dict[str, Any] | None:
         has_run = self.paths.config.exists() or self.paths.train_csv.exists() or (root / ckpt.CHECKPOINT_NAME).exists()
-        if has_run and not self.resume:
+        if has_run and not self.resume and not self.start_over:
             raise RunExistsError(
                 f"{root} already holds a run; add --resume to continue it, or choose another --run-dir"
             )
+        if self.start_over:  # from the beginning, whatever the folder holds: nothing of it is resumed
+            logged = self._logged_results(root)
+            if logged:
+                log.warning("--start-over: replacing the run in %s (%s)", root, ", ".join(logged))
+            for path in root.glob("checkpoint*.pt"):
+                path.unlink()
+            (root / f".{ckpt.CHECKPOINT_NAME}.staged").unlink(missing_ok=True)
+            return None
         if self.resume and self.paths.config.exists():
             saved = TrainConfig.read(self.paths.config).resolved().identity()
             mine = self.cfg.identity()  # the machine section may differ, and total_steps grow
@@ -180,21 +194,52 @@ class Trainer:
                 detail = ", ".join(f"{k}: run has {a!r}, asked {b!r}" for k, (a, b) in diff.items())
                 raise ValueError(f"--resume with other settings than the run in {root} ({detail}); "
                                  "leave them out to continue the run as configured")
-        if self.resume:
-            try:
-                payload, path = ckpt.load(root, identity_of(self.cfg))
-                done = int(payload["counters"]["total_steps"])
-                log.info("resuming from %s (episode %d, %d steps)", path, payload["counters"]["episodes"], done)
-                if done > self.cfg.total_steps:
-                    raise ValueError(
-                        f"--steps {self.cfg.total_steps} is below the {done} steps the run in {root} has done "
-                        f"already: give --steps {done} or more to extend it, or leave --steps out to finish it"
-                    )
-                return payload
-            except FileNotFoundError:
-                log.warning("no checkpoint in %s: starting the run from the beginning (logged rows are dropped)",
-                            root)
-        return None
+        if not self.resume:
+            return None
+        try:
+            payload, path = ckpt.load(root, identity_of(self.cfg))
+        except FileNotFoundError:
+            logged = self._logged_results(root)
+            if logged:
+                raise RunExistsError(
+                    f"{root} holds a run's logs ({', '.join(logged)}) but no checkpoint to resume it from: "
+                    "--resume cannot continue it, and starting it again would replace them. Keep them and choose "
+                    "another --run-dir, or add --start-over to replace them (they are lost)") from None
+            log.info("no run in %s yet: starting it", root)
+            return None
+        done = int(payload["counters"]["total_steps"])
+        log.info("resuming from %s (episode %d, %d steps)", path, payload["counters"]["episodes"], done)
+        if done > self.cfg.total_steps:
+            raise ValueError(
+                f"--steps {self.cfg.total_steps} is below the {done} steps the run in {root} has done "
+                f"already: give --steps {done} or more to extend it, or leave --steps out to finish it"
+            )
+        return payload
+
+    def _logged_results(self, root: Path) -> list[str]:
+        """What a run folder holds that starting the run again would replace, in words."""
+        found = []
+        for path in (self.paths.train_csv, self.paths.eval_csv):
+            if path.exists() and (rows := len(read_csv(path))):
+                found.append(f"{rows} {path.name} rows")
+        found += [name for name in RESULT_FILES if (root / name).exists()]
+        return found
+
+    def _set_aside_result(self) -> None:
+        """A finished run extended (more --steps): its result belongs to the shorter run, so it is moved
+        into `result-at-<steps>/` before training goes on; until the run finishes again it has none
+        (reports, rescoring and compare read summary.json as a finished run's)."""
+        aside = self.paths.root / f"result-at-{self.counters.total_steps}"
+        moved = []
+        for name in RESULT_FILES:
+            src = self.paths.root / name
+            if src.exists():
+                aside.mkdir(exist_ok=True)
+                src.replace(aside / name)
+                moved.append(name)
+        if moved:
+            log.info("extending a finished run: its result at %d steps moved to %s/ (%s)",
+                     self.counters.total_steps, aside, ", ".join(moved))
 
     def _build(self, payload: dict[str, Any] | None) -> None:
         cfg = self.cfg
@@ -212,9 +257,11 @@ class Trainer:
         self.eval_log = CsvLog(self.paths.eval_csv, EVAL_COLUMNS)
         if payload is not None:
             restore_run(self, payload)
-        else:
+        else:  # a run from its beginning: no rows and no result yet (_check_dir allowed replacing them)
             self.train_log.truncate_to(0)
             self.eval_log.truncate_to(0)
+            for name in RESULT_FILES:
+                (self.paths.root / name).unlink(missing_ok=True)
 
     def _make_env(self) -> tuple[Any, bool]:
         """The env, and whether its steps run beside the updates (training.run.env_worker): asked for
@@ -319,6 +366,8 @@ class Trainer:
             log.info("%s has finished already (%d steps); nothing to do", self.paths.root, c.total_steps)
             self.close()
             return False
+        if c.training_done and c.total_steps < cfg.total_steps:
+            self._set_aside_result()
         return True
 
     def finish(self, train_wall_s: float) -> int:

@@ -61,7 +61,7 @@ def run_summary(tr: Trainer, train_wall_s: float, steps: int, updates: int) -> d
         "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
         "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
         "best_policy": tr.best.summary(),
-        "critic": critic_check(tr.agent, tr.buffer, tr.obs_dim, cfg.task_def, cfg.gamma),
+        "critic": critic_check(tr.agent, tr.buffer, tr.obs_dim, cfg.task_def, cfg.gamma, cfg.reward_contact),
         "rig_health": rig_health(tr),
         "versions": package_versions(),
         "versions_vs_lock": lock_differences(),  # the tested set (requirements.lock) and what differs
@@ -71,9 +71,11 @@ def run_summary(tr: Trainer, train_wall_s: float, steps: int, updates: int) -> d
     }
     return summary
 
-def critic_check(agent: Any, buffer: Any, obs_dim: int, task_def: str, gamma: float) -> dict[str, Any] | None:
+def critic_check(agent: Any, buffer: Any, obs_dim: int, task_def: str, gamma: float,
+                 reward_contact: float = 0.0) -> dict[str, Any] | None:
     """The final critic's Q1(s, pi(s)) over (up to 4096, evenly spaced) replay states, against
-    the most any return can be (TaskDefinition.value_upper_bound); a warning when it is above.
+    the most any return can be (TaskDefinition.value_upper_bound, with the env's contact reward,
+    at most `reward_contact` a step); a warning when it is above.
     None for an empty buffer or an agent without q_of_policy (a test's stand-in)."""
     q_fn = getattr(agent, "q_of_policy", None)
     if q_fn is None or len(buffer) == 0:
@@ -81,7 +83,7 @@ def critic_check(agent: Any, buffer: Any, obs_dim: int, task_def: str, gamma: fl
     rows = buffer.rows()
     rows = rows[torch.linspace(0, len(rows) - 1, min(len(rows), 4096)).long()]  # no draw from any generator
     q = q_fn(rows[:, :obs_dim])
-    bound = get_task_def(task_def).value_upper_bound(gamma)
+    bound = get_task_def(task_def).value_upper_bound(gamma, step_reward_extra=reward_contact)
     out = {"q_mean": round(float(q.mean()), 3), "q_min": round(float(q.min()), 3),
            "q_max": round(float(q.max()), 3), "q_upper_bound": round(bound, 3),
            "states": int(q.numel()), "overestimated": bool(float(q.max()) > bound)}
