@@ -13,7 +13,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from training.config import ALGOS, IMPLS, PROFILES, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, load_overrides
+from training.config import (
+    ALGOS, IMPLS, PROFILES, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, load_overrides, profile_values,
+)
 from twin.control import CONTROL_MODES
 from twin.observation import canonical_observe
 from twin.task_def import TASK_DEFINITIONS, legacy_task_def
@@ -253,8 +255,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=cmd_compare)
 
 
+def _check_profile_against_file(profile: str | None, algo: str, file_values: dict[str, Any], path: Path | None) -> None:
+    """--profile P with a --config file that sets P's own settings otherwise: the file wins (a run's
+    config.json fixes every learner value), so the run would be recorded as P and train the file's
+    learner. An error naming both; single flags still override a profile on purpose."""
+    if profile is None or not file_values:
+        return
+    mine = profile_values(profile, algo)
+    clash = {k: (mine[k], file_values[k]) for k in mine if k in file_values and file_values[k] != mine[k]}
+    if clash:
+        detail = ", ".join(f"{k}: profile {a!r}, file {b!r}" for k, (a, b) in sorted(clash.items()))
+        raise ValueError(f"--profile {profile} and --config {path} contradict each other ({detail}): the file's values "
+                         f"would train and the record would say {profile}; leave out --profile to train the file's "
+                         "learner, or remove those settings from the file")
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     values: dict[str, Any] = load_overrides(args.config)
+    _check_profile_against_file(getattr(args, "profile", None), getattr(args, "algo", None) or values.get("algo", "td3"),
+                                values, args.config)
     for arg, key in TRAIN_FLAGS:
         v = getattr(args, arg, None)
         if v is not None:
