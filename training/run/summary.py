@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from training.io import read_csv
 from training.paper import paper_success
 from training.versions import lock_differences, package_versions
 from twin.task_def import get_task_def
@@ -94,6 +95,38 @@ def critic_check(agent: Any, buffer: Any, obs_dim: int, task_def: str, gamma: fl
 
 
 def rig_health(tr: Trainer) -> dict[str, Any]:
-    """The backend's counts of retried packets, faults and recoveries this session ({} in sim)."""
+    """The backend's counts of retried packets, faults and recoveries this session ({} in sim), and
+    under "whole_run" the faults.csv counts of every session of the run (a resumed run's earlier
+    faults and give-ups included: the backend's own counts start again with each connect)."""
     backend = getattr(tr.env, "backend", None)
-    return backend.health() if backend is not None else {}
+    health = dict(backend.health()) if backend is not None else {}
+    whole = fault_log_counts(tr.paths.faults)
+    if whole is not None:
+        health["whole_run"] = whole
+    return health
+
+
+# faults.csv actions (hardware/fault_log.py) counted over a whole run, under the names rig_health uses
+FAULT_LOG_ACTIONS = {"detected": "faults", "recovered": "recoveries", "given-up": "given_up",
+                     "operator": "operator_answers", "manual": "operator_waits"}
+
+
+def fault_log_counts(path: Path) -> dict[str, Any] | None:
+    """Counts of a run's faults.csv over all its sessions: faults detected (a recovery's first
+    detection, attempt 0), recoveries, give-ups, operator waits and answers, and the episodes that
+    faulted; None where there is no faults.csv (sim). Read as CSV: training reads the file the
+    real backend writes, not the backend's code (imports go training -> twin <- hardware)."""
+    if not Path(path).is_file():
+        return None
+    rows = read_csv(path)
+    counts: dict[str, Any] = {name: 0 for name in FAULT_LOG_ACTIONS.values()}
+    for r in rows:
+        name = FAULT_LOG_ACTIONS.get(r.get("action", ""))
+        if name == "faults" and r.get("attempt") not in ("0", ""):
+            continue  # a re-detection during its own recovery is the same fault
+        if name is not None:
+            counts[name] += 1
+    summaries = [r for r in rows if r.get("action") == "episode-summary"]
+    counts["episodes_logged"] = len(summaries)
+    counts["episodes_faulted"] = sum(r.get("outcome") == "faulted" for r in summaries)
+    return counts
