@@ -180,3 +180,23 @@ def test_a_twin_that_cannot_run_says_so_and_not_that_a_rig_is_unpowered(tmp_path
     code, err = run_cli(["train", "--randomize", wide, "--steps", "50", "--run-dir", tmp_path / "r2", "--no-progress"], capsys)
     assert code == 2 and 'ranges."valve.frictionloss"' in err and "narrow the range" in err
     assert not (tmp_path / "r2" / "train.csv").exists()  # refused at start, before any training
+
+
+def test_an_older_runs_config_json_as_settings_is_read_as_resume_reads_it(tmp_path, capsys):
+    """--help says "see config.json of a run": one from before task definitions (eps_deg,
+    reward_rule) names the definition it ran under, as it does on --resume (issue 45, item 14)."""
+    from training.cli import build_parser
+    from training.commands import config_from_args
+
+    old = TrainConfig().resolved().to_dict()
+    del old["task_def"]
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({"config": {**old, "eps_deg": 5.0, "reward_rule": "goal-first"}}))
+    assert config_from_args(build_parser().parse_args(["train", "--config", str(path)])).task_def == "strict-goal-first"
+    rule = tmp_path / "rule.toml"
+    rule.write_text('reward_rule = "paper"\n')
+    assert config_from_args(build_parser().parse_args(["train", "--config", str(rule)])).task_def == "strict"
+    eps = tmp_path / "eps.toml"
+    eps.write_text("eps_deg = 3.0\n")
+    code, err = run_cli(["train", "--config", eps, "--run-dir", tmp_path / "run", "--no-progress"], capsys)
+    assert code == 2 and "eps_deg = 3.0 has no task definition" in err and len(err.strip().splitlines()) == 1

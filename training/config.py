@@ -476,10 +476,12 @@ def read_settings(path: Path) -> dict[str, Any]:
 
 
 def load_overrides(path: Path | None) -> dict[str, Any]:
-    """The settings a --config file sets (validated names and types), as a plain dict."""
+    """The settings a --config file sets (validated names and types), as a plain dict. A file from
+    before task definitions (an older run's config.json, `eps_deg` / `reward_rule`) is read as
+    `--resume` reads it (`_from_before_task_defs`): it sets the task_def those named."""
     if path is None:
         return {}
-    raw = read_settings(path)
+    raw = _from_before_task_defs(read_settings(path), str(path))
     cfg = TrainConfig.from_dict(raw, origin=str(path))
     return {k: getattr(cfg, k) for k in raw}
 
