@@ -109,6 +109,11 @@ def test_a_curves_label_names_a_profile_or_task_definition_that_is_not_the_defau
     assert labels["today"] == "sim TD3 90 s10"
     assert labels["lab"] == "sim TD3 90 s10 profile lab"
     assert labels["strict"] == "sim TD3 90 s10 task-def strict"
+    # control, observations and the contact reward are a run's identity too (issue 45, item 11)
+    TrainConfig.from_dict({"algo": "td3", "seed": 10, "control": "velocity", "observe": ["touch", "load"],
+                           "reward_contact": 30.0}).resolved().write(tmp_path / "sensing.json")
+    sensing = run_label(json.loads((tmp_path / "sensing.json").read_text())["config"])
+    assert sensing == "sim TD3 90 s10 control velocity 0.5 s observe load+touch reward-contact 30"
     # a config.json from before task definitions names its reward rule instead
     assert run_label({"backend": "sim", "algo": "sac", "task": "30-330", "seed": 11, "reward_rule": "paper",
                       "eps_deg": 5.0}) == "sim SAC 30-330 s11 task-def strict"

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from training.io import EVAL_COLUMNS, TRAIN_COLUMNS, read_csv
+from twin.control import VELOCITY_PERIOD_S
 from twin.task_def import DEFAULT_TASK_DEF, legacy_task_def
 
 
@@ -64,15 +65,22 @@ def load_curves(run_dir: Path, label: str | None = None) -> Curves:
 
 
 def run_label(meta: dict) -> str:
-    """What a run is, from its config.json: backend, twin overlays, algorithm, task and seed, and the
-    task definition and learner profile where they are not the defaults, so that curves of two
-    profiles or two task definitions on one figure can be told apart."""
+    """What a run is, from its config.json: backend, twin overlays, algorithm, task and seed, and
+    whatever else of its identity is not the default (task definition, control and its velocity
+    period, added observations, contact reward, learner profile), so that two different runs on one
+    figure never read the same."""
     twin = (" +params" if meta.get("params") else "") + (" +randomized" if meta.get("randomize") else "")
     # a run from before task definitions existed records reward_rule instead (training.config)
     task_def = meta.get("task_def") or (legacy_task_def(str(meta["reward_rule"])) if "reward_rule" in meta
                                         else DEFAULT_TASK_DEF)
-    extras = (f" task-def {task_def}" if task_def != DEFAULT_TASK_DEF else "") + (
-        f" profile {meta['profile']}" if meta.get("profile", "standard") != "standard" else "")
+    extras = f" task-def {task_def}" if task_def != DEFAULT_TASK_DEF else ""
+    if meta.get("control", "position") != "position":
+        extras += f" control {meta['control']} {float(meta.get('velocity_period_s', VELOCITY_PERIOD_S)):g} s"
+    if meta.get("observe"):
+        extras += " observe " + "+".join(meta["observe"])
+    if float(meta.get("reward_contact") or 0.0) > 0:
+        extras += f" reward-contact {float(meta['reward_contact']):g}"
+    extras += f" profile {meta['profile']}" if meta.get("profile", "standard") != "standard" else ""
     return (f"{meta.get('backend', '?')}{twin} {meta.get('algo', '?').upper()} {meta.get('task', '?')} "
             f"s{meta.get('seed', '?')}{extras}")
 
