@@ -200,3 +200,34 @@ def test_an_older_runs_config_json_as_settings_is_read_as_resume_reads_it(tmp_pa
     eps.write_text("eps_deg = 3.0\n")
     code, err = run_cli(["train", "--config", eps, "--run-dir", tmp_path / "run", "--no-progress"], capsys)
     assert code == 2 and "eps_deg = 3.0 has no task definition" in err and len(err.strip().splitlines()) == 1
+
+
+def _logged_run(root: Path) -> Path:
+    """A run folder with a few logged training episodes, enough for `compare`."""
+    from training.io import TRAIN_COLUMNS, CsvLog
+
+    root.mkdir(parents=True)
+    TrainConfig().resolved().write(root / "config.json")
+    with CsvLog(root / "train.csv", TRAIN_COLUMNS) as out:
+        for k in range(6):
+            out.append((k, 50 * (k + 1), -10.0 + k, k % 2, 50, 1.0, 0))
+    return root
+
+
+@pytest.mark.parametrize("window", ["-3", "0"])
+def test_compare_refuses_a_window_of_no_episodes(tmp_path, capsys, window):
+    run = _logged_run(tmp_path / "run")
+    with pytest.raises(SystemExit) as stop:  # argparse: one line naming --window, exit 2
+        main(["compare", str(run), "--out", str(tmp_path / "c.png"), "--window", window])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "--window" in err and "Traceback" not in err
+    assert not (tmp_path / "c.png").exists()
+
+
+def test_compare_into_a_folder_writes_and_names_the_file_it_wrote(tmp_path, capsys):
+    run = _logged_run(tmp_path / "run")
+    folder = tmp_path / "figs"
+    assert main(["compare", str(run), "--out", str(folder)]) == 0
+    out = capsys.readouterr().out
+    assert (folder / "compare.png").is_file() and not (tmp_path / "figs.png").exists()
+    assert f"wrote {folder / 'compare.png'} " in out

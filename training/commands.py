@@ -250,8 +250,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("compare", help="overlay the learning curves of runs or grids (e.g. sim vs real)")
     p.add_argument("runs", nargs="+", type=Path, help="run folders or grid folders")
-    p.add_argument("--out", type=Path, required=True, help="output .png")
-    p.add_argument("--window", type=int, default=20, help="rolling-mean window in episodes")
+    p.add_argument("--out", type=Path, required=True,
+                   help="the figure: FILE.png (or .pdf, .svg); a name without a suffix is a folder, to hold compare.png")
+    p.add_argument("--window", type=_count(1), default=20, help="rolling-mean window in episodes (default 20)")
     p.set_defaults(handler=cmd_compare)
 
 

@@ -107,8 +107,22 @@ def plot_profiles(scores: dict[str, dict[str, list[float]]], out: Path) -> Path:
     return Path(out)
 
 
+COMPARE_NAME = "compare.png"  # the figure `plot_compare` writes into a folder
+
+
+def compare_figure_path(out: Path) -> Path:
+    """The file `plot_compare` writes for `out`: `out` itself when it names a file (it has a
+    suffix, .png, .pdf, ...), else `out`/compare.png, `out` a folder (matplotlib would otherwise
+    write `out`.png beside it, and the caller would report a file that does not exist)."""
+    out = Path(out)
+    return out / COMPARE_NAME if out.is_dir() or not out.suffix else out
+
+
 def plot_compare(curves: Sequence[Curves], out: Path, window: int = 20) -> Path:
-    """Overlay the learning curves of any runs (e.g. sim against real), one colour per run."""
+    """Overlay the learning curves of any runs (e.g. sim against real), one colour per run;
+    returns the file written (`compare_figure_path`). `window` >= 1 episodes."""
+    if window < 1:
+        raise ValueError(f"the rolling-mean window must be >= 1 episode, got {window}")
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.5), constrained_layout=True)
     for idx, c in enumerate(curves):
@@ -126,7 +140,7 @@ def plot_compare(curves: Sequence[Curves], out: Path, window: int = 20) -> Path:
             ax.set_ylim(-0.03, 1.03)
     axes[0].legend(fontsize=8, loc="best")
     fig.suptitle(f"Comparison (rolling means, window {window}; dashed = real rig)", fontsize=12)
-    out = Path(out)
+    out = compare_figure_path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
