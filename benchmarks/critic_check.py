@@ -7,7 +7,8 @@ TorchRLAgent.q_of_policy). On a finished run it gives summary.json's figures.
 
     .venv/bin/python benchmarks/critic_check.py RUN [RUN ...]
 
-Prints one JSON line per run: the folder, its steps so far and the check.
+Prints one JSON line per run: the folder, its steps so far and the check. A folder that cannot be
+checked is named on stderr and the others are checked still; the exit code is then 2.
 """
 
 from __future__ import annotations
@@ -41,13 +42,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (each with config.json and a checkpoint)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    failed = 0  # a bad folder is named and skipped: the runs after it are still checked
     for run in args.runs:
         try:
-            print(json.dumps(critic_of_run(run)))
+            print(json.dumps(critic_of_run(run)), flush=True)
         except (FileNotFoundError, ValueError) as exc:
             print(f"critic_check: {run}: {exc}", file=sys.stderr)
-            return 2
-    return 0
+            failed += 1
+    if failed:
+        print(f"critic_check: {failed} of {len(args.runs)} folder(s) could not be checked", file=sys.stderr)
+    return 2 if failed else 0
 
 
 if __name__ == "__main__":

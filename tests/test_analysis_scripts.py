@@ -191,3 +191,8 @@ def test_critic_check_reads_summarys_figures_from_the_checkpoint(tmp_path: Path,
     assert got["critic"] == json.loads((run / "summary.json").read_text())["critic"]
     assert script.main([str(tmp_path / "nothing")]) == 2
     assert "no config.json" in capsys.readouterr().err
+    # a bad folder among several is named, and the runs after it are checked still
+    assert script.main([str(tmp_path / "nothing"), str(run), str(tmp_path / "neither")]) == 2
+    out, err = capsys.readouterr()
+    assert [json.loads(line)["run"] for line in out.splitlines()] == [str(run)]
+    assert "nothing" in err and "neither" in err and "2 of 3 folder(s)" in err
