@@ -29,6 +29,11 @@ def run_dirs(paths: list[Path]) -> list[Path]:
     return out
 
 
+def _rate(rate: float | None) -> str:
+    """A success rate as the table prints it: n/a for a test of no fault-free episode."""
+    return "n/a" if rate is None else f"{rate:.2f}"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("paths", nargs="+", type=Path)
@@ -45,12 +50,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| run | tested under | success | under {args.task_def} | exact | cut short |")
     print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
-        rate = "n/a" if r["success_rate"] is None else f"{r['success_rate']:.2f}"
         bound = "" if r["exact"] else " (at least)"
-        print(f"| {r['run']} | {r['task_def_run']} | {r['success_rate_run']:.2f} | {rate}{bound} | "
+        print(f"| {r['run']} | {r['task_def_run']} | {_rate(r['success_rate_run'])} | {_rate(r['success_rate'])}{bound} | "
               f"{'yes' if r['exact'] else 'final error only'} | {r['cut_short']} |")
     if args.json is not None:
-        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+        try:  # a folder that does not exist yet is made, as --out folders are
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(rows, indent=2) + "\n")
+        except OSError as exc:
+            print(f"rescore: cannot write --json {args.json} ({exc.strerror or exc}): choose a file you can write",
+                  file=sys.stderr)
+            return 2
     return 0 if rows else 2
 
 

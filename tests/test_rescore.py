@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -14,6 +16,7 @@ from training.reports.rescore import rescore
 def _run(tmp: Path, task_def: str, episodes: list[tuple[list[float], float, bool]], steps_file: bool = True) -> Path:
     """A run folder whose final test had these episodes: (valve readings from the reset on, goal, success)."""
     TrainConfig(task_def=task_def).resolved().write(tmp / "config.json")
+    (tmp / "summary.json").write_text(json.dumps({"final_test": {"episodes": len(episodes)}}))
     with CsvLog(tmp / "final_test.csv", TEST_COLUMNS) as out:
         for k, (valve, goal, success) in enumerate(episodes):
             err = abs(goal - valve[-1])
@@ -73,11 +76,46 @@ def test_evaluate_under_another_definition_names_it_and_rescores_back(tmp_path: 
     run = tmp_path / "run"
     assert main(["train", "--config", str(cfg), "--run-dir", str(run), "--no-progress"]) == 0
     assert main(["evaluate", str(run), "--steps", "12", "--task-def", "strict"]) == 0
-    import json
-
     result = json.loads((run / "evaluate-sim-strict.json").read_text())
     assert result["task_def"] == "strict" and result["episodes"] == 2
     assert (run / "evaluate-sim-strict_steps.csv").is_file()
     # the run's own test rescored under its own definition is the test itself
     own = rescore(run, "lab")
     assert own.exact and own.successes == own.successes_run and own.cut_short == 0
+    # the strict test is tested under strict, not under the run's lab (issue 45, item 9)
+    assert rescore(run, "lab", test="evaluate-sim-strict").task_def_run == "strict"
+
+
+def _rescore_script():
+    spec = importlib.util.spec_from_file_location("rescore_script", Path(__file__).parent.parent / "benchmarks" / "rescore.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_torn_last_row_is_an_error_not_a_smaller_test(tmp_path: Path) -> None:
+    """read_csv leaves out a torn last row: 9 of 10 episodes must not be rescored as the test
+    (issue 45, item 9: 0.90 became 0.95). summary.json says how many episodes were tested."""
+    run = _run(tmp_path, "strict", [STRICT_SUCCESS] * 9 + [NEVER_NEAR])
+    text = (run / "final_test.csv").read_text()
+    (run / "final_test.csv").write_text(text[: text.rstrip("\n").rfind("\n") + 4])  # the last row torn
+    with pytest.raises(ValueError, match="final_test.csv holds 9 test episode.s., but summary.json says 10"):
+        rescore(run, "lab")
+    (run / "summary.json").unlink()
+    with pytest.raises(ValueError, match="summary.json does not exist"):
+        rescore(run, "lab")
+
+
+def test_the_script_on_a_header_only_test_and_a_json_into_a_new_folder(tmp_path: Path, capsys) -> None:
+    """issue 45, item 17: a header-only final_test.csv was a TypeError, --json into a missing folder
+    an error after the table."""
+    script = _rescore_script()
+    empty = _run(tmp_path / "empty", "strict", [])  # its record says 0 episodes: a row of n/a
+    torn = _run(tmp_path / "torn", "strict", [STRICT_SUCCESS])
+    (torn / "final_test.csv").write_text(",".join(TEST_COLUMNS) + "\n")  # summary.json says 1
+    out_json = tmp_path / "new" / "folder" / "rows.json"
+    assert script.main([str(empty), str(torn), "--task-def", "lab", "--json", str(out_json)]) == 0
+    out, err = capsys.readouterr()
+    assert "| empty | strict | n/a | n/a |" in out
+    assert "torn: " in err and "holds 0 test episode(s), but summary.json says 1" in err
+    assert [r["run"] for r in json.loads(out_json.read_text())] == ["empty"]
