@@ -371,4 +371,46 @@ def test_the_velocity_period_is_a_recorded_setting_and_each_step_runs_it(tmp_pat
     assert json.loads((tmp_path / "run" / "config.json").read_text())["config"]["velocity_period_s"] == 0.25
     with pytest.raises(SystemExit) as exc:
         main(args[:-1] + [str(tmp_path / "other"), "--velocity-period", "0"])
-    assert exc.value.code == 2 and "--velocity-period: expected a number > 0" in capsys.readouterr().err
+    assert exc.value.code == 2 and "--velocity-period: expected seconds > 0 and <= 10, got '0'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("period", ["-1", "0", "1e9", "nan", "x"])
+def test_a_velocity_period_out_of_bounds_is_refused_naming_the_bounds(tmp_path, capsys, period):
+    """issue 45, item 15: 1e9 s ran for months with no output; -1 said ">= 0" though 0 is refused."""
+    from training.cli import main
+
+    (tmp_path / "file").write_text("")  # a --run-dir no run can use: were the period let through, it stops there
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--control", "velocity", "--velocity-period", period, "--run-dir", str(tmp_path / "file")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and f"--velocity-period: expected seconds > 0 and <= 10, got '{period}'" in err
+
+
+def test_a_velocity_period_in_a_file_or_gym_make_is_checked_in_words(tmp_path, capsys):
+    import gymnasium as gym
+
+    from training.cli import build_parser
+    from training.commands import config_from_args
+    from training.config import TrainConfig
+
+    for bad in ("0.5", 1e9):  # a string was a TypeError deep in the env; 1e9 ran for months
+        with pytest.raises(ValueError, match="velocity_period_s"):
+            gym.make("GripperTwin/Valve90Velocity-v0", velocity_period_s=bad)
+        with pytest.raises(ValueError, match="velocity_period_s"):
+            TrainConfig(control="velocity", velocity_period_s=bad)
+    (tmp_path / "long.toml").write_text("control = \"velocity\"\nvelocity_period_s = 1e9\n")
+    with pytest.raises(ValueError, match="velocity_period_s"):  # settled before anything runs (main: exit 2)
+        config_from_args(build_parser().parse_args(["train", "--config", str(tmp_path / "long.toml")]))
+
+
+def test_a_velocity_period_under_position_control_is_warned_about(tmp_path, capsys):
+    """Recorded in config.json but it moves nothing: said before the run starts."""
+    from training.cli import main
+
+    (tmp_path / "file").write_text("")  # a --run-dir that is a file: the run stops right after the warning
+    assert main(["train", "--velocity-period", "2", "--run-dir", str(tmp_path / "file"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "warning: velocity_period_s = 2 is read only with --control velocity" in err
+    assert main(["train", "--control", "velocity", "--velocity-period", "2", "--run-dir", str(tmp_path / "file"),
+                 "--no-progress"]) == 2
+    assert "warning" not in capsys.readouterr().err

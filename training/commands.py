@@ -16,7 +16,7 @@ from typing import Any
 from training.config import (
     ALGOS, IMPLS, PROFILES, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, load_overrides, profile_values,
 )
-from twin.control import CONTROL_MODES
+from twin.control import CONTROL_MODES, VELOCITY_PERIOD_MAX_S, VELOCITY_PERIOD_S, check_velocity_period_s
 from twin.observation import canonical_observe
 from twin.task_def import TASK_DEFINITIONS, legacy_task_def
 
@@ -80,11 +80,12 @@ def _non_negative(text: str) -> float:
     return value
 
 
-def _positive(text: str) -> float:
-    value = _non_negative(text)
-    if value == 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
+def _velocity_period_s(text: str) -> float:
+    """--velocity-period: seconds in (0, VELOCITY_PERIOD_MAX_S] (twin.control, the one check)."""
+    try:
+        return check_velocity_period_s(float(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds > 0 and <= {VELOCITY_PERIOD_MAX_S:g}, got {text!r}") from None
 
 
 def _count(minimum: int) -> Any:
@@ -164,9 +165,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--control", choices=CONTROL_MODES, default=None,
                    help="position (default, the paper's): the action is each joint's target; velocity: each joint's "
                         "speed for --velocity-period seconds per step (twin/control.py)")
-    p.add_argument("--velocity-period", dest="velocity_period_s", type=_positive, default=None, metavar="S",
-                   help="with --control velocity: seconds each action's speeds run before the joints hold (default "
-                        "0.5, the lab's SLEEP_TIME)")
+    p.add_argument("--velocity-period", dest="velocity_period_s", type=_velocity_period_s, default=None,
+                   metavar="S", help="with --control velocity: seconds each action's speeds run before the joints hold "
+                                     f"(default 0.5, the lab's SLEEP_TIME; at most {VELOCITY_PERIOD_MAX_S:g})")
     p.add_argument("--observe", type=_observe_list, default=None, metavar="load,touch",
                    help="readings added to the paper's 19-value observation: load (the 9 servos' Present Load), "
                         "touch (3 fingertip forces; the twin and the virtual rig have them)")
@@ -353,6 +354,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         cfg = config_from_args(args)
     run_dir = run_dir or default_run_dir(cfg)
+    _warn_unused_velocity_period(cfg)
     print(f"training {cfg.algo.upper()} on task {cfg.task} ({cfg.backend}), {cfg.total_steps} steps, "
           f"seed {cfg.seed} -> {run_dir}", file=sys.stderr)
     trainer = Trainer(cfg, run_dir, resume=args.resume, progress=not args.no_progress, start_over=args.start_over)
@@ -370,6 +372,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     return code
 
 
+def _warn_unused_velocity_period(cfg: TrainConfig) -> None:
+    """A velocity period under position control is recorded in config.json but moves nothing: said,
+    so that a run is not taken for one whose steps lasted that long."""
+    if cfg.control != "velocity" and cfg.velocity_period_s != VELOCITY_PERIOD_S:
+        print(f"gripper-twin train: warning: velocity_period_s = {cfg.velocity_period_s:g} is read only with "
+              f"--control velocity; under {cfg.control} control it does nothing (add --control velocity, or leave "
+              "--velocity-period out)", file=sys.stderr)
+
+
 def _train_seeds(args: argparse.Namespace) -> int:
     """`train --seeds`: the seeds in lockstep (training.run.lockstep), a run folder each."""
     from training.reports.grid import run_name
@@ -377,6 +388,7 @@ def _train_seeds(args: argparse.Namespace) -> int:
     from training.run.loop import Trainer
 
     base = config_from_args(args)
+    _warn_unused_velocity_period(base)
     root = args.run_dir or Path("runs")
     trainers = []
     for seed in args.seeds:

@@ -26,7 +26,7 @@ from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 from training.io import atomic_write_text
 from twin.backend import load_backend_class
-from twin.control import VELOCITY_PERIOD_S, check_control
+from twin.control import VELOCITY_PERIOD_S, check_control, check_velocity_period_s
 from twin.observation import canonical_observe
 from twin.episode import DEFAULT_MAX_EPISODE_STEPS
 from twin.machine import available_cores
@@ -213,7 +213,8 @@ class EnvConfig:
     # Readings added to the observation (twin.observation.OBSERVABLES), kept in their canonical order.
     observe: Annotated[tuple[str, ...], Field(strict=False), AfterValidator(canonical_observe)] = ()
     reward_contact: NonNegative = 0.0  # reward per step x the fraction of fingertips touching
-    velocity_period_s: Rate = VELOCITY_PERIOD_S  # how long a velocity action runs (control="velocity")
+    # how long a velocity action runs (control="velocity"), at most twin.control.VELOCITY_PERIOD_MAX_S
+    velocity_period_s: Annotated[float, AfterValidator(check_velocity_period_s)] = VELOCITY_PERIOD_S
 
 
 @pydantic_dataclass(config=_STRICT)

@@ -25,6 +25,8 @@ The lab's own library later added exactly this variant (cares_lib 0b933c9, 2023-
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -34,12 +36,31 @@ CONTROL_MODES = ("position", "velocity")
 # Seconds a velocity command runs before the joints hold: the lab's SLEEP_TIME after
 # `move_velocity` (gripper_gym b379990, scripts/environments/Environment.py).
 VELOCITY_PERIOD_S = 0.5
+# The longest a velocity action may run: twice the longest position step of any task definition
+# (the lab's 5 s time-out, twin.task_def), so a 50-step episode lasts at most 500 s on the rig.
+# At the rig's speed limit a joint crosses its whole range in about 2.3 s; a longer period only
+# holds the joints at their limits, and 1e9 s would run for months with no output.
+VELOCITY_PERIOD_MAX_S = 10.0
 
 
 def check_control(control: str) -> str:
     if control not in CONTROL_MODES:
         raise ValueError(f"unknown control mode {control!r}; valid: {', '.join(CONTROL_MODES)} (--control)")
     return control
+
+
+def check_velocity_period_s(value: object) -> float:
+    """`value` as a velocity period in seconds, in (0, VELOCITY_PERIOD_MAX_S]; a ValueError that
+    names the setting otherwise. A number only: "0.5" from a file or `gym.make` is refused in words
+    (as every typed setting of a config is), not a TypeError from a comparison deep in the env."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"velocity_period_s is a number of seconds, got {value!r} ({type(value).__name__}): "
+                         f"give e.g. 0.5, not a string")
+    seconds = float(value)
+    if not 0 < seconds <= VELOCITY_PERIOD_MAX_S:  # NaN fails too
+        raise ValueError(f"velocity_period_s must be > 0 and <= {VELOCITY_PERIOD_MAX_S:g} seconds (a velocity "
+                         f"action runs that long per step), got {value!r}")
+    return seconds
 
 
 def clip_action(action: ArrayLike) -> NDArray[np.float64]:

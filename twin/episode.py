@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from twin.backend import Backend, BackendClosedError, BackendFault, RigUnavailableError, StepReport
-from twin.control import VELOCITY_PERIOD_S, check_control, clip_action
+from twin.control import VELOCITY_PERIOD_S, check_control, check_velocity_period_s, clip_action
 from twin.observation import build_observation, canonical_observe
 from twin.sensing import TouchReader, contact_fraction
 from twin.rig import N_JOINTS, RigConfig
@@ -53,8 +53,7 @@ class EpisodeConfig:
         object.__setattr__(self, "observe", canonical_observe(self.observe))
         if not (np.isfinite(self.reward_contact) and self.reward_contact >= 0):
             raise ValueError(f"reward_contact must be a number >= 0 (0: off), got {self.reward_contact}")
-        if not self.velocity_period_s > 0:
-            raise ValueError(f"velocity_period_s must be > 0 seconds, got {self.velocity_period_s}")
+        object.__setattr__(self, "velocity_period_s", check_velocity_period_s(self.velocity_period_s))
 
     @property
     def needs_touch(self) -> bool:
