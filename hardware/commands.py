@@ -50,6 +50,27 @@ def _rig_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _tcp_port(text: str) -> int:
+    """An argparse type: a TCP port, 0 (any free one) to 65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number 0-65535, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 0-65535 (0: any free port), got {value}")
+    return value
+
+
+def _serve_touch(server: Any, port: int) -> int:
+    """Start the touch server; the port it listens on. A port another program holds (or one this
+    user may not open) is a ValueError naming it and the fix, not a socket traceback."""
+    try:
+        return int(server.start())
+    except OSError as exc:
+        raise ValueError(f"--touch-port {port}: cannot listen on 127.0.0.1:{port} ({exc.strerror or exc}): another "
+                         "program may hold it; choose another port, or 0 for any free one") from None
+
+
 def _virtual_rig(args: argparse.Namespace) -> int:
     from hardware.touch import TouchServer
     from hardware.virtual.faults import FaultSpec
@@ -67,11 +88,13 @@ def _virtual_rig(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     touch = None
     try:
+        if args.touch_port is not None:  # before the rig serves: a port in use stops it with nothing started
+            touch = TouchServer(rig.touch_reader(), args.touch_port)
+            touch_port = _serve_touch(touch, args.touch_port)
         port = rig.start()
         print(port, flush=True)  # the first line of stdout is the device path, for scripts
-        if args.touch_port is not None:
-            touch = TouchServer(rig.touch_reader(), args.touch_port)
-            print(f"touch-port {touch.start()}", flush=True)  # the second: the touch sensors' port
+        if touch is not None:
+            print(f"touch-port {touch_port}", flush=True)  # the second: the touch sensors' port
         log.info("virtual rig on %s (%s world, %s clock%s); Ctrl-C to stop", port, args.world,
                  "realtime" if args.realtime else f"{args.sim_dt_per_poll} s per poll",
                  f", faults: {args.faults}" if args.faults else "")
@@ -133,7 +156,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     v.add_argument("--params", default=None, metavar="FILE",
                    help="parameter overlay (TOML, the schema of models/gripper_params.toml, any subset of its "
                    "run-time entries): a rig whose build differs from the nominal twin")
-    v.add_argument("--touch-port", type=int, default=None, metavar="N",
+    v.add_argument("--touch-port", type=_tcp_port, default=None, metavar="N",
                    help="also serve the twin's fingertip touch sensors on 127.0.0.1:N (0: a free port; printed as "
                         "the second line of stdout), for train --observe touch --touch-port N")
     v.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")

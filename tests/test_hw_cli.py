@@ -76,6 +76,27 @@ def test_bad_fault_spec_is_one_clean_line(capsys):
     assert "bad fault spec item 'drop=7'" in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("port", ["-1", "70000", "x"])
+def test_virtual_rig_touch_port_out_of_range_is_one_line(capsys, port):
+    with pytest.raises(SystemExit) as stop:
+        hw_main(["virtual-rig", "--touch-port", port])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "--touch-port: expected a port number 0-65535" in err and "Traceback" not in err
+
+
+def test_virtual_rig_touch_port_in_use_is_one_line_before_the_rig_serves(capsys):
+    import socket
+
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        taken = holder.getsockname()[1]
+        assert hw_main(["virtual-rig", "--touch-port", str(taken), "--duration", "5"]) == 2
+    out, err = capsys.readouterr()
+    assert f"--touch-port {taken}: cannot listen on 127.0.0.1:{taken}" in err and "choose another port" in err
+    assert "Traceback" not in err and out == ""  # no device path printed: nothing was served
+
+
 def test_virtual_rig_command_in_a_subprocess_serves_the_backend():
     proc = subprocess.Popen(
         [sys.executable, "-m", "hardware.commands", "virtual-rig", "--faults", "seed=1,overload=3@3"],  # home is 2 goal writes (lift, swing)
