@@ -21,7 +21,7 @@ without a terminal `RigUnavailableError` is raised. Every stage goes to faults.c
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from hardware.bus import BusFault, CommFault, HardwareErrorFault
 from hardware.config import BusConfig
@@ -36,6 +36,16 @@ BUS_SETTLE_S = 0.01  # for late status packets of a failed transaction
 
 def fault_kind(fault: BaseException) -> str:
     return getattr(fault, "kind", None) or "backend"
+
+
+def _what_to_check(servo_id: int | None, named: Sequence[int]) -> str:
+    """The operator's first check, naming the servo(s) at fault: the fault's own, else those the
+    failed attempts named, else the whole rig (a port or bus failure names no servo)."""
+    ids = [servo_id] if servo_id is not None else sorted(set(named))
+    if not ids:
+        return "check the rig's power, the U2D2 and the bus cables (no servo was named)"
+    which = f"servo {ids[0]}" if len(ids) == 1 else "servos " + ", ".join(map(str, ids))
+    return f"check the power and cables of {which}"
 
 
 class Recovery:
@@ -56,18 +66,21 @@ class Recovery:
         self.health.faults += 1
         kind, sid = fault_kind(fault), getattr(fault, "servo_id", None)
         self.events(sid, kind, "detected", 0, "fault", str(fault))
+        named: list[int] = []  # the servos the failed attempts named, for the operator's message
         try:
             for attempt in range(1, self.config.max_recovery_attempts + 1):
                 try:
                     self.attempt(fault, attempt)
                 except BackendFault as failure:
-                    self.events(getattr(failure, "servo_id", None), fault_kind(failure), "attempt-failed", attempt,
-                                "failed", str(failure))
+                    failed_sid = getattr(failure, "servo_id", None)
+                    if failed_sid is not None:
+                        named.append(int(failed_sid))
+                    self.events(failed_sid, fault_kind(failure), "attempt-failed", attempt, "failed", str(failure))
                     continue
                 self.health.recoveries += 1
                 self.events(sid, kind, "recovered", attempt, "ok")
                 return
-            self.manual(fault)
+            self.manual(fault, named)
         finally:
             self.rig.io.invalidate()
 
@@ -107,16 +120,17 @@ class Recovery:
                            (silent or list(errors))[0])
         self.events(None, kind, "verify", attempt, "ok")
 
-    def manual(self, fault: BackendFault) -> None:
-        """The operator's turn, until continue, a reboot or home that works, or quit."""
+    def manual(self, fault: BackendFault, named: Sequence[int] = ()) -> None:
+        """The operator's turn, until continue, a reboot or home that works, or quit. `named`: the
+        servos the failed automatic attempts named (the fault itself may name none)."""
         kind, sid = fault_kind(fault), getattr(fault, "servo_id", None)
         summary = f"{self.config.max_recovery_attempts} automatic recovery attempt(s) failed after: {fault}"
         op = self.operator
         if not op.available():
             self.events(sid, kind, "given-up", "manual", "no-operator", summary)
             raise RigUnavailableError(
-                f"{summary}. No terminal to ask an operator (manual mode needs one): check the servo "
-                f"{sid if sid is not None else ''} power and cables, run `gripper-twin rig-check`, then resume."
+                f"{summary}. No terminal to ask an operator (manual mode needs one): {_what_to_check(sid, named)}, "
+                "run `gripper-twin rig-check`, then resume."
             ) from fault
         while True:
             self.events(sid, kind, "manual", "manual", "asking", summary)

@@ -122,3 +122,35 @@ def test_fault_specs_naming_servos_the_rig_lacks_are_refused():
     from training.cli import main
 
     assert main(["virtual-rig", "--faults", "vanish=0@5:1", "--world", "kinematic"]) == 2
+
+
+@pytest.mark.parametrize("found, says", [(6, "check the power and cables of servo 6,"),
+                                         (None, "check the rig's power, the U2D2 and the bus cables")])
+def test_the_message_on_a_lost_rig_names_the_servo_to_check(found, says):
+    """issue 45, item 18: a fault that names no servo (the port failed) gave "check the servo  power";
+    the servo the failed attempts found is the one to check, or the rig's power when none was."""
+    from hardware.bus import BusFault
+    from hardware.config import BusConfig
+    from hardware.recovery import Recovery
+    from twin.backend import RigUnavailableError
+
+    class Rig:
+        class io:  # noqa: N801 - the rig's I/O layer, of which recovery only invalidates the cache
+            @staticmethod
+            def invalidate() -> None:
+                pass
+
+    class Health:
+        faults = recoveries = 0
+
+    class StillFailing(Recovery):
+        def attempt(self, fault, attempt):
+            raise BusFault(f"after recovery: silent {[found] if found else []}", "verify", found)
+
+    events = []
+    recovery = StillFailing(Rig(), BusConfig(max_recovery_attempts=2), Health(), lambda *row: events.append(row),
+                            NoOperator(), home=lambda: None, step_timeout_s=lambda: 5.0)
+    with pytest.raises(RigUnavailableError, match="No terminal") as stop:
+        recovery.recover(BusFault("the serial port failed", "port"))  # a fault that names no servo
+    assert says in str(stop.value) and "servo  " not in str(stop.value)
+    assert events[-1][2] == "given-up"
