@@ -151,7 +151,9 @@ def test_log_polls_writes_every_episodes_poll_log_for_calibrate(tmp_path):
                    "hidden_sizes = [8, 8]\neval_every_episodes = 100\n")
     assert main(["train", "--log-polls", "--config", str(cfg), "--run-dir", str(tmp_path / "run"), "--no-progress"]) == 0
     logs = sorted(p.name for p in (tmp_path / "run" / "polls").iterdir())
-    assert logs == ["test-000000", "train-000000", "train-000001"]
+    paper = [name for name in logs if name.startswith("paper-test-")]  # the paper's test: its episodes too
+    assert [name for name in logs if name not in paper] == ["test-000000", "train-000000", "train-000001"]
+    assert len(paper) == len((tmp_path / "run" / "paper_test.csv").read_text().splitlines()) - 1 >= 1
     rec = Recording.load(tmp_path / "run" / "polls" / "train-000001")
     assert len(rec.goal_t) >= 6 + 2  # homing (lift, swing) and six steps
     assert replay_error(rec, replay(rec))["joints_rms_step"] < 0.35  # the twin replays its own episode
