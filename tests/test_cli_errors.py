@@ -231,3 +231,15 @@ def test_compare_into_a_folder_writes_and_names_the_file_it_wrote(tmp_path, caps
     out = capsys.readouterr().out
     assert (folder / "compare.png").is_file() and not (tmp_path / "figs.png").exists()
     assert f"wrote {folder / 'compare.png'} " in out
+
+
+def test_evaluate_speaks_of_its_own_flags_and_refuses_the_rigs_options_on_sim(tmp_path, capsys):
+    """issue 45, item 18: evaluate's --help spoke of --resume, and --touch-port on sim was ignored
+    where train refuses it."""
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--help"])
+    assert "--resume" not in capsys.readouterr().out
+    run = a_run(tmp_path)  # a sim run
+    for flags in (["--touch-port", "5000"], ["--backend", "sim", "--port", "/dev/ttyUSB0"]):
+        code, err = run_cli(["evaluate", run, *flags], capsys)
+        assert code == 2 and "options of the real rig; add --backend real" in err, err

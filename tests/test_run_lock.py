@@ -17,6 +17,9 @@ REPO = Path(__file__).resolve().parents[1]
 def test_a_second_writer_is_refused_with_who_holds_the_folder(tmp_path: Path) -> None:
     first = RunLock(tmp_path).acquire("train")
     with pytest.raises(RunBusyError, match=rf"being written by PID {os.getpid()} \(train: .*another --run-dir"):
+        RunLock(tmp_path).acquire("resume")
+    # evaluate has no --run-dir to choose another (issue 45, item 18)
+    with pytest.raises(RunBusyError, match=r"wait for it to finish \(or stop it\), then evaluate again$"):
         RunLock(tmp_path).acquire("evaluate")
     first.release()
     with RunLock(tmp_path).acquire("resume"):  # free again once let go

@@ -120,8 +120,10 @@ def _seed_list(text: str) -> tuple[int, ...]:
     return seeds
 
 
-def _add_backend_args(p: argparse.ArgumentParser, default: str | None = "sim") -> None:
-    p.add_argument("--backend", default=default, help="sim or real (default: sim, or the run's own with --resume)")
+def _add_backend_args(p: argparse.ArgumentParser, default: str | None = "sim",
+                      default_help: str = "sim, or the run's own with --resume") -> None:
+    """--backend and the real rig's options; `default_help`: what --backend defaults to, in words."""
+    p.add_argument("--backend", default=default, help=f"sim or real (default: {default_help})")
     p.add_argument("--port", default=None, help="serial port of the rig, e.g. /dev/ttyUSB0 (backend real)")
     p.add_argument("--baudrate", type=int, default=None, help="bus baud rate, e.g. 1000000 (backend real)")
     p.add_argument("--touch-port", dest="touch_port", type=_count(1), default=None, metavar="N",
@@ -195,7 +197,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("run_dir", type=Path, help="a training run folder")
     p.add_argument("--steps", type=_count(1), default=1000,
                    help="test steps (default 1000: 20 episodes of 50; with --protocol paper the step budget)")
-    _add_backend_args(p, default=None)
+    _add_backend_args(p, default=None, default_help="the run's own")
     p.add_argument("--seed", type=_count(0), default=None, help="seed of the test episodes (default: the run's)")
     p.add_argument("--params", type=Path, default=None, metavar="FILE",
                    help="evaluate on a twin with this parameter overlay (default: the run's own twin)")
@@ -412,13 +414,25 @@ def _train_seeds(args: argparse.Namespace) -> int:
     return code
 
 
+def _run_backend(run_dir: Path) -> str:
+    """The backend a run trained on, from its config.json ("sim" where it has none: evaluate_run
+    then says the folder is no run)."""
+    path = Path(run_dir) / "config.json"
+    return TrainConfig.read(path).backend if path.is_file() else "sim"
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from training.run.evaluate import evaluate_run
     from twin.backend import RigUnavailableError
 
+    # the rig's options are refused on sim as `train` refuses them: the backend tested is --backend,
+    # else the run's own (a run trained on the rig is tested there with --port and --touch-port)
+    backend = args.backend or _run_backend(args.run_dir)
+    options = _backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate, touch_port=args.touch_port,
+                                                  backend=backend))
     try:
         result = evaluate_run(args.run_dir, steps=args.steps, backend=args.backend, seed=args.seed,
-                              backend_options=_backend_options(args) if args.backend not in (None, "sim") else {},
+                              backend_options=options,
                               params=_overlay_table(args.params) if args.params is not None else None,
                               label=args.params.stem if args.params is not None else None,
                               video=args.video, video_s=args.video_seconds, log_polls=args.log_polls,

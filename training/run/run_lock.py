@@ -29,15 +29,17 @@ class RunLock:
         self._fd: int | None = None
 
     def acquire(self, what: str) -> "RunLock":
+        """Take the lock for `what` ("train", "resume", "evaluate": recorded in the file, and the
+        refusal's advice is that command's: `evaluate` has no --run-dir to choose another)."""
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.read(fd, 4096).decode("utf-8", "replace").strip() or "a process that is starting"
             os.close(fd)
+            then = "then evaluate again" if what == "evaluate" else "or use another --run-dir"
             raise RunBusyError(
-                f"{self.path.parent} is being written by {holder}; wait for it to finish (or stop it), "
-                "or use another --run-dir"
+                f"{self.path.parent} is being written by {holder}; wait for it to finish (or stop it), {then}"
             ) from None
         os.ftruncate(fd, 0)
         stamp = time.strftime("%Y-%m-%d %H:%M:%S")
