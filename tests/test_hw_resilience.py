@@ -154,3 +154,17 @@ def test_the_message_on_a_lost_rig_names_the_servo_to_check(found, says):
         recovery.recover(BusFault("the serial port failed", "port"))  # a fault that names no servo
     assert says in str(stop.value) and "servo  " not in str(stop.value)
     assert events[-1][2] == "given-up"
+
+
+def test_a_failed_start_on_the_rig_leaves_no_folder_behind(tmp_path, capsys):
+    """issue 45, item 18: the port that would not open left an empty folder with a .lock (and the
+    rig's faults.csv, which a later sim run there kept); a folder that was there stays, emptied."""
+    from training.cli import main
+
+    for run, made in ((tmp_path / "new", False), (tmp_path / "made", True)):
+        if made:
+            run.mkdir()
+        assert main(["train", "--backend", "real", "--port", "/dev/no-such-u2d2", "--run-dir", str(run),
+                     "--steps", "10", "--no-progress"]) == 3
+        assert "cannot start on the real backend" in capsys.readouterr().err
+        assert run.exists() == made and (not made or list(run.iterdir()) == [])

@@ -45,6 +45,7 @@ from training.algorithms.fused import stack_seeds, stackable
 from training.run.env_worker import EnvProcess
 from training.run.episodes import EpisodeResult
 from training.run.loop import EXIT_RIG_UNAVAILABLE, Trainer
+from training.run.run_lock import LOCK_NAME
 from training.run.vector_env import LaneEnvs
 from training.timing import Timers
 from twin.backend import RigUnavailableError, load_backend_class
@@ -386,11 +387,13 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
     try:
         started = []
         for k, tr in enumerate(trainers):
+            existed = tr.paths.root.exists()
             try:
                 if tr.start(lane_env=worker.lane(k) if worker is not None else None, group_seeds=seeds):
                     started.append(tr)
             except RigUnavailableError as exc:
                 tr.close()
+                _remove_unstarted_run(tr, made_folder=not existed)
                 print(f"gripper-twin train: cannot start on the {tr.cfg.backend} backend: {exc}", file=sys.stderr)
                 return EXIT_RIG_UNAVAILABLE
         return train_lanes(started, progress=progress) if started else 0
@@ -399,6 +402,24 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
             tr.close()
         if worker is not None:
             worker.close()
+
+
+def _remove_unstarted_run(tr: Trainer, made_folder: bool) -> None:
+    """After a start that failed on the rig (the port would not open, the rig did not answer): a
+    folder that holds no run (no config.json, train.csv or checkpoint: the env comes before them)
+    loses what the failed start left, its .lock and the faults.csv of the rig's first contact (a
+    later run there, in sim, would keep that as its own), and goes if this start made it. A run
+    that was there (a resume) keeps everything, its faults.csv included."""
+    root = tr.paths.root
+    if tr.paths.config.exists() or tr.paths.train_csv.exists() or any(root.glob("checkpoint*.pt")):
+        return
+    for path in (tr.paths.faults, root / LOCK_NAME):
+        path.unlink(missing_ok=True)
+    if made_folder:
+        try:
+            root.rmdir()  # only if empty: nothing else is removed
+        except OSError:
+            pass
 
 
 def _check_group(trainers: list[Trainer]) -> None:
