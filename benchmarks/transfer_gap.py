@@ -57,8 +57,13 @@ def main() -> int:
             print(f"skipping {name}: no finished run in {run}", file=sys.stderr)
             continue
         t0 = time.perf_counter()
-        if args.report_only:
-            found = [run / f"evaluate-{n}.json" for n in ("sim", f"sim-{rig_toml.stem}", "real")]
+        if args.report_only:  # the files of these tests at --steps (training.run.evaluate.evaluate_stem)
+            from training.config import TrainConfig
+            from training.run.evaluate import evaluate_stem
+
+            cfg = TrainConfig.read(run / "config.json")
+            found = [run / f"{evaluate_stem(cfg, backend, args.steps, label=label)}.json"
+                     for backend, label in (("sim", None), ("sim", rig_toml.stem), ("real", None))]
             own, rig_sim, real = (json.loads(f.read_text()) if f.exists() else None for f in found)
             rows.append((name, what, own, rig_sim, real, 0.0))
             continue

@@ -19,11 +19,12 @@ the same way (training/run/best.py; runs trained before it was kept have none).
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
 
-from training.config import TEST_POLICIES, TEST_PROTOCOLS
+from training.config import TEST_POLICIES, TEST_PROTOCOLS, TrainConfig
 from training.io import atomic_write_text
 from training.run.env_factory import default_env_factory
 from training.run.episodes import KIND_TEST, PollLogs, run_test
@@ -34,6 +35,30 @@ from training.run.paper_test import (  # noqa: F401 - PaperActingNoise: evaluate
 from training.run.run_lock import RunLock
 from twin.recording import PollRecorder, VideoWriter, render_recording
 from twin.servo_io import AfterWait
+
+log = logging.getLogger(__name__)
+
+
+def evaluate_stem(run_cfg: TrainConfig, backend: str, steps: int, seed: int | None = None, label: str | None = None,
+                  task_def: str | None = None, protocol: str = "deterministic", policy: str | None = None) -> str:
+    """The file stem of an evaluation of the run configured by `run_cfg`:
+    evaluate-<backend>[-<label>][-<task_def>][-<protocol>][-best|-last][-<steps>steps][-seed<seed>].
+    Each part is there only where the test differs from the run's own test (its task definition,
+    the deterministic protocol of the last policy, or the paper's of the best one, its test's
+    steps: final_test_steps, paper_test_steps for the paper protocol, and its seed), so two tests
+    that differ never share a file, and the run's own test again is evaluate-<backend>.csv."""
+    policy = policy or (PAPER_TEST_POLICY if protocol == "paper" else "last")
+    name = f"evaluate-{backend}" + (f"-{label}" if label else "")
+    name += f"-{task_def}" if task_def is not None and task_def != run_cfg.task_def else ""
+    name += f"-{protocol}" if protocol != "deterministic" else ""
+    if protocol == "paper":  # the paper's test is of the best policy; say so only when it is not
+        name += "-last" if policy != PAPER_TEST_POLICY else ""
+    else:
+        name += "-best" if policy == "best" else ""
+    own_steps = run_cfg.paper_test_steps if protocol == "paper" else run_cfg.final_test_steps
+    name += f"-{steps}steps" if steps != own_steps else ""
+    name += f"-seed{seed}" if seed is not None and seed != run_cfg.seed else ""
+    return name
 
 
 def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, seed: int | None = None,
@@ -52,7 +77,9 @@ def evaluate_run(run_dir: Path, steps: int = 1000, backend: str | None = None, s
     Writes evaluate-<backend>[-<label>].csv and .json into the run folder and returns the summary
     (`label`: e.g. the name of the parameter overlay the twin was evaluated with; a `protocol` other
     than "deterministic" adds its name to the file names; so does a `task_def` other than the run's,
-    twin.task_def, the reward, success test and step rule the test runs under). It tests the run's
+    twin.task_def, the reward, success test and step rule the test runs under, and `steps` or a
+    `seed` other than the run's own test's: `evaluate_stem`; a result of the same test is replaced,
+    said in the log). It tests the run's
     checkpoint.pt, or stops if that is damaged; `allow_older_checkpoint` lets it test
     checkpoint.prev.pt instead, and the output names the file it tested. `video`: an .mp4
     of the first `video_s` seconds of the test, rendered headless: the twin itself in sim; on a rig,
@@ -107,13 +134,11 @@ def _evaluate(run_dir: Path, steps: int, backend: str | None, seed: int | None,
     acting = agent if protocol == "deterministic" else PaperActingPolicy(agent, cfg.algo, eval_cfg.seed)
     env = default_env_factory(eval_cfg, None)
     n = max(1, steps // eval_cfg.max_episode_steps)
-    name = f"evaluate-{eval_cfg.backend}" + (f"-{label}" if label else "")
-    name += f"-{eval_cfg.task_def}" if "task_def" in changes else ""
-    name += f"-{protocol}" if protocol != "deterministic" else ""
-    if protocol == "paper":  # the paper's test is of the best policy; say so only when it is not
-        name += "-last" if policy != PAPER_TEST_POLICY else ""
-    else:
-        name += "-best" if policy == "best" else ""
+    name = evaluate_stem(cfg, eval_cfg.backend, steps, seed=eval_cfg.seed, label=label,
+                         task_def=eval_cfg.task_def, protocol=protocol, policy=policy)
+    if (run_dir / f"{name}.json").exists():  # never silently: the same test's earlier result goes
+        log.warning("%s: replacing the earlier %s.json/.csv, a test of the same policy, steps and seed "
+                    "(in sim it repeats episode for episode; on a rig it is a new measurement)", run_dir, name)
     polls = PollLogs(run_dir / "polls" / name, eval_cfg.backend, eval_cfg.params) if log_polls else None
     recorder = frames = None
     if video is not None:
