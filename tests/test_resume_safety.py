@@ -81,3 +81,13 @@ def test_a_lockstep_group_resumes_from_each_runs_own_settings(tmp_path: Path, ca
     capsys.readouterr()
     assert main([*base, "--resume", "--profile", "lab"]) == 2
     assert "its profile is 'standard'" in capsys.readouterr().err
+
+
+def test_a_fault_log_left_by_a_failed_start_is_not_the_new_runs(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "faults.csv").write_text("time_utc,monotonic_s,servo_id,kind,action,attempt,outcome,detail\n"
+                                    "t,1.0,,port,reopen-port,1,failed,no such port\n")
+    cfg = small_cfg(total_steps=60, final_test_steps=0, paper_test_steps=0)
+    assert train(Trainer(cfg, run, resume=True, progress=False, env_factory=toy_factory())) == 0
+    assert not (run / "faults.csv").exists()  # the toy backend logs nothing: what was there is gone

@@ -167,7 +167,10 @@ class Trainer:
         root = prepare_output_dir(self.paths.root)  # a clear error for a file in the way or no write access
         self._lock = RunLock(root).acquire("resume" if self.resume else "train")
         try:
-            return self._check_dir(root)
+            payload = self._check_dir(root)
+            if payload is None:  # a run from its beginning: a fault log left by an earlier start is not its own
+                self.paths.faults.unlink(missing_ok=True)
+            return payload
         except BaseException:
             self._lock.release()
             raise
