@@ -1,9 +1,10 @@
 """The bus client: Dynamixel Protocol 2.0 over `dynamixel_sdk`, with faults as exceptions.
 
-Every transaction goes through the SDK's PortHandler/PacketHandler (GroupSyncWrite for goals,
-GroupSyncRead's instruction packet and PacketHandler.readRx for the positions, so that each
-servo's status error byte is seen; GroupSyncRead.rxPacket itself drops it). Faults come out as
-`twin.backend.BackendFault` subclasses naming the servo and the kind of fault:
+Every packet goes through the SDK: its PacketHandler frames, stuffs and checks them (txPacket,
+rxPacket), GroupSyncWrite sends the goals, GroupSyncRead the Sync Read's instruction, and the port
+is its PortHandler. The bus itself pairs each status packet with its request (below), which the
+SDK does by ID alone.
+Faults come out as `twin.backend.BackendFault` subclasses naming the servo and the kind of fault:
 
 - `CommFault`: "lost" (no status packet before the SDK's timeout), "corrupt" (bad CRC or a
   truncated packet), "port" (the serial device failed: every SDK call runs under `_io`, which turns
@@ -18,10 +19,21 @@ Registers are always named by key from hardware.control_table; sizes and signs c
 A lost or corrupt status packet is not yet a fault. The rig polls ten servos every 10 ms, so
 even a healthy bus loses one now and then (the paper names "status packets that are not
 recognised" as a daily problem). Each transaction that expects a status packet is sent again,
-after the bus has settled and its input is flushed, up to `BusConfig.packet_retries` times within
-`packet_retry_budget_s`; a Sync Read keeps every answer that arrived and re-reads only the servos
-whose answer was lost. Only a servo that stays silent past that bound raises a CommFault. Every
-retry is counted in `BusStats.retries` (by kind) and `retries_by_servo`.
+up to `BusConfig.packet_retries` times within `packet_retry_budget_s`; a Sync Read keeps every
+answer that arrived and re-reads only the servos whose answer was lost. Only a servo that stays
+silent past that bound raises a CommFault. Every retry is counted in `BusStats.retries` (by kind)
+and `retries_by_servo`.
+
+A late status packet is not an answer. Protocol 2.0 numbers no packets, so an answer that comes
+after its request's time-out looks like the answer to the next request to that servo (the SDK's
+txRxPacket takes the first status packet with the right ID: a late PING answer, model 350 = 0x015e,
+read as Hardware Error Status 0x5e got a healthy servo rebooted). So a status packet answers a
+request only if it comes from the servo asked, as a status packet, with the length the request
+asks for (its data, or none with an error number), before the request's time-out; after a time-out
+(or a corrupt answer) the bus listens `late_window_ms` before its next request, and before every
+request it drops what is pending. Every status packet dropped so is counted in `BusStats.late`
+(by servo), not as a fault: its request was retried as "lost" already. A late answer that comes
+after the late window and has the very shape of the next request's answer cannot be told from it.
 
 The port is opened with an exclusive lock (pyserial's `exclusive`, an flock on the device), so a
 second program on the same bus (`rig-check` while a run trains) is refused with the name and PID
@@ -33,6 +45,7 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import select
 import termios
 import time
 from collections import Counter
@@ -51,11 +64,18 @@ from dynamixel_sdk import (
     PacketHandler,
     PortHandler,
 )
-from dynamixel_sdk.protocol2_packet_handler import PKT_ERROR, PKT_ID, PKT_PARAMETER0
+from dynamixel_sdk.protocol2_packet_handler import (
+    PKT_ERROR,
+    PKT_ID,
+    PKT_INSTRUCTION,
+    PKT_LENGTH_H,
+    PKT_LENGTH_L,
+    PKT_PARAMETER0,
+)
 
 from hardware.config import BusConfig
 from hardware.control_table import ControlTable
-from hardware.protocol import ALERT_BIT, ErrorNumber
+from hardware.protocol import ALERT_BIT, ErrorNumber, Instruction, Packet, PacketDecoder, status_packet_bytes
 from twin.backend import BackendFault, RigUnavailableError
 
 log = logging.getLogger(__name__)
@@ -65,7 +85,7 @@ T = TypeVar("T")
 # rig killed): pyserial's own exception, the OS error under it, and termios on a flush.
 PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, termios.error)
 RETRYABLE_KINDS = ("lost", "corrupt")  # a packet problem: the transaction is sent again
-RETRY_SETTLE_S = 0.002  # after a failed transaction: let late bytes arrive before flushing them
+STATUS_LENGTH_OVERHEAD = 4  # a status packet's LEN field beyond its data: instruction, error, CRC (2)
 
 
 class BusFault(BackendFault):
@@ -109,9 +129,28 @@ class BusStats:
     faults: Counter = field(default_factory=Counter)  # every failed packet or error status, by kind
     retries: Counter = field(default_factory=Counter)  # transactions sent again, by the kind that failed
     retries_by_servo: Counter = field(default_factory=Counter)  # the same, by servo ID (0: the bus)
+    late: Counter = field(default_factory=Counter)  # status packets that answered no request in time, by servo ID
 
     def snapshot(self) -> dict[str, dict]:
-        return {name: dict(getattr(self, name)) for name in ("transactions", "faults", "retries", "retries_by_servo")}
+        return {name: dict(getattr(self, name))
+                for name in ("transactions", "faults", "retries", "retries_by_servo", "late")}
+
+
+def answers(rxpacket: list[int], servo_id: int, n_data: int) -> bool:
+    """Whether `rxpacket` (a status packet as the SDK's rxPacket returns it, unstuffed) can be the
+    answer to a request to `servo_id` for `n_data` data bytes: its ID, its instruction, and its
+    length: the data asked for, or none with an error number (an instruction the servo refused)."""
+    if rxpacket[PKT_ID] != servo_id or rxpacket[PKT_INSTRUCTION] != Instruction.STATUS:
+        return False
+    length = rxpacket[PKT_LENGTH_L] | rxpacket[PKT_LENGTH_H] << 8
+    refused = length == STATUS_LENGTH_OVERHEAD and bool(rxpacket[PKT_ERROR] & ~ALERT_BIT)
+    return length == STATUS_LENGTH_OVERHEAD + n_data or refused
+
+
+def status_data(rxpacket: list[int]) -> list[int]:
+    """A status packet's data: the bytes between its error byte and its CRC (none if refused)."""
+    length = rxpacket[PKT_LENGTH_L] | rxpacket[PKT_LENGTH_H] << 8
+    return list(rxpacket[PKT_PARAMETER0 + 1: PKT_PARAMETER0 + 1 + length - STATUS_LENGTH_OVERHEAD])
 
 
 def port_holders(port: str) -> list[str]:
@@ -157,6 +196,7 @@ class DynamixelBus:
         self.stats = BusStats()
         self._sync_writers: dict[tuple[int, int], GroupSyncWrite] = {}
         self._sync_readers: dict[tuple[int, int, tuple[int, ...]], GroupSyncRead] = {}
+        self._late_until = 0.0  # monotonic s: a request timed out; what comes before this is late
 
     # --- port ---------------------------------------------------------------------------------
     @property
@@ -228,9 +268,11 @@ class DynamixelBus:
             ) from exc
 
     def _retrying(self, what: str, servo_id: int | None, once: Callable[[], T], retries: int | None = None) -> T:
-        """`once()` again after a lost or corrupt status packet, within the configured bound."""
+        """`once()` again after a lost or corrupt status packet, within the configured bound (its
+        time counted from the first send: an earlier request's late window is waited out first)."""
         cfg = self.config
         allowed = cfg.packet_retries if retries is None else retries
+        self.clear_input()
         deadline = time.monotonic() + cfg.packet_retry_budget_s
         tries = 0
         while True:
@@ -243,13 +285,40 @@ class DynamixelBus:
                 self.stats.retries[fault.kind] += 1
                 self.stats.retries_by_servo[servo_id or 0] += 1
                 log.debug("%s: %s; sending it again (retry %d of %d)", what, fault, tries, allowed)
-                self._settle()
 
-    def _settle(self) -> None:
-        """Let the late bytes of a failed transaction arrive, then drop them, so that the next
-        transaction cannot take a stale status packet for its answer."""
-        time.sleep(RETRY_SETTLE_S)
-        self.clear_input()
+    # --- late packets -------------------------------------------------------------------------
+    def _open_late_window(self) -> None:
+        """A request got no good answer in time: its answer may still come. Until `late_window_ms`
+        from now, whatever comes is late (`clear_input`, before the next request, waits it out)."""
+        self._late_until = time.monotonic() + self.config.late_window_ms / 1000.0
+
+    def _count_late(self, servo_id: int, when: str) -> None:
+        self.stats.late[servo_id] += 1
+        log.debug("late status packet from servo %d (%s): dropped, no answer to this request", servo_id, when)
+
+    def clear_input(self) -> None:
+        """Wait out the late window of a timed-out request, then drop every byte that is pending,
+        counting each whole status packet among them in `BusStats.late`: so that no request takes
+        an earlier one's answer. Runs before every request (the SDK's txPacket flushes the input
+        too, but silently and without waiting)."""
+        port = self.port
+        if port is None or not port.is_open:
+            return
+        decoder = PacketDecoder()
+        stray: list = []
+        while True:
+            pending = self._io("flush input", None, port.getBytesAvailable)
+            if pending:
+                stray += decoder.feed(bytes(self._io("flush input", None, lambda: port.readPort(pending))))
+            left_s = self._late_until - time.monotonic()
+            if left_s <= 0:
+                break
+            self._io("flush input", None, lambda: select.select([port.ser.fileno()], [], [], left_s))
+        for item in stray:
+            if isinstance(item, Packet) and item.is_status:
+                self._count_late(item.servo_id, "before the next request")
+            else:
+                log.debug("dropped before the next request: %r", item)
 
     # --- helpers ------------------------------------------------------------------------------
     def table(self, servo_id: int) -> ControlTable:
@@ -282,21 +351,56 @@ class DynamixelBus:
 
     def _try_error_status(self, servo_id: int) -> int | None:
         reg = self.table(servo_id)["hardware_error_status"]
-        port = self._port()
-        value, result, _ = self._io("read hardware_error_status", servo_id,
-                                    lambda: self.packet.read1ByteTxRx(port, servo_id, reg.address))
-        return int(value) if result == COMM_SUCCESS else None
+        result, _, data = self._exchange(servo_id, Instruction.READ, _read_params(reg.address, reg.size), reg.size,
+                                         "read hardware_error_status")
+        return int(data[0]) if result == COMM_SUCCESS and data else None
 
     # --- transactions -------------------------------------------------------------------------
+    def _exchange(self, servo_id: int, instruction: int, params: list[int], n_data: int,
+                  what: str) -> tuple[int, int, list[int]]:
+        """Send one instruction packet to `servo_id`; return (SDK result, error byte, data) of its
+        status packet, the first that `answers` it before the SDK's packet time-out. Status packets
+        that do not answer it are late (counted, dropped). A time-out or a corrupt packet opens
+        the late window. Raises only for a failing port."""
+        port = self._port()
+        self.clear_input()
+        txpacket = [0] * (10 + len(params))  # header(4) ID LEN(2) INST PARAMS CRC(2)
+        txpacket[PKT_ID] = servo_id
+        txpacket[PKT_LENGTH_L], txpacket[PKT_LENGTH_H] = (len(params) + 3) & 0xFF, (len(params) + 3) >> 8
+        txpacket[PKT_INSTRUCTION] = instruction
+        txpacket[PKT_PARAMETER0: PKT_PARAMETER0 + len(params)] = params
+        result = self._io(what, servo_id, lambda: self.packet.txPacket(port, txpacket))
+        if result != COMM_SUCCESS:
+            port.is_using = False
+            return result, 0, []
+        port.setPacketTimeout(status_packet_bytes(n_data))
+        while True:
+            rxpacket, result = self._io(what, servo_id, lambda: self.packet.rxPacket(port, False))
+            if result != COMM_SUCCESS:
+                self._open_late_window()
+                return result, 0, []
+            if answers(rxpacket, servo_id, n_data):
+                return result, rxpacket[PKT_ERROR], status_data(rxpacket)
+            self._count_late(rxpacket[PKT_ID], f"during {what} of servo {servo_id}")
+
+    def _request(self, servo_id: int, instruction: int, params: list[int], n_data: int,
+                 what: str) -> tuple[int, list[int]]:
+        """`_exchange`, with no answer a CommFault ("lost", "corrupt"): (error byte, data)."""
+        self.stats.transactions[Instruction(instruction).name.lower()] += 1
+        result, error, data = self._exchange(servo_id, instruction, params, n_data, what)
+        self._comm(result, servo_id, what)
+        return error, data
+
     def ping(self, servo_id: int, retries: int | None = None) -> int:
         """The servo's model number; CommFault if it does not answer (after `retries` re-sends)."""
 
         def once() -> int:
-            self.stats.transactions["ping"] += 1
-            port = self._port()
-            model, result, _ = self._io("ping", servo_id, lambda: self.packet.ping(port, servo_id))
-            self._comm(result, servo_id, "ping")
-            return int(model)
+            _, data = self._request(servo_id, Instruction.PING, [], 3, "ping")
+            if len(data) < 2:  # an error status instead (a CRC error: the ping arrived damaged)
+                self.stats.faults["corrupt"] += 1
+                raise CommFault(f"ping: servo {servo_id} answered with an error status, no model number",
+                                "corrupt", servo_id)
+            return data[0] | data[1] << 8
 
         return self._retrying("ping", servo_id, once, retries)
 
@@ -315,14 +419,10 @@ class DynamixelBus:
         reg = self.table(servo_id)[key]
         what = f"read {key}"
 
-        def once() -> tuple[list[int], int]:
-            self.stats.transactions["read"] += 1
-            port = self._port()
-            data, result, error = self._io(what, servo_id, lambda: self.packet.readTxRx(port, servo_id, reg.address, reg.size))
-            self._comm(result, servo_id, what)
-            return data, error
+        def once() -> tuple[int, list[int]]:
+            return self._request(servo_id, Instruction.READ, _read_params(reg.address, reg.size), reg.size, what)
 
-        data, error = self._retrying(what, servo_id, once, retries)
+        error, data = self._retrying(what, servo_id, once, retries)
         self._status(error & ~ALERT_BIT if alert_ok else error, servo_id, what)
         return reg.decode(data)
 
@@ -330,14 +430,10 @@ class DynamixelBus:
         """WRITE one register; sent again if its status packet is lost (a register write is idempotent)."""
         reg = self.table(servo_id)[key]
         what = f"write {key}={value}"
-        payload = list(reg.encode(value))
+        params = [reg.address & 0xFF, reg.address >> 8, *reg.encode(value)]
 
         def once() -> int:
-            self.stats.transactions["write"] += 1
-            port = self._port()
-            result, error = self._io(what, servo_id, lambda: self.packet.writeTxRx(port, servo_id, reg.address, reg.size, payload))
-            self._comm(result, servo_id, what)
-            return error
+            return self._request(servo_id, Instruction.WRITE, params, 0, what)[0]
 
         self._status(self._retrying(what, servo_id, once), servo_id, what)
 
@@ -363,6 +459,7 @@ class DynamixelBus:
             group.addParam(sid, list(reg.encode(value)))
         self.stats.transactions["sync_write"] += 1
         self._port()
+        self.clear_input()
         what = f"sync write {key}"
         self._comm(self._io(what, None, group.txPacket), None, what)
 
@@ -375,8 +472,9 @@ class DynamixelBus:
         of one model, so that their values are of one instant; every status packet checked.
 
         The answers are collected by ID as they come (the SDK's readRx, asked for one ID, throws
-        away the packets of the others, so one lost answer would lose every later one too). A
-        servo whose answer was lost or corrupt is read again on its own (`read`, with its retries).
+        away the packets of the others, so one lost answer would lose every later one too); a
+        status packet that `answers` no servo still owing one is late. A servo whose answer was
+        lost or corrupt is read again on its own (`read`, with its retries), after the late window.
         """
         table = self.table(ids[0])
         regs = [table[k] for k in keys]
@@ -394,11 +492,12 @@ class DynamixelBus:
             self._sync_readers[group_key] = group
         self.stats.transactions["sync_read"] += 1
         what = f"sync read {'+'.join(keys)}"
+        self.clear_input()
         self._comm(self._io(what, None, group.txPacket), None, what)
-        answers: dict[int, tuple[int, list[int]]] = {}
+        got: dict[int, tuple[int, list[int]]] = {}
         failed: list[int] = []
         receive = self.packet.rxPacket
-        while len(answers) < len(ids):
+        while len(got) < len(ids):
             packet, result = self._io(what, None, lambda: receive(port, False))
             if result != COMM_SUCCESS:
                 failed.append(result)
@@ -406,25 +505,28 @@ class DynamixelBus:
                     break  # the Sync Read's time is up: whoever has not answered is re-read below
                 continue  # a corrupt packet: the next servo's may be fine
             sid = packet[PKT_ID]
-            if sid in ids and sid not in answers:
-                answers[sid] = (packet[PKT_ERROR], packet[PKT_PARAMETER0 + 1: PKT_PARAMETER0 + 1 + size])
+            if sid in ids and sid not in got and answers(packet, sid, size):
+                got[sid] = (packet[PKT_ERROR], status_data(packet))
+            else:
+                self._count_late(sid, what)
+        if failed or len(got) < len(ids):
+            self._open_late_window()
         values: dict[int, tuple[int, ...]] = {}
         # A corrupt packet's ID cannot be trusted, so the missing servos take the kinds in count:
         # as many "corrupt" as corrupt packets came, the rest "lost".
         corrupt_left = sum(1 for r in failed if r != COMM_RX_TIMEOUT)
         for sid in ids:
-            if sid not in answers:
+            if sid not in got:
                 kind = "corrupt" if corrupt_left > 0 else "lost"
                 corrupt_left -= 1
                 self.stats.faults[kind] += 1
                 self.stats.retries[kind] += 1
                 self.stats.retries_by_servo[sid] += 1
                 log.debug("%s: no good answer from servo %d (%s); reading it on its own", what, sid, kind)
-                self._settle()
                 # this READ is the first retry: the servo gets packet_retries in all, as for any read
                 values[sid] = tuple(self.read(sid, k, retries=max(0, self.config.packet_retries - 1)) for k in keys)
                 continue
-            error, data = answers[sid]
+            error, data = got[sid]
             self._status(error, sid, what)
             values[sid] = tuple(r.decode(data[r.address - address:]) for r in regs)
         return values
@@ -440,16 +542,16 @@ class DynamixelBus:
         reboot, so a False here is not a failure; the caller checks with a ping afterwards.
         """
         self.stats.transactions["reboot"] += 1
-        port = self._port()
-        result, error = self._io("reboot", servo_id, lambda: self.packet.reboot(port, servo_id))
+        result, _, _ = self._exchange(servo_id, Instruction.REBOOT, [], 0, "reboot")
         if result != COMM_SUCCESS:
             log.info("reboot of servo %d: %s (it may have rebooted anyway)", servo_id, self.packet.getTxRxResult(result))
             return False
         return True
 
-    def clear_input(self) -> None:
-        if self.port is not None and self.port.is_open:
-            self._io("flush input", None, self.port.clearPort)
+
+def _read_params(address: int, size: int) -> list[int]:
+    """A READ's parameters: the address and the byte count, low byte first."""
+    return [address & 0xFF, address >> 8, size & 0xFF, size >> 8]
 
 
 def _close_quietly(port: PortHandler) -> None:

@@ -7,8 +7,10 @@ U2D2 on /dev/ttyUSB0 at 1,000,000 baud, Protocol 2.0; the lab's reboot sequence 
 
 Below recovery sits the packet retry: a lost or corrupt status packet is sent for again up to
 `packet_retries` times within `packet_retry_budget_s` before it counts as a fault (hardware.bus).
-The SDK waits ~34 ms for a status packet (PortHandler: 2 x its 16 ms latency timer + 2 ms), so
-3 retries of a silent servo cost ~0.14 s, inside the 0.25 s budget.
+The SDK waits ~34 ms for a status packet (PortHandler: 2 x its 16 ms latency timer + 2 ms, plus
+the packet's time on the wire), and after a time-out the bus listens `late_window_ms` (34 ms)
+longer before its next request, so that a late answer is dropped, not taken for the next one's:
+3 retries of a silent servo cost ~0.24 s, inside the 0.5 s budget (twice that, for a loaded host).
 """
 
 from __future__ import annotations
@@ -17,11 +19,20 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from dynamixel_sdk.port_handler import LATENCY_TIMER
+
 from hardware.control_table import XL320
 
 DEFAULT_PORT = "/dev/ttyUSB0"
 DEFAULT_BAUDRATE = 1_000_000
 SUPPORTED_BAUDRATES = (9600, 57600, 115200, 1_000_000)  # XL-320 Baud Rate register values 0..3
+
+# What dynamixel_sdk's PortHandler.setPacketTimeout adds to a status packet's time on the wire:
+# twice the USB adapter's latency timer (the U2D2's FTDI chip holds bytes up to 16 ms) and 2 ms.
+SDK_TIMEOUT_SLACK_MS = 2.0 * LATENCY_TIMER + 2.0
+# After a time-out, how long the bus listens for the late answer before its next request: as long
+# again as the SDK's slack (hardware.bus; the virtual rig's `late` fault lands in the middle of it).
+DEFAULT_LATE_WINDOW_MS = SDK_TIMEOUT_SLACK_MS
 
 # XL-320 LED colours (e-Manual, LED(25)): 1 red, 2 green, 4 blue. One per finger, so a look at
 # the rig tells which finger is which (and a servo that rebooted shows up dark).
@@ -35,7 +46,10 @@ class BusConfig:
     protocol_version: float = 2.0
     # A lost or corrupt status packet: send the transaction again this often, within this time.
     packet_retries: int = 3
-    packet_retry_budget_s: float = 0.25
+    packet_retry_budget_s: float = 0.5
+    # After a request timed out (or its answer was corrupt): listen this long before the next
+    # request; what arrives is late, counted in BusStats.late and dropped (hardware.bus).
+    late_window_ms: float = DEFAULT_LATE_WINDOW_MS
     # Lock the port (flock) so that a second program cannot talk on the same bus.
     exclusive: bool = True
     # After the port failed (cable pulled), wait this long for the device to come back per attempt.
@@ -79,12 +93,13 @@ class BusConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         for name in ("reboot_interval_s", "boot_timeout_s", "boot_grace_s", "manual_timeout_s",
-                     "packet_retry_budget_s", "port_reopen_timeout_s"):
+                     "packet_retry_budget_s", "port_reopen_timeout_s", "late_window_ms"):
             value = getattr(self, name)
+            unit = "milliseconds" if name.endswith("_ms") else "seconds"
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"{name} must be a number of seconds, got {value!r}")
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0 seconds, got {getattr(self, name)}")
+                raise ValueError(f"{name} must be a number of {unit}, got {value!r}")
+            if not value >= 0:
+                raise ValueError(f"{name} must be >= 0 {unit}, got {value}")
         if len(self.finger_leds) != 3 or any(v not in XL320.led_values for v in self.finger_leds):
             raise ValueError(f"finger_leds needs 3 XL-320 LED values in 0..7, got {self.finger_leds}")
         if self.joint_read not in ("sync", "single"):

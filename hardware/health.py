@@ -2,9 +2,9 @@
 
 `RigEvents` writes one row per fault and recovery action to faults.csv (hardware.fault_log) and the
 same line to the log. `BusHealth` counts faults and recoveries, and per episode closes the bus's
-counts (hardware.bus.BusStats: retried packets by kind and by servo, transactions) with one
-"episode-summary" row: a retried packet is no alarm, so it gets a count there, not a row of its own.
-Its `as_dict()` is `summary.json`'s `rig_health`.
+counts (hardware.bus.BusStats: retried packets by kind and by servo, late status packets by servo,
+transactions) with one "episode-summary" row: a retried or a late packet is no alarm, so it gets a
+count there, not a row of its own. Its `as_dict()` is `summary.json`'s `rig_health`.
 """
 
 from __future__ import annotations
@@ -70,11 +70,12 @@ class BusHealth:
         def delta(name: str) -> dict:
             return {k: v - before[name].get(k, 0) for k, v in now[name].items() if v - before[name].get(k, 0)}
 
-        retries, by_servo = delta("retries"), delta("retries_by_servo")
+        retries, by_servo, late = delta("retries"), delta("retries_by_servo"), delta("late")
         faults, recoveries = self.faults - faults0, self.recoveries - recoveries0
         detail = (f"packets retried: {sum(retries.values())} ({_counts(retries)}); by servo: {_counts(by_servo)}; "
+                  f"late packets dropped: {sum(late.values())} (by servo: {_counts(late)}); "
                   f"transactions: {sum(delta('transactions').values())}; faults: {faults}; recoveries: {recoveries}")
-        quiet = not (retries or faults)  # a clean episode is a row in faults.csv, not a line on the console
+        quiet = not (retries or late or faults)  # a clean episode is a row in faults.csv, not a line on the console
         self.events(None, "packets", "episode-summary", self.episodes, "faulted" if faults else "ok", detail,
                     level=logging.DEBUG if quiet else logging.INFO)
 
@@ -83,6 +84,7 @@ class BusHealth:
         return {
             "packets_retried": dict(s.retries),
             "packets_retried_by_servo": {str(k): v for k, v in sorted(s.retries_by_servo.items())},
+            "packets_late_by_servo": {str(k): v for k, v in sorted(s.late.items())},
             "packet_errors": dict(s.faults),
             "transactions": sum(s.transactions.values()),
             "faults": self.faults,

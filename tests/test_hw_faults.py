@@ -3,6 +3,7 @@ over the pty and dynamixel_sdk; every fault and recovery action must reach fault
 
 import threading
 import time
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -70,6 +71,15 @@ def fault_rows(log_rows):
     return [r for r in log_rows if r["action"] != "episode-summary"]
 
 
+def unexplained_retries(bus):
+    """Retried packets by servo that no late answer explains. Every time-out is either a packet the
+    rig never sent (an injected loss) or one that came after it, which the bus counts as late when
+    it arrives (or, taken by a retry of the same request, the retry's own answer in its place):
+    so this is what the rig injected, however slow the machine was."""
+    bus.clear_input()  # a late answer still on its way is counted too
+    return dict(bus.stats.retries_by_servo - Counter(bus.stats.late))
+
+
 @pytest.mark.parametrize("kind, counted", [("drop", "lost"), ("crc", "corrupt")])
 def test_a_lost_or_corrupt_status_packet_is_sent_for_again_not_a_fault(make, tmp_path, kind, counted):
     rig, be = make(f"{kind}=3@3")
@@ -77,13 +87,29 @@ def test_a_lost_or_corrupt_status_packet_is_sent_for_again_not_a_fault(make, tmp
     report = be.move_joints(TARGET)  # goal write 3: servo 3's next status packet is lost or corrupt
     assert report.fault is None and report.converged
     assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(3, kind)]  # it did happen...
-    # ...and was retried. On a loaded machine the virtual rig (another process) can also answer past
-    # the status timeout once in a while: a real loss, retried the same way, so only losses may add.
-    retries = be.bus.stats.retries
-    assert retries[counted] >= 1 and be.bus.stats.retries_by_servo[3] >= 1 and set(retries) <= {counted, "lost"}
-    assert retries[counted] == 1 or counted == "lost"
+    assert unexplained_retries(be.bus) == {3: 1}  # ...and was retried, once
+    late = sum(be.bus.stats.late.values())
+    assert dict(+(be.bus.stats.retries - Counter(lost=late))) == {counted: 1}
     assert rig.servo(3).reboots_received == 0 and be.fault_count == 0  # no reboot, no recovery
     assert fault_rows(rows(tmp_path)) == []
+
+
+def test_a_late_status_packet_is_counted_as_late_not_taken_and_no_fault(make, tmp_path):
+    # Servo 3's answer to the step's first poll comes 0.3 s late, inside the bus's late window
+    # (0.6 s here; its default is 34 ms after the SDK's 34 ms time-out, for a real bus).
+    rig, be = make("late=3@3:0.3", late_window_ms=600.0, packet_retry_budget_s=5.0)
+    be.home()
+    report = be.move_joints(TARGET)
+    assert report.fault is None and report.converged
+    assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(3, "late")]
+    assert rig.stats.late_packets == 1
+    assert unexplained_retries(be.bus) == {}  # a time-out, then its late answer: nothing lost
+    assert be.bus.stats.late[3] >= 1 and be.bus.stats.retries_by_servo[3] >= 1
+    assert be.health()["packets_late_by_servo"].get("3", 0) >= 1  # summary.json's rig_health shows it
+    assert rig.servo(3).reboots_received == 0 and be.fault_count == 0
+    assert fault_rows(rows(tmp_path)) == []
+    present = [rig.servo(sid).peek("present_position") for sid in be.rig.joint_ids]
+    assert list(be.io.fresh_joint_step) == present  # the step's last poll read what the servos hold
 
 
 def test_a_servo_silent_past_its_retries_is_a_fault_rebooted_and_the_port_reopened(make, tmp_path):
@@ -96,14 +122,14 @@ def test_a_servo_silent_past_its_retries_is_a_fault_rebooted_and_the_port_reopen
     assert log_rows[0]["kind"] == "lost" and log_rows[0]["servo_id"] == "3"
     assert "reopen-port" in actions(log_rows) and "reboot" in actions(log_rows, 3)
     assert actions(log_rows)[-1] == "recovered"
-    assert rig.servo(3).reboots_received == 1 and be.bus.stats.retries["lost"] == retries
+    assert rig.servo(3).reboots_received == 1 and unexplained_retries(be.bus) == {3: retries}
     assert be.move_joints(TARGET).fault is None
 
 
 def test_the_same_losses_with_one_retry_more_are_no_fault(make, tmp_path):
     rig, be = make(",".join(["drop=3@3"] * 4), packet_retries=4)
     be.home()
-    assert be.move_joints(TARGET).fault is None and be.bus.stats.retries["lost"] == 4
+    assert be.move_joints(TARGET).fault is None and unexplained_retries(be.bus) == {3: 4}
     assert rig.servo(3).reboots_received == 0
 
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from hardware.virtual.faults import FaultInjector, FaultSpec, Scheduled
+from hardware.virtual.faults import DEFAULT_LATE_S, FaultInjector, FaultSpec, PacketFault, Scheduled
 
 
 def test_parse_every_item():
@@ -14,10 +14,15 @@ def test_parse_every_item():
     assert Scheduled("overload", 5, 40) in spec.scheduled
     assert Scheduled("vanish", 2, 80, 1.5) in spec.scheduled
     assert FaultSpec.parse("") == FaultSpec() and FaultSpec().first_reboot_silent
+    late = FaultSpec.parse("late=0.02:0.1, late=4@7, late=5@9:2")
+    assert late.rates == {"late": 0.02} and late.late_rate_delay_s == 0.1
+    assert late.scheduled == (Scheduled("late", 4, 7, DEFAULT_LATE_S), Scheduled("late", 5, 9, 2.0))
+    assert FaultSpec.parse("late=0.5").late_rate_delay_s == DEFAULT_LATE_S
 
 
 @pytest.mark.parametrize("bad", ["drop", "drop=2", "bogus=1", "vanish=1@3", "overload=5@0", "seed=x",
-                                 "first-reboot-silent=yes", "encoder-delay=-1"])
+                                 "first-reboot-silent=yes", "encoder-delay=-1", "late=2", "late=1@3:-1",
+                                 "late=0.1:soon"])
 def test_bad_items_are_named(bad):
     with pytest.raises(ValueError, match="fault"):
         FaultSpec.parse(bad)
@@ -26,9 +31,17 @@ def test_bad_items_are_named(bad):
 def test_scheduled_faults_fire_at_their_write():
     inj = FaultInjector("overload=4@2,drop=3@1", joint_ids=tuple(range(1, 10)))
     assert inj.on_goal_write() == []  # write 1 arms the drop for servo 3
-    assert inj.packet_fault(2) is None and inj.packet_fault(3) == "drop" and inj.packet_fault(3) is None
+    assert inj.packet_fault(2) is None and inj.packet_fault(3) == PacketFault("drop") and inj.packet_fault(3) is None
     assert [s.servo_id for s in inj.on_goal_write()] == [4]
     assert [(e.servo_id, e.kind, e.goal_write) for e in inj.events] == [(3, "drop", 1), (4, "overload", 2)]
+
+
+def test_a_late_packet_fault_carries_its_delay_once_per_item():
+    inj = FaultInjector("late=3@1:0.2,late=3@1", joint_ids=tuple(range(1, 10)))
+    inj.on_goal_write()
+    assert [inj.packet_fault(3), inj.packet_fault(3), inj.packet_fault(3)] == [
+        PacketFault("late", 0.2), PacketFault("late", DEFAULT_LATE_S), None]
+    assert [(e.servo_id, e.kind) for e in inj.events] == [(3, "late"), (3, "late")]
 
 
 def test_random_faults_reproduce_with_the_seed_and_differ_without():

@@ -38,7 +38,8 @@ def _instruction_name(code: int) -> str:
 @dataclass
 class RigStats:
     instructions: collections.Counter = field(default_factory=collections.Counter)
-    status_packets: int = 0
+    status_packets: int = 0  # sent, late ones included
+    late_packets: int = 0  # sent late (the `late` fault); one still waiting when the rig stops is not
     bytes_in: int = 0
     bytes_out: int = 0
     polls: int = 0

@@ -5,6 +5,10 @@
            | drop=P | drop=ID@K        lose status packets: each with probability P, or the next
                                        one servo ID sends after the K-th goal Sync Write
            | crc=P  | crc=ID@K         corrupt the CRC of status packets (same two forms)
+           | late=P[:S] | late=ID@K[:S]   send status packets S seconds late (default 0.051: past
+                                       the SDK's 34 ms time-out, inside the bus's late window
+                                       after it), or as the host's next instruction packet
+                                       comes if that is sooner (then inside its transaction)
            | overload=P | overload=ID@K   hardware-error bit: servo ID (or, at each goal Sync Write
            | overheat=... | voltage=...    with probability P, a random joint) sets that error bit
                                        from the K-th goal Sync Write on; its torque drops to 0 and
@@ -15,7 +19,7 @@
                                        although the servo reboots (default 1, as the rig does)
 
 K counts the goal-position Sync Writes the rig has received since it started, from 1 (one per
-control step). Example: "seed=3,drop=0.001,overload=5@40,vanish=2@80:1.5,encoder-delay=0.05".
+control step). Example: "seed=3,drop=0.001,late=0.001,overload=5@40,vanish=2@80:1.5,encoder-delay=0.05".
 Every injected fault is recorded in `FaultInjector.events` so tests can compare it with what the
 backend logged.
 """
@@ -27,17 +31,30 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hardware.config import DEFAULT_LATE_WINDOW_MS, SDK_TIMEOUT_SLACK_MS
+
 ERROR_KINDS = ("overload", "overheat", "voltage")
-PACKET_KINDS = ("drop", "crc")
+PACKET_KINDS = ("drop", "crc", "late")
+# How late a `late` status packet goes out by default: past the SDK's packet time-out by half the
+# bus's late window (BusConfig.late_window_ms), so that the bus has timed out and is listening for it.
+DEFAULT_LATE_S = (SDK_TIMEOUT_SLACK_MS + DEFAULT_LATE_WINDOW_MS / 2) / 1000.0
 SPEC_HELP = __doc__.split("\n\n")[1] if __doc__ else ""
 
 
 @dataclass(frozen=True)
 class Scheduled:
-    kind: str  # drop, crc, overload, overheat, voltage, vanish
+    kind: str  # drop, crc, late, overload, overheat, voltage, vanish
     servo_id: int
     at_write: int  # the K-th goal Sync Write (1-based)
-    duration_s: float = 0.0  # vanish only
+    duration_s: float = 0.0  # vanish: how long the servo is gone; late: how late its packet goes out
+
+
+@dataclass(frozen=True)
+class PacketFault:
+    """What happens to one status packet: "drop", "crc" or "late" (by `delay_s`)."""
+
+    kind: str
+    delay_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -45,6 +62,7 @@ class FaultSpec:
     seed: int = 0
     rates: dict[str, float] = field(default_factory=dict)  # kind -> probability
     vanish_rate_duration_s: float = 0.0
+    late_rate_delay_s: float = DEFAULT_LATE_S
     scheduled: tuple[Scheduled, ...] = ()
     encoder_delay_s: float = 0.0
     first_reboot_silent: bool = True
@@ -57,6 +75,7 @@ class FaultSpec:
         seed = 0
         rates: dict[str, float] = {}
         vanish_s = 0.0
+        late_s = DEFAULT_LATE_S
         scheduled: list[Scheduled] = []
         delay_s = 0.0
         silent = True
@@ -78,12 +97,13 @@ class FaultSpec:
                         raise ValueError
                     silent = value == "1"
                 elif key in PACKET_KINDS + ERROR_KINDS + ("vanish",):
-                    duration = 0.0
-                    if key == "vanish":
+                    duration = DEFAULT_LATE_S if key == "late" else 0.0
+                    if key in ("vanish", "late"):
                         value, colon, dur = value.partition(":")
-                        if not colon:
+                        if colon:
+                            duration = _non_negative(float(dur), item)
+                        elif key == "vanish":
                             raise ValueError
-                        duration = _non_negative(float(dur), item)
                     if "@" in value:
                         sid, _, k = value.partition("@")
                         servo_id, at_write = int(sid), int(k)
@@ -97,19 +117,22 @@ class FaultSpec:
                         rates[key] = p
                         if key == "vanish":
                             vanish_s = duration
+                        elif key == "late":
+                            late_s = duration
                 else:
                     raise KeyError(key)
             except KeyError:
                 raise ValueError(
-                    f"unknown fault kind {key!r} in {item!r}; valid: seed, drop, crc, "
+                    f"unknown fault kind {key!r} in {item!r}; valid: seed, drop, crc, late, "
                     f"{', '.join(ERROR_KINDS)}, vanish, encoder-delay, first-reboot-silent"
                 ) from None
             except ValueError:
                 raise ValueError(
                     f"bad fault spec item {item!r}: rates are probabilities in [0, 1], one-shot faults "
-                    "are ID@K (K >= 1), vanish needs :SECONDS; e.g. drop=0.01, overload=5@40, vanish=2@80:1.5"
+                    "are ID@K (K >= 1), vanish needs :SECONDS (late takes them); e.g. drop=0.01, overload=5@40, "
+                    "vanish=2@80:1.5, late=3@10:0.2"
                 ) from None
-        return cls(seed, rates, vanish_s, tuple(scheduled), delay_s, silent)
+        return cls(seed, rates, vanish_s, late_s, tuple(scheduled), delay_s, silent)
 
 
 def _non_negative(x: float, item: str) -> float:
@@ -135,7 +158,7 @@ class FaultInjector:
         self.joint_ids = tuple(joint_ids)
         self.goal_writes = 0
         self.events: list[InjectedFault] = []
-        self._pending_packet: dict[tuple[str, int], int] = {}  # (kind, id) -> count of packets to hit
+        self._pending_packet: dict[tuple[str, int], list[float]] = {}  # (kind, id) -> per packet to hit: its delay
 
     def _record(self, servo_id: int, kind: str) -> None:
         self.events.append(InjectedFault(time.monotonic(), self.goal_writes, servo_id, kind))
@@ -147,7 +170,7 @@ class FaultInjector:
         for s in self.spec.scheduled:
             if s.at_write == self.goal_writes:
                 if s.kind in PACKET_KINDS:
-                    self._pending_packet[(s.kind, s.servo_id)] = self._pending_packet.get((s.kind, s.servo_id), 0) + 1
+                    self._pending_packet.setdefault((s.kind, s.servo_id), []).append(s.duration_s)
                 else:
                     starting.append(s)
         for kind in ERROR_KINDS + ("vanish",):
@@ -159,17 +182,16 @@ class FaultInjector:
             self._record(s.servo_id, s.kind)
         return starting
 
-    def packet_fault(self, servo_id: int) -> str | None:
-        """For a status packet about to go out from `servo_id`: None, "drop" or "crc"."""
+    def packet_fault(self, servo_id: int) -> PacketFault | None:
+        """For a status packet about to go out from `servo_id`: None, or what happens to it."""
         for kind in PACKET_KINDS:
-            n = self._pending_packet.get((kind, servo_id), 0)
-            if n:
-                self._pending_packet[(kind, servo_id)] = n - 1
+            pending = self._pending_packet.get((kind, servo_id))
+            if pending:
                 self._record(servo_id, kind)
-                return kind
+                return PacketFault(kind, pending.pop(0))
         for kind in PACKET_KINDS:
             p = self.spec.rates.get(kind, 0.0)
             if p > 0 and self.rng.random() < p:
                 self._record(servo_id, kind)
-                return kind
+                return PacketFault(kind, self.spec.late_rate_delay_s if kind == "late" else 0.0)
         return None

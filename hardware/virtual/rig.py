@@ -27,13 +27,17 @@ time; the simulation's time is decoupled from it so that tests are fast:
   elapsed since the previous one (capped at 1 s per packet), and status packets are delayed by
   each servo's Return Delay Time plus their time on a wire at the configured baud rate.
 
-Wall-clock items stay wall clock in both modes: a servo's boot after REBOOT (`boot_time_s`) and
-the `vanish` fault's duration.
+Wall-clock items stay wall clock in both modes: a servo's boot after REBOOT (`boot_time_s`), the
+`vanish` fault's duration and the `late` fault's delay. A late status packet waits in a queue the
+serving loop sends from when it is due, or as the host's next instruction packet arrives, whichever
+comes first: the host has moved on by then, and the packet lands in its next transaction.
 """
 
 from __future__ import annotations
 
 import errno
+import heapq
+import itertools
 import logging
 import os
 import select
@@ -47,7 +51,7 @@ from numpy.typing import NDArray
 
 from hardware.protocol import PacketDecoder, wire_time_s
 from hardware.virtual.chain import RigStats, ServoChain
-from hardware.virtual.faults import FaultInjector, FaultSpec
+from hardware.virtual.faults import FaultInjector, FaultSpec, PacketFault
 from hardware.virtual.servo import EmulatedServo
 from hardware.virtual.world import KinematicWorld, ServoWorld
 from twin.rig import RigConfig
@@ -58,6 +62,7 @@ log = logging.getLogger(__name__)
 DEFAULT_SIM_DT_PER_POLL_S = 0.1
 DEFAULT_BOOT_TIME_S = 0.05  # wall seconds a servo stays silent after a REBOOT
 WRITE_STALL_TIMEOUT_S = 0.2  # a client that stops reading: drop what it does not take
+IDLE_SELECT_S = 0.5  # the serving loop's wait when nothing is due: how soon it sees a stop
 
 
 def make_world(kind: str = "mujoco", rig: RigConfig | None = None, params: object = None) -> ServoWorld:
@@ -123,6 +128,8 @@ class VirtualRig:
                                 realtime=self.realtime, sim_dt_per_poll_s=self.sim_dt_per_poll_s,
                                 boot_time_s=self.boot_time_s)
         self._decoder = PacketDecoder()
+        self._late: list[tuple[float, int, bytes]] = []  # heap of (due monotonic s, order, packet)
+        self._late_order = itertools.count()
         self._master: int | None = None
         self._slave: int | None = None
         self._wake_r: int | None = None
@@ -208,9 +215,11 @@ class VirtualRig:
     def _serve(self) -> None:
         try:
             while not self._stop.is_set():
-                ready, _, _ = select.select([self._master, self._wake_r], [], [], 0.5)
+                wait_s = IDLE_SELECT_S if not self._late else max(0.0, self._late[0][0] - time.monotonic())
+                ready, _, _ = select.select([self._master, self._wake_r], [], [], min(wait_s, IDLE_SELECT_S))
                 if self._wake_r in ready or self._stop.is_set():
                     break
+                self._send_late(due_only=True)
                 if self._master not in ready:
                     continue
                 try:
@@ -227,6 +236,7 @@ class VirtualRig:
                 t0 = time.perf_counter()
                 self.stats.bytes_in += len(data)
                 for item in self._decoder.feed(data):
+                    self._send_late(due_only=False)  # the host has moved on: they land in this transaction
                     try:
                         with self.world_lock:
                             self.chain.handle(item)
@@ -238,15 +248,28 @@ class VirtualRig:
             log.exception("virtual rig stopped by an error")
 
     def _send(self, servo: EmulatedServo, packet: bytes) -> None:
-        fault = self.injector.packet_fault(servo.servo_id)
-        if fault == "drop":
+        fault: PacketFault | None = self.injector.packet_fault(servo.servo_id)
+        kind = fault.kind if fault is not None else None
+        if kind == "drop":
             return
-        if fault == "crc":
+        if kind == "crc":
             packet = packet[:-2] + bytes([packet[-2] ^ 0xFF, packet[-1] ^ 0x5A])
+        if kind == "late":
+            heapq.heappush(self._late, (time.monotonic() + fault.delay_s, next(self._late_order), packet))  # type: ignore[union-attr]
+            return
         if self.realtime:
             time.sleep(servo.return_delay_s + wire_time_s(len(packet), self.baudrate))
         self.stats.status_packets += 1
         self._write(packet)
+
+    def _send_late(self, due_only: bool) -> None:
+        """Send the late status packets that are due (all of them, unless `due_only`), in order."""
+        now = time.monotonic()
+        while self._late and (not due_only or self._late[0][0] <= now):
+            _, _, packet = heapq.heappop(self._late)
+            self.stats.status_packets += 1
+            self.stats.late_packets += 1
+            self._write(packet)
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)

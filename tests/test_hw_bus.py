@@ -1,0 +1,112 @@
+"""The bus client against the virtual rig: every status packet paired with its request, a late
+one counted and dropped."""
+
+import pytest
+
+from hardware.bus import CommFault, DynamixelBus
+from hardware.config import DEFAULT_LATE_WINDOW_MS, SDK_TIMEOUT_SLACK_MS, BusConfig
+from hardware.control_table import XL320, XL330_M077
+from hardware.virtual.faults import DEFAULT_LATE_S, SPEC_HELP
+from hardware.virtual.rig import VirtualRig
+from hardware.virtual.world import KinematicWorld
+
+
+def open_bus(rig, **options):
+    r = rig.rig
+    tables = {**{sid: XL320 for sid in r.joint_ids}, r.valve_id: XL330_M077}
+    bus = DynamixelBus(BusConfig(port=rig.port, **options), tables)
+    bus.open()
+    return bus
+
+
+def late_beyond_retries(bus):
+    """Late packets by servo that no retried time-out explains. A slow machine can hold any answer
+    past its time-out (the request is retried, its answer comes late): each such adds one of each.
+    What is left are the late answers to requests that were not retried: here, the injected ones."""
+    bus.clear_input()  # a late answer still on its way is counted too
+    return dict(bus.stats.late - bus.stats.retries_by_servo)
+
+
+def arm(bus, rig):
+    """One goal Sync Write (the fault spec's K counts them): every joint told to stay at home."""
+    bus.sync_write("goal_position", dict(zip(rig.rig.joint_ids, rig.rig.home_step)))
+
+
+@pytest.fixture
+def rig_with(request):
+    made = []
+
+    def _make(faults):
+        rig = VirtualRig(KinematicWorld(), faults=faults)
+        rig.start()
+        made.append(rig)
+        return rig
+
+    yield _make
+    for rig in made:
+        rig.stop()
+
+
+def test_a_late_ping_answer_is_not_read_as_the_hardware_error_status(rig_with):
+    # Issue 45's case: servo 1's PING answer (model 350 = 0x015e) came after its time-out, and the
+    # next request to servo 1, a READ of Hardware Error Status, took it for its answer: "0x5e".
+    # Here the late answer is held until that READ is on the wire, so it lands inside its transaction.
+    rig = rig_with("late=1@1:30")
+    bus = open_bus(rig)
+    try:
+        arm(bus, rig)
+        with pytest.raises(CommFault) as lost:
+            bus.ping(1, retries=0)
+        assert lost.value.kind == "lost"
+        assert bus.read(1, "hardware_error_status", alert_ok=True) == 0
+        assert bus.ping(1) == XL320.model_number
+    finally:
+        bus.close()
+    assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(1, "late")]
+    assert rig.stats.late_packets == 1  # it was sent...
+    assert late_beyond_retries(bus) == {1: 1}  # ...and counted as late, not taken
+
+
+def test_a_late_answer_inside_the_late_window_is_dropped_not_taken_by_a_read_of_its_shape(rig_with):
+    # A READ of Present Position (2 bytes) answered 0.3 s late; the next request asks servo 1 for
+    # its Model Number, also 2 bytes: ID, instruction and length all fit, only the time tells. The
+    # bus listens out its late window (here 0.6 s) before that request, and the late answer comes in it.
+    rig = rig_with("late=1@1:0.3")
+    bus = open_bus(rig, late_window_ms=600.0, packet_retry_budget_s=5.0)
+    try:
+        arm(bus, rig)
+        with pytest.raises(CommFault):
+            bus.read(1, "present_position", retries=0)
+        assert bus.read(1, "model_number") == XL320.model_number
+        assert bus.read(1, "present_position") == rig.servo(1).peek("present_position") != XL320.model_number
+    finally:
+        bus.close()
+    assert rig.stats.late_packets == 1 and late_beyond_retries(bus) == {1: 1}
+
+
+def test_a_sync_read_takes_each_answer_once_and_drops_a_late_one(rig_with):
+    # Servo 3 moves (every position poll is 0.1 s of its motion) and its answer to the Sync Read
+    # comes late: the others are kept, servo 3 is read again on its own once the late window is
+    # over, and that READ's answer, where the servo is now, is used; the late one, where it was, is not.
+    rig = rig_with("late=3@1:0.3")
+    bus = open_bus(rig, late_window_ms=600.0, packet_retry_budget_s=5.0)
+    try:
+        bus.write(3, "torque_enable", 1)
+        goals = dict(zip(rig.rig.joint_ids, rig.rig.home_step))
+        goals[3] = rig.rig.joint_min_step[2]  # 620 steps away: two polls and more
+        bus.sync_write("goal_position", goals)  # arms the late answer
+        ids = tuple(rig.rig.joint_ids)
+        values = bus.sync_read("present_position", ids)
+        now = {sid: rig.servo(sid).peek("present_position") for sid in ids}
+    finally:
+        bus.close()
+    assert values[3] == now[3] != rig.rig.home_step[2]
+    assert all(values[sid] == now[sid] for sid in ids)  # the others stand still
+    assert rig.stats.late_packets == 1 and bus.stats.late[3] >= 1
+    assert dict(bus.stats.retries_by_servo - bus.stats.late) == {}  # each time-out was a late answer, none lost
+
+
+def test_the_default_late_fault_lands_inside_the_default_late_window():
+    sync_read_wire_ms = 0.01 * 9 * (11 + 6)  # the longest Sync Read's answers at 1 Mbaud
+    assert SDK_TIMEOUT_SLACK_MS + sync_read_wire_ms < DEFAULT_LATE_S * 1000 < SDK_TIMEOUT_SLACK_MS + DEFAULT_LATE_WINDOW_MS
+    assert f"{DEFAULT_LATE_S:g}" in SPEC_HELP
