@@ -2,8 +2,8 @@
 
 Every packet goes through the SDK: its PacketHandler frames, stuffs and checks them (txPacket,
 rxPacket), GroupSyncWrite sends the goals, GroupSyncRead the Sync Read's instruction, and the port
-is its PortHandler. The bus itself pairs each status packet with its request (below), which the
-SDK does by ID alone.
+is its PortHandler (`BusPort`, which waits for a status packet in select() where the SDK polls).
+The bus itself pairs each status packet with its request (below), which the SDK does by ID alone.
 Faults come out as `twin.backend.BackendFault` subclasses naming the servo and the kind of fault:
 
 - `CommFault`: "lost" (no status packet before the SDK's timeout), "corrupt" (bad CRC or a
@@ -86,6 +86,7 @@ T = TypeVar("T")
 PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, termios.error)
 RETRYABLE_KINDS = ("lost", "corrupt")  # a packet problem: the transaction is sent again
 STATUS_LENGTH_OVERHEAD = 4  # a status packet's LEN field beyond its data: instruction, error, CRC (2)
+STALL_MS = 10.0  # a reader waking this late did not watch its time-out run out: it starts over (BusPort)
 
 
 class BusFault(BackendFault):
@@ -113,6 +114,62 @@ class RejectedFault(BusFault):
 
 class RigConnectionError(RigUnavailableError):
     """The rig is not there as configured (port, a servo missing or of the wrong model)."""
+
+
+class BusPort(PortHandler):
+    """dynamixel_sdk's PortHandler, waiting for a status packet instead of polling for it, and
+    calling a packet lost only after watching the line stay silent up to the time-out.
+
+    Waiting. The SDK's rxPacket calls readPort() in a loop until its packet time-out, and
+    readPort() reads with pyserial's timeout 0: a busy loop that keeps a core and the GIL for up to
+    34 ms per lost packet. A virtual rig serving from a thread of the same process needs the GIL
+    back after every system call and every physics step of a poll, and waited up to the 5 ms
+    switch interval each time (docs/rig.md: with two CPU-bound processes beside it, 50-57 of 900
+    requests timed out; waiting instead, 0-4). So readPort() sleeps in select() (GIL released)
+    until a byte is there or the time-out is up, then reads as the SDK does.
+
+    Watching. The SDK's time-out is wall time, and it passes just as well while this process is
+    not running (a loaded machine stops it for ~0.1 s at times, the rig's thread in it too): it
+    woke past its deadline, found the line empty because the rig, stopped with it, had not written
+    the rest yet, and called the packet lost. So a time-out counts only where the reader's own
+    select() ran up to the deadline and returned on time (within `STALL_MS`); where the deadline
+    passed otherwise (the reader busy or stopped), the packet's time-out starts over. On a real bus
+    the answer is in the kernel's buffer by then: only a lost packet waits longer, by one time-out.
+    """
+
+    def __init__(self, port_name: str) -> None:
+        super().__init__(port_name)
+        self._watched = False  # this reader's select() saw the line silent until the deadline
+
+    def setPacketTimeout(self, packet_length: int) -> None:  # noqa: N802 - the SDK's names
+        super().setPacketTimeout(packet_length)
+        self._watched = False
+
+    def setPacketTimeoutMillis(self, msec: float) -> None:  # noqa: N802
+        super().setPacketTimeoutMillis(msec)
+        self._watched = False
+
+    def _look_again(self) -> float:
+        """Start the packet's time-out over; return how long it is (ms)."""
+        self.packet_start_time = self.getCurrentTime()
+        return self.packet_timeout
+
+    def readPort(self, length: int) -> bytes:  # noqa: N802
+        if length > 0 and self.is_open and self.packet_timeout > 0 and self.ser.in_waiting == 0:
+            left_ms = self.packet_timeout - self.getTimeSinceStart()
+            if left_ms <= 0 and not self._watched:
+                left_ms = self._look_again()  # the deadline passed while this reader was not watching
+            if left_ms > 0:
+                asleep_ms = self.getCurrentTime()
+                select.select([self.ser.fileno()], [], [], left_ms / 1000.0)
+                overslept_ms = self.getCurrentTime() - asleep_ms - left_ms
+                self._watched = overslept_ms < STALL_MS
+                if not self._watched and self.ser.in_waiting == 0:
+                    self._look_again()  # it woke too late to have watched: once more
+        data = super().readPort(length)
+        if data:
+            self._watched = False  # the line spoke: a later deadline must be watched anew
+        return data
 
 
 def _comm_kind(result: int) -> str:
@@ -205,7 +262,7 @@ class DynamixelBus:
 
     def open(self) -> None:
         cfg = self.config
-        port = PortHandler(cfg.port)
+        port = BusPort(cfg.port)
         port.baudrate = cfg.baudrate  # openPort() opens at this rate: one open, one tcsetattr
         try:
             opened = port.openPort()

@@ -1,5 +1,9 @@
 """The bus client against the virtual rig: every status packet paired with its request, a late
-one counted and dropped."""
+one counted and dropped, and a wait for an answer that leaves the CPU (and the GIL) to others and
+is not cut short by a stall of its own process."""
+
+import sys
+import time
 
 import pytest
 
@@ -110,3 +114,61 @@ def test_the_default_late_fault_lands_inside_the_default_late_window():
     sync_read_wire_ms = 0.01 * 9 * (11 + 6)  # the longest Sync Read's answers at 1 Mbaud
     assert SDK_TIMEOUT_SLACK_MS + sync_read_wire_ms < DEFAULT_LATE_S * 1000 < SDK_TIMEOUT_SLACK_MS + DEFAULT_LATE_WINDOW_MS
     assert f"{DEFAULT_LATE_S:g}" in SPEC_HELP
+
+
+def test_waiting_for_a_status_packet_leaves_the_cpu(rig_with):
+    # dynamixel_sdk polls the port until its time-out; the bus's port sleeps in select() instead.
+    # In one process with the virtual rig, that poll held the GIL the rig's thread needed to answer.
+    rig = rig_with(None)
+    bus = open_bus(rig, late_window_ms=0.0)  # time-outs only
+    try:
+        wall0, cpu0 = time.monotonic(), time.thread_time()
+        for _ in range(5):
+            assert bus.try_ping(42, retries=0) is None  # nobody has ID 42: a whole time-out each
+        wall_s, cpu_s = time.monotonic() - wall0, time.thread_time() - cpu0
+    finally:
+        bus.close()
+    assert wall_s >= 5 * SDK_TIMEOUT_SLACK_MS / 1000
+    assert cpu_s < 0.1 * wall_s, f"{cpu_s * 1000:.1f} ms of CPU in {wall_s * 1000:.0f} ms of waiting"
+
+
+class StallingWorld(KinematicWorld):
+    """A world whose next position poll stops the whole process for `STALL_S`: it holds the GIL
+    (as a full garbage collection does, or as a process the OS does not run for a while), then lets
+    the host's thread run 2 ms before the rig answers."""
+
+    STALL_S = 0.15
+
+    def __init__(self):
+        super().__init__()
+        self.stall_next_poll = False
+
+    def advance(self, duration_s):
+        if self.stall_next_poll:
+            self.stall_next_poll = False
+            end = time.monotonic() + self.STALL_S
+            while time.monotonic() < end:  # the GIL held throughout (the test's long switch interval)
+                pass
+            time.sleep(0.002)
+        super().advance(duration_s)
+
+
+def test_a_stall_of_the_whole_process_is_not_a_lost_packet(rig_with):
+    # The SDK's 34 ms ran out while nothing in the process could run, the rig's thread included: the
+    # reader wakes past its deadline and must give the rig a moment before it calls the packet lost.
+    world = StallingWorld()
+    interval = sys.getswitchinterval()
+    with VirtualRig(world) as rig:
+        bus = open_bus(rig)
+        try:
+            sys.setswitchinterval(1.0)
+            world.stall_next_poll = True
+            t0 = time.monotonic()
+            position = bus.read(1, "present_position", retries=0)
+            took_s = time.monotonic() - t0
+        finally:
+            sys.setswitchinterval(interval)
+            bus.close()
+    assert took_s >= StallingWorld.STALL_S > SDK_TIMEOUT_SLACK_MS / 1000  # it did stall past the time-out
+    assert position == rig.servo(1).peek("present_position")
+    assert dict(bus.stats.late) == {} and dict(bus.stats.faults) == {}
