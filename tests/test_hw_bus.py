@@ -1,7 +1,8 @@
 """The bus client against the virtual rig: every status packet paired with its request, a late
 one counted and dropped, and a wait for an answer that leaves the CPU (and the GIL) to others and
-is not cut short by a stall of its own process."""
+is not cut short by a stall of its own process; the garbage collector kept from stopping the rig."""
 
+import gc
 import sys
 import time
 
@@ -130,6 +131,23 @@ def test_waiting_for_a_status_packet_leaves_the_cpu(rig_with):
         bus.close()
     assert wall_s >= 5 * SDK_TIMEOUT_SLACK_MS / 1000
     assert cpu_s < 0.1 * wall_s, f"{cpu_s * 1000:.1f} ms of CPU in {wall_s * 1000:.0f} ms of waiting"
+
+
+def test_a_full_garbage_collection_while_a_rig_serves_is_shorter_than_a_packet_time_out():
+    # The serving thread needs the GIL to answer, and a full collection holds it while it walks
+    # every object: over torch's (this process has it) 0.3 s, past every time-out. The objects the
+    # process held before the rig started are frozen out of it while the rig serves.
+    heap = [[None] for _ in range(600_000)]  # a heap twice as big as torch's, made before the rig
+    gc.collect()
+    frozen_before = gc.get_freeze_count()
+    with VirtualRig(KinematicWorld()):
+        frozen = gc.get_freeze_count()
+        t0 = time.perf_counter()
+        gc.collect()
+        collect_ms = (time.perf_counter() - t0) * 1000
+    del heap
+    assert collect_ms < SDK_TIMEOUT_SLACK_MS, f"a full collection took {collect_ms:.0f} ms"
+    assert frozen >= 600_000 and gc.get_freeze_count() == frozen_before == 0  # the last rig to stop gives them back
 
 
 class StallingWorld(KinematicWorld):

@@ -31,11 +31,23 @@ Wall-clock items stay wall clock in both modes: a servo's boot after REBOOT (`bo
 `vanish` fault's duration and the `late` fault's delay. A late status packet waits in a queue the
 serving loop sends from when it is due, or as the host's next instruction packet arrives, whichever
 comes first: the host has moved on by then, and the packet lands in its next transaction.
+
+The serving thread shares the GIL with the rest of the process, so two things there could keep
+it from answering within the SDK's 34 ms packet time-out (docs/rig.md has the measurements):
+
+- a client that polls for its answer, as dynamixel_sdk's PortHandler does, holds the GIL that this
+  thread needs back after every system call and every physics step (MuJoCo releases it in each of
+  the ten mj_step calls of a poll). hardware.bus.BusPort waits in select() instead; use it.
+- a full cyclic garbage collection walks every object of the process with the GIL held: with torch
+  imported, 0.2-0.3 s on a 2-core machine, up to 0.8 s with both cores busy. So while a rig
+  serves, the objects the process held when it started are frozen out of the collector
+  (gc.freeze); the young ones are still collected (a few ms). The last rig to stop unfreezes them.
 """
 
 from __future__ import annotations
 
 import errno
+import gc
 import heapq
 import itertools
 import logging
@@ -63,6 +75,28 @@ DEFAULT_SIM_DT_PER_POLL_S = 0.1
 DEFAULT_BOOT_TIME_S = 0.05  # wall seconds a servo stays silent after a REBOOT
 WRITE_STALL_TIMEOUT_S = 0.2  # a client that stops reading: drop what it does not take
 IDLE_SELECT_S = 0.5  # the serving loop's wait when nothing is due: how soon it sees a stop
+
+
+_gc_lock = threading.Lock()
+_gc_freezers = 0  # virtual rigs serving in this process, each holding the collector's freeze
+
+
+def _freeze_gc() -> None:
+    """A rig starts serving: move every object the process holds out of the cyclic collector's
+    reach (gc.freeze), so that no full collection stops the serving thread for long."""
+    global _gc_freezers
+    with _gc_lock:
+        _gc_freezers += 1
+        gc.freeze()
+
+
+def _unfreeze_gc() -> None:
+    """A rig stopped: when it was the last, give the frozen objects back to the collector."""
+    global _gc_freezers
+    with _gc_lock:
+        _gc_freezers -= 1
+        if _gc_freezers == 0:
+            gc.unfreeze()
 
 
 def make_world(kind: str = "mujoco", rig: RigConfig | None = None, params: object = None) -> ServoWorld:
@@ -155,6 +189,7 @@ class VirtualRig:
         self.port = os.ttyname(slave)
         self._stop.clear()
         self.chain.restart_clock()
+        _freeze_gc()
         self._thread = threading.Thread(target=self._serve, name=f"virtual-rig {self.port}", daemon=True)
         self._thread.start()
         log.info("virtual rig serving on %s", self.port)
@@ -172,6 +207,7 @@ class VirtualRig:
             thread.join(timeout=5.0)
             if thread.is_alive():
                 raise RuntimeError("the virtual rig's serving thread did not stop")
+            _unfreeze_gc()
         for name in ("_master", "_slave", "_wake_r", "_wake_w"):
             fd = getattr(self, name)
             if fd is not None:
