@@ -1,5 +1,14 @@
 """The virtual rig's firmware as dynamixel_sdk sees it: instructions, access rights, EEPROM lock,
-status return level, reboot and the models' supported instructions."""
+status return level, reboot and the models' supported instructions.
+
+These tests are about what the firmware answers, and whether it answers, not how soon: each call
+is one SDK transaction, without the bus's retries. So the port (`RigPort`) takes a packet for lost
+only on the rig's word: once the rig has handled every byte sent to it, and every byte it wrote has
+been read, and none is left. The SDK's 34 ms are a U2D2's; the rig's thread, on a loaded machine,
+can wait 0.1 s for a CPU (docs/rig.md), and a test of its firmware must not fail for that.
+"""
+
+import time
 
 import pytest
 from dynamixel_sdk import (
@@ -8,20 +17,58 @@ from dynamixel_sdk import (
     GroupBulkRead,
     GroupSyncRead,
     PacketHandler,
-    PortHandler,
 )
 
+from hardware.bus import BusPort
 from hardware.control_table import XL320, XL330_M077
 from hardware.protocol import ErrorNumber, Instruction, encode_packet
 from hardware.virtual.rig import VirtualRig
 from hardware.virtual.world import KinematicWorld
 
 
+RIG_WORD_TIMEOUT_S = 30.0  # a rig that has not handled what it was sent by then is broken
+
+
+class RigPort(BusPort):
+    """The bus's port to a rig in this process, whose packet time-out is the rig's word (above)."""
+
+    def __init__(self, rig: VirtualRig) -> None:
+        super().__init__(rig.port)
+        self.rig, self.sent, self.received = rig, 0, 0
+
+    def writePort(self, packet):  # noqa: N802 - the SDK's names
+        n = super().writePort(packet)
+        self.sent += n
+        return n
+
+    def readPort(self, length):  # noqa: N802
+        data = super().readPort(length)
+        self.received += len(data)
+        return data
+
+    def clearPort(self):  # noqa: N802 - read out, not flushed, so that every byte is counted
+        while self.getBytesAvailable():
+            self.readPort(self.getBytesAvailable())
+
+    def isPacketTimeout(self):  # noqa: N802
+        if not super().isPacketTimeout():
+            return False
+        deadline = time.monotonic() + RIG_WORD_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if self.getBytesAvailable():
+                return False  # an answer is here after all: the SDK reads it
+            stats = self.rig.stats
+            if stats.bytes_handled >= self.sent and stats.bytes_out <= self.received:
+                return True  # the rig has answered all it will, and all of that was read: silence
+            time.sleep(0.001)
+        raise AssertionError(f"the virtual rig did not handle its {self.sent} bytes in {RIG_WORD_TIMEOUT_S} s")
+
+
 @pytest.fixture(params=["mujoco", "kinematic"])
 def bus(request):
     world = KinematicWorld() if request.param == "kinematic" else None
     with VirtualRig(world) as rig:
-        port = PortHandler(rig.port)
+        port = RigPort(rig)
         assert port.openPort() and port.setBaudRate(1_000_000)  # termios on a pty works
         yield rig, port, PacketHandler(2.0)
         port.closePort()
@@ -57,8 +104,6 @@ def test_reboot_restores_ram_keeps_eeprom_and_the_first_one_is_silent(bus):
     assert ph.write1ByteTxRx(port, 3, XL320["led"].address, 5) == (COMM_SUCCESS, 0)
     assert ph.write1ByteTxRx(port, 3, XL320["return_delay_time"].address, 0) == (COMM_SUCCESS, 0)
     assert ph.reboot(port, 3)[0] == COMM_RX_TIMEOUT  # docs/sources.md: the first reboot reports no status...
-    import time
-
     deadline = time.monotonic() + 10 * rig.boot_time_s + 5  # a booting servo answers nothing
     while (led := ph.read1ByteTxRx(port, 3, XL320["led"].address))[1] != COMM_SUCCESS and time.monotonic() < deadline:
         pass

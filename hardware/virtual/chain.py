@@ -41,6 +41,7 @@ class RigStats:
     status_packets: int = 0  # sent, late ones included
     late_packets: int = 0  # sent late (the `late` fault); one still waiting when the rig stops is not
     bytes_in: int = 0
+    bytes_handled: int = 0  # of bytes_in, those whose packets are answered (what that owes is in bytes_out)
     bytes_out: int = 0
     polls: int = 0
     processing_s: float = 0.0  # time the rig thread spent handling packets (incl. physics)

@@ -278,6 +278,7 @@ class VirtualRig:
                             self.chain.handle(item)
                     except Exception:  # one bad packet must not take the bus down
                         log.exception("virtual rig: error handling %r", item)
+                self.stats.bytes_handled += len(data)
                 self.stats.processing_s += time.perf_counter() - t0
         except BaseException as exc:  # keep the reason; the client will see silence
             self.error = exc
