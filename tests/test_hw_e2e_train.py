@@ -23,12 +23,15 @@ GRIPPER_TWIN = shutil.which("gripper-twin") or str(Path(__file__).resolve().pare
 
 # task_def strict: its stall rule ends a blocked step in ~50 ms of wall time where the lab's plain
 # rule waits 5 s as the lab's rig did; the fault handling under test is the same under both.
+# paper_test_steps = 0: no paper's final test. Its 1000 steps, more than any of these runs trains,
+# took the velocity run past its 600 s on a loaded 2-core machine; tests/test_paper_test.py tests it.
 CONFIG = """
 task_def = "strict"
 exploration_steps = 30
 max_episode_steps = 10
 eval_every_episodes = 3
 final_test_steps = 10
+paper_test_steps = 0
 updates_per_step = 1
 batch_size = 16
 hidden_sizes = [32, 32]
@@ -89,8 +92,8 @@ def check_run(run_dir, injected, steps, every_fault_its_own=True):
     for name in ("eval.csv", "final_test.csv"):
         if (run_dir / name).exists():
             flagged += sum(int(r["fault"]) for r in read_csv(run_dir / name))
-    # Faults: every injected servo fault detected, every detection recovered; a lost or corrupt
-    # packet is retried inside its transaction, so it is no fault of its own.
+    # Faults: every injected servo fault detected, every detection recovered; a lost, corrupt or
+    # late packet is retried inside its transaction, so it is no fault of its own.
     log_rows = read_fault_log(run_dir / "faults.csv")
     detections = [r for r in log_rows if r["action"] == "detected" and r["attempt"] == "0"]
     recovered = [r for r in log_rows if r["action"] == "recovered"]
@@ -99,7 +102,7 @@ def check_run(run_dir, injected, steps, every_fault_its_own=True):
     for kind, servo, _, t in injected:
         expected_kind = {"drop": "lost", "crc": "corrupt", "vanish": "lost"}.get(kind, kind)
         own = any(r["servo_id"] == str(servo) and r["kind"] == expected_kind for r in detections)
-        if kind in ("drop", "crc"):
+        if kind in ("drop", "crc", "late"):
             vanished = any(k == "vanish" and s == servo for k, s, *_ in injected)  # its own "lost" detection
             assert not own or vanished or not every_fault_its_own, ("a single bad packet was taken for a fault", kind, servo, t)
             continue
@@ -251,7 +254,7 @@ def test_fault_soak_every_kind_at_once(tmp_path):
     cfg = tmp_path / "config.toml"
     cfg.write_text(CONFIG.replace("max_episode_steps = 10", "max_episode_steps = 20"))
     run_dir = tmp_path / "run"
-    spec = ("seed=13,drop=0.01,crc=0.005,overload=0.01,overheat=0.005,voltage=0.005,vanish=0.005:0.5,"
+    spec = ("seed=13,drop=0.01,crc=0.005,late=0.005,overload=0.01,overheat=0.005,voltage=0.005,vanish=0.005:0.5,"
             "encoder-delay=0.02")
     rig, port = start_rig(spec)
     try:
@@ -259,7 +262,9 @@ def test_fault_soak_every_kind_at_once(tmp_path):
     finally:
         injected = stop_rig(rig)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    assert {kind for kind, *_ in injected} >= {"drop", "crc", "overload"}
+    assert {kind for kind, *_ in injected} >= {"drop", "crc", "late", "overload"}
+    health = json.loads((run_dir / "summary.json").read_text())["rig_health"]
+    assert sum(health["packets_late_by_servo"].values()) >= 1  # late answers were seen as such
     # a few thousand polls of ten servos (how many depends on the machine's load: the step rule's
     # timeout and stall window are wall time)
     assert stop_rig.status_packets >= 20_000
