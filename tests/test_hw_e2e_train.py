@@ -43,7 +43,9 @@ boot_grace_s = 0.02
 boot_timeout_s = 2.0
 """
 
-FAULTS = "seed=4,overload=5@8,drop=3@20,crc=8@33,vanish=7@47:0.3"
+# A vanished servo is a fault once it outlasts the bus's retries (their late windows included,
+# ~0.25-0.3 s; hardware.config): each vanish here lasts 1 s, so that no load rides one through.
+FAULTS = "seed=4,overload=5@8,drop=3@20,crc=8@33,vanish=7@47:1.0"
 
 pytestmark = pytest.mark.heavy  # whole training runs (make test-all)
 
@@ -254,7 +256,7 @@ def test_fault_soak_every_kind_at_once(tmp_path):
     cfg = tmp_path / "config.toml"
     cfg.write_text(CONFIG.replace("max_episode_steps = 10", "max_episode_steps = 20"))
     run_dir = tmp_path / "run"
-    spec = ("seed=13,drop=0.01,crc=0.005,late=0.005,overload=0.01,overheat=0.005,voltage=0.005,vanish=0.005:0.5,"
+    spec = ("seed=13,drop=0.01,crc=0.005,late=0.005,overload=0.01,overheat=0.005,voltage=0.005,vanish=0.005:1.0,"
             "encoder-delay=0.02")
     rig, port = start_rig(spec)
     try:
