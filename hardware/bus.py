@@ -32,8 +32,10 @@ request only if it comes from the servo asked, as a status packet, with the leng
 asks for (its data, or none with an error number), before the request's time-out; after a time-out
 (or a corrupt answer) the bus listens `late_window_ms` before its next request, and before every
 request it drops what is pending. Every status packet dropped so is counted in `BusStats.late`
-(by servo), not as a fault: its request was retried as "lost" already. A late answer that comes
-after the late window and has the very shape of the next request's answer cannot be told from it.
+(by servo), not as a fault: its request was retried as "lost" already, and a retry whose late
+answer came in the window is not charged to the servo's `packet_retries` (it is slow, not silent).
+A late answer that comes after the late window and has the very shape of the next request's answer
+cannot be told from it.
 
 The port is opened with an exclusive lock (pyserial's `exclusive`, an flock on the device), so a
 second program on the same bus (`rig-check` while a run trains) is refused with the name and PID
@@ -326,7 +328,11 @@ class DynamixelBus:
 
     def _retrying(self, what: str, servo_id: int | None, once: Callable[[], T], retries: int | None = None) -> T:
         """`once()` again after a lost or corrupt status packet, within the configured bound (its
-        time counted from the first send: an earlier request's late window is waited out first)."""
+        time counted from the first send: an earlier request's late window is waited out first).
+
+        A retry is charged to the `retries` allowed only if the servo stayed silent: where the late
+        window after a time-out brought the servo's answer after all (counted as late), the servo
+        is alive and was slow, and it is asked again free; `packet_retry_budget_s` bounds it all."""
         cfg = self.config
         allowed = cfg.packet_retries if retries is None else retries
         self.clear_input()
@@ -336,12 +342,21 @@ class DynamixelBus:
             try:
                 return once()
             except CommFault as fault:
-                if fault.kind not in RETRYABLE_KINDS or tries >= allowed or time.monotonic() >= deadline:
+                if fault.kind not in RETRYABLE_KINDS or time.monotonic() >= deadline:
                     raise
-                tries += 1
+                if not self._answered_late([servo_id or 0])[servo_id or 0]:
+                    if tries >= allowed:
+                        raise
+                    tries += 1
                 self.stats.retries[fault.kind] += 1
                 self.stats.retries_by_servo[servo_id or 0] += 1
                 log.debug("%s: %s; sending it again (retry %d of %d)", what, fault, tries, allowed)
+
+    def _answered_late(self, servo_ids: list[int]) -> dict[int, bool]:
+        """Listen out the late window of a time-out: which of these servos' answers came after all."""
+        before = {sid: self.stats.late[sid] for sid in servo_ids}
+        self.clear_input()
+        return {sid: self.stats.late[sid] > before[sid] for sid in servo_ids}
 
     # --- late packets -------------------------------------------------------------------------
     def _open_late_window(self) -> None:
@@ -572,6 +587,7 @@ class DynamixelBus:
         # A corrupt packet's ID cannot be trusted, so the missing servos take the kinds in count:
         # as many "corrupt" as corrupt packets came, the rest "lost".
         corrupt_left = sum(1 for r in failed if r != COMM_RX_TIMEOUT)
+        slow = self._answered_late([sid for sid in ids if sid not in got]) if len(got) < len(ids) else {}
         for sid in ids:
             if sid not in got:
                 kind = "corrupt" if corrupt_left > 0 else "lost"
@@ -581,7 +597,9 @@ class DynamixelBus:
                 self.stats.retries_by_servo[sid] += 1
                 log.debug("%s: no good answer from servo %d (%s); reading it on its own", what, sid, kind)
                 # this READ is the first retry: the servo gets packet_retries in all, as for any read
-                values[sid] = tuple(self.read(sid, k, retries=max(0, self.config.packet_retries - 1)) for k in keys)
+                # (free where its answer came late: it is alive, as in `_retrying`)
+                retries = self.config.packet_retries - (0 if slow[sid] else 1)
+                values[sid] = tuple(self.read(sid, k, retries=max(0, retries)) for k in keys)
                 continue
             error, data = got[sid]
             self._status(error, sid, what)

@@ -112,6 +112,19 @@ def test_a_late_status_packet_is_counted_as_late_not_taken_and_no_fault(make, tm
     assert list(be.io.fresh_joint_step) == present  # the step's last poll read what the servos hold
 
 
+def test_a_servo_that_answers_late_again_and_again_is_slow_not_silent(make, tmp_path):
+    # Its next four answers come 0.1 s late, inside the late window (0.2 s here): more time-outs than
+    # the 3 retries allow, but each late answer shows the servo alive, so none is charged to it and
+    # only packet_retry_budget_s bounds them (lost instead, they are a fault: the test below).
+    rig, be = make(",".join(["late=3@3:0.1"] * 4), late_window_ms=200.0, packet_retry_budget_s=3.0)
+    be.home()
+    report = be.move_joints(TARGET)
+    assert report.fault is None and report.converged
+    assert rig.stats.late_packets == 4 and be.bus.stats.late[3] >= 4
+    assert unexplained_retries(be.bus) == {}
+    assert rig.servo(3).reboots_received == 0 and be.fault_count == 0 and fault_rows(rows(tmp_path)) == []
+
+
 def test_a_servo_silent_past_its_retries_is_a_fault_rebooted_and_the_port_reopened(make, tmp_path):
     retries = be_retries = 3
     rig, be = make(",".join(["drop=3@3"] * (retries + 1)), packet_retries=be_retries)  # one loss more than retried
