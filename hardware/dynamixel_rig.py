@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import time
 
-from hardware.bus import BusFault, CommFault, DynamixelBus, RigConnectionError
+from hardware.bus import BusFault, CommFault, DynamixelBus, HardwareErrorFault, RigConnectionError
 from hardware.config import BusConfig
 from hardware.control_table import ControlTable, model_name
 from hardware.health import RigEvents
@@ -55,7 +55,7 @@ class DynamixelRig:
         try:
             self.check_servos()
             for sid in self.all_ids:
-                self.configure(sid)
+                self.configure_at_connect(sid)
             self.choose_joint_read()
         except BusFault as fault:
             self.bus.close()
@@ -97,6 +97,35 @@ class DynamixelRig:
             + "; ".join(problems)
             + f". Answered: {heard}. What to check: {hint}."
         )
+
+    def configure_at_connect(self, sid: int) -> None:
+        """`configure`, rebooting the servo once if it reports a latched hardware error.
+
+        A hardware error (overload, overheat, voltage) stays latched until a reboot, and the servo
+        answers every instruction with its Alert bit set, so no setting can be written: a rig left
+        overloaded, or a run killed between an overload and its recovery, would never connect
+        again. The reboot is recovery's (scan's error decoded, REBOOT, wait for the boot), logged
+        to faults.csv as attempt "connect"; a servo whose error is back after it is a
+        RigConnectionError naming the error. A servo with no error sees the same traffic as before."""
+        try:
+            self.configure(sid)
+            return
+        except HardwareErrorFault as fault:
+            first = fault
+        kind = first.kind
+        self.events(sid, kind, "detected", "connect", "fault", str(first))
+        self.reboot([sid], kind, "connect")
+        self.wait_boot([sid], kind, "connect")
+        try:
+            self.configure(sid)
+        except HardwareErrorFault as again:
+            self.events(sid, kind, "given-up", "connect", "failed", str(again))
+            raise RigConnectionError(
+                f"servo {sid} ({self.role(sid)}) reports {again.kind} at connect and again after a reboot "
+                f"({again}). Take the load off that finger, let the servo cool and check its supply voltage, "
+                f"then run `gripper-twin rig-check --port {self.config.port}`."
+            ) from again
+        self.events(sid, kind, "recovered", "connect", "ok", "rebooted at connect")
 
     def configure(self, sid: int) -> None:
         """Settings the servo needs (written at connect and again after a reboot)."""

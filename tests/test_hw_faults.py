@@ -9,10 +9,16 @@ import numpy as np
 import pytest
 
 from hardware.backend import DynamixelBackend
+from hardware.bus import HardwareErrorFault
+from hardware.config import BusConfig
+from hardware.control_table import XL320
+from hardware.dynamixel_rig import DynamixelRig
 from hardware.fault_log import COLUMNS, read_fault_log
+from hardware.health import RigEvents
 from hardware.operator import NoOperator, ScriptedOperator
 from hardware.virtual.rig import VirtualRig
 from twin.backend import RigUnavailableError
+from twin.rig import RigConfig
 from twin.units import angular_distance_deg
 
 FAST = dict(reboot_interval_s=0.01, boot_grace_s=0.01, boot_timeout_s=1.0)
@@ -278,3 +284,61 @@ def test_fault_log_rows_are_whole_lines_even_when_written_from_threads(tmp_path)
     log.close()
     got = read_fault_log(tmp_path)
     assert len(got) == 200 and all(r["detail"] == "x" * 50 and r["kind"] == "lost" for r in got)
+
+
+def test_a_hardware_error_latched_before_connect_is_rebooted_away_at_connect(tmp_path):
+    # a run killed between an overload and its recovery leaves the servo's error latched: connect
+    # reboots it once (logged as attempt "connect") instead of refusing with "check its power"
+    with VirtualRig() as rig:
+        rig.servo(4).raise_hardware_error("overload")
+        be = DynamixelBackend(port=rig.port, fault_log=tmp_path / "faults.csv", operator=NoOperator(), **FAST)
+        try:
+            assert be.connected
+            servo = rig.servo(4)
+            assert servo.hardware_error == 0 and servo.reboots_received == 1
+            assert servo.peek("torque_enable") == 1 and servo.peek("torque_limit") == be.rig.torque_limit_raw
+            assert all(rig.servo(sid).reboots_received == 0 for sid in be.rig.joint_ids if sid != 4)
+            log_rows = [r for r in rows(tmp_path) if r["action"] != "episode-summary"]
+            assert [(r["servo_id"], r["action"], r["attempt"]) for r in log_rows] == [
+                ("4", "detected", "connect"), ("4", "reboot", "connect"), ("", "wait-boot", "connect"),
+                ("4", "recovered", "connect")]
+            assert log_rows[0]["kind"] == "overload"
+            assert be.move_joints(TARGET).fault is None
+        finally:
+            be.close()
+
+
+class _AlwaysOverloaded:
+    """A bus on which servo 4 answers every write with its Alert bit, reboots or not."""
+
+    def __init__(self):
+        self.reboots = []
+
+    def write(self, sid, key, value):
+        if sid == 4:
+            raise HardwareErrorFault(f"write {key}: servo 4 reports overload", "overload", 4, 1)
+
+    def write_verified(self, sid, key, value):
+        self.write(sid, key, value)
+
+    def read(self, sid, key, **_):
+        return 0
+
+    def reboot(self, sid):
+        self.reboots.append(sid)
+        return True
+
+    def try_ping(self, sid, retries=None):
+        return 350
+
+
+def test_a_hardware_error_that_outlives_the_reboot_at_connect_is_named(tmp_path):
+    bus, events = _AlwaysOverloaded(), RigEvents(tmp_path / "faults.csv")
+    rig = DynamixelRig(bus, {4: XL320}, RigConfig(), BusConfig(port="/dev/null", boot_grace_s=0.0), io=None,
+                       events=events)
+    rig.configure_at_connect(1)  # a servo with no error: configured, not rebooted
+    with pytest.raises(RigUnavailableError, match=r"servo 4 \(.*\) reports overload at connect and again after a reboot"):
+        rig.configure_at_connect(4)
+    events.close()
+    assert bus.reboots == [4]
+    assert [r["action"] for r in rows(tmp_path)] == ["detected", "reboot", "wait-boot", "given-up"]
