@@ -7,29 +7,33 @@ Each command imports what it runs when it runs (the loop, the grid, the evaluati
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
+import typing
 from pathlib import Path
 from typing import Any
 
 from training.config import (
     IMPLS, PROFILES, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, load_overrides, profile_values,
 )
-from twin.control import CONTROL_MODES, VELOCITY_PERIOD_MAX_S, VELOCITY_PERIOD_S, check_velocity_period_s
-from twin.camera import VALVE_SENSORS
-from twin.observation import canonical_observe
+from twin.control import VELOCITY_PERIOD_S
+from twin.env_config import EnvConfig, choices_of, params_table
 from twin.task_def import TASK_DEFINITIONS, legacy_task_def
 
 log = logging.getLogger(__name__)
 
+# The env's flags of `gripper-twin train`, one per field of twin.env_config.EnvConfig with a `flag`
+# in its metadata (its dest is the field's name): generated from those fields (`_add_env_args`),
+# so a new env setting gets its flag with its field.
+ENV_FLAGS: dict[str, str] = {f.name: f.metadata["flag"] for f in dataclasses.fields(EnvConfig) if "flag" in f.metadata}
 # `gripper-twin train` flags that set a TrainConfig field directly: (argparse dest, field)
-TRAIN_FLAGS = (("algo", "algo"), ("task", "task"), ("backend", "backend"), ("steps", "total_steps"),
-               ("seed", "seed"), ("threads", "num_threads"), ("impl", "impl"), ("overlap", "overlap_env"),
-               ("log_polls", "log_polls"), ("task_def", "task_def"), ("profile", "profile"),
-               ("control", "control"), ("observe", "observe"), ("reward_contact", "reward_contact"),
-               ("velocity_period_s", "velocity_period_s"), ("twin_monitor", "twin_monitor"),
-               ("valve_sensor", "valve_sensor"))
+TRAIN_FLAGS = (("algo", "algo"), ("steps", "total_steps"), ("seed", "seed"), ("threads", "num_threads"),
+               ("impl", "impl"), ("overlap", "overlap_env"), ("log_polls", "log_polls"), ("profile", "profile"),
+               ("twin_monitor", "twin_monitor"), *((name, name) for name in ENV_FLAGS))
+# the env's settings whose flag names a file, and what reads it (EnvConfig's `load`: --params, --randomize)
+_ENV_LOADS = {f.name: f.metadata["load"] for f in dataclasses.fields(EnvConfig) if "load" in f.metadata}
 
 # --- watching a run live (issue 42: training/monitor/): flags of `train` and `benchmark` ---------------
 # (argparse dest, MonitorConfig field, the flag): not TrainConfig settings, never in config.json
@@ -120,29 +124,59 @@ def _reward_rule(text: str) -> str:
         raise argparse.ArgumentTypeError(f"expected paper or goal-first, got {text!r}") from None
 
 
-def _observe_list(text: str) -> tuple[str, ...]:
-    try:
-        return canonical_observe(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+def _env_setting(name: str) -> Any:
+    """An argparse type for EnvConfig's setting `name`: the flag's text in the field's type, checked
+    by the field's own annotation (twin.env_config); its error is the field's `expected` words, or
+    the check's own (argparse names the flag, exit 2)."""
+    from pydantic import ConfigDict, TypeAdapter, ValidationError
+
+    field = next(f for f in dataclasses.fields(EnvConfig) if f.name == name)
+    hint = typing.get_type_hints(EnvConfig, include_extras=True)[name]
+    base = typing.get_args(hint)[0] if typing.get_origin(hint) is typing.Annotated else hint
+    expected = field.metadata.get("expected")
+
+    def parse(text: str) -> Any:
+        try:
+            if typing.get_origin(base) is tuple:  # a comma-separated list
+                value: Any = tuple(x.strip() for x in text.split(",") if x.strip())
+            else:
+                value = base(text)
+            return TypeAdapter(hint, config=ConfigDict(allow_inf_nan=False)).validate_python(value)
+        except (ValueError, ValidationError) as exc:
+            if expected is not None:
+                raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+            errors = exc.errors() if isinstance(exc, ValidationError) else [{"msg": str(exc)}]
+            raise argparse.ArgumentTypeError(errors[0]["msg"].removeprefix("Value error, ")) from None
+
+    parse.__name__ = name
+    return parse
 
 
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value >= 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
-
-
-def _velocity_period_s(text: str) -> float:
-    """--velocity-period: seconds in (0, VELOCITY_PERIOD_MAX_S] (twin.control, the one check)."""
-    try:
-        return check_velocity_period_s(float(text))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds > 0 and <= {VELOCITY_PERIOD_MAX_S:g}, got {text!r}") from None
+def _add_env_args(p: argparse.ArgumentParser) -> None:
+    """`train`'s env flags, generated from EnvConfig's fields (ENV_FLAGS): each field's help and
+    metavar, its choices (a Literal's, or a registry's) or its parser (`_env_setting`); a field that
+    names a file (`load`) takes the text, read in `_settings_from_args`. --backend is
+    `_add_backend_args`'s (evaluate has it too); --task-def shares a group with the earlier --reward-rule."""
+    for field in dataclasses.fields(EnvConfig):
+        meta = field.metadata
+        if "flag" not in meta or field.name == "backend":
+            continue
+        kwargs: dict[str, Any] = {"dest": field.name, "default": None, "help": meta["help"]}
+        choices = choices_of(field.name)
+        if choices is not None:
+            kwargs["choices"] = list(choices)
+        elif "load" not in meta:
+            kwargs["type"] = _env_setting(field.name)
+        if "metavar" in meta:
+            kwargs["metavar"] = meta["metavar"]
+        if field.name == "task_def":
+            group = p.add_mutually_exclusive_group()
+            group.add_argument(meta["flag"], **kwargs)
+            group.add_argument("--reward-rule", dest="task_def", type=_reward_rule, default=None,
+                               metavar="{paper,goal-first}",
+                               help="the earlier flag: paper = --task-def strict, goal-first = --task-def strict-goal-first")
+        else:
+            p.add_argument(meta["flag"], **kwargs)
 
 
 def _count(minimum: int) -> Any:
@@ -202,7 +236,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--algo", default=None, metavar="NAME",
                    help="td3 (default), ddpg, sac, or a learner another package declares (entry point "
                         "gripper_twin.learners, or package.module:Class; training/algorithms/learners.py)")
-    p.add_argument("--task", choices=tasks, default=None, help="90 (default), 90-180-270 or 30-330")
     _add_backend_args(p, default=None)
     p.add_argument("--steps", type=_count(1), default=None, help="training steps (default 60000, the paper's)")
     seed = p.add_mutually_exclusive_group()
@@ -214,40 +247,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="output folder (default runs/<algo>-<task>-seed<seed>); with --seeds, the folder of "
                         "the seeds' run folders")
     p.add_argument("--config", type=Path, default=None, help="a .json or .toml file of settings (see config.json of a run)")
-    p.add_argument("--params", type=Path, default=None, metavar="FILE",
-                   help="parameter overlay of the twin (TOML in the schema of models/gripper_params.toml, any "
-                   "subset of its run-time entries); written to config.json")
-    p.add_argument("--randomize", default=None, metavar="FILE",
-                   help="domain randomisation per episode: a TOML file of ranges, or 'default' "
-                   "(models/randomize.toml); the ranges go into config.json")
     p.add_argument("--log-polls", dest="log_polls", action="store_const", const=True, default=None,
                    help="write every episode's poll log under RUN/polls/ (for gripper-twin calibrate)")
     p.add_argument("--twin-monitor", dest="twin_monitor", action="store_const", const=True, default=None,
                    help="replay each training episode in the run's twin: its prediction error goes into train.csv, "
                         "and a rig that drifts from the twin is warned of (on a virtual rig, use its --realtime)")
-    defs = p.add_mutually_exclusive_group()
-    defs.add_argument("--task-def", choices=list(TASK_DEFINITIONS), default=None,
-                      help="the task's reward, success test and step rule (twin/task_def.py): lab (default), the "
-                           "paper's lab's code (success within 10 deg, +10 added, 5 s steps); strict, "
-                           "strict-goal-first: this project's earlier definitions (success within < 5 deg, 2 s)")
-    defs.add_argument("--reward-rule", dest="task_def", type=_reward_rule, default=None, metavar="{paper,goal-first}",
-                      help="the earlier flag: paper = --task-def strict, goal-first = --task-def strict-goal-first")
-    p.add_argument("--control", choices=CONTROL_MODES, default=None,
-                   help="position (default, the paper's): the action is each joint's target; velocity: each joint's "
-                        "speed for --velocity-period seconds per step (twin/control.py)")
-    p.add_argument("--velocity-period", dest="velocity_period_s", type=_velocity_period_s, default=None,
-                   metavar="S", help="with --control velocity: seconds each action's speeds run before the joints hold "
-                                     f"(default 0.5, the lab's SLEEP_TIME; at most {VELOCITY_PERIOD_MAX_S:g})")
-    p.add_argument("--observe", type=_observe_list, default=None, metavar="load,touch",
-                   help="readings added to the paper's 19-value observation: load (the 9 servos' Present Load), "
-                        "touch (3 fingertip forces; the twin and the virtual rig have them); pixels is the env's "
-                        "(the camera's picture), which no learner of train reads yet")
-    p.add_argument("--valve-sensor", dest="valve_sensor", choices=VALVE_SENSORS, default=None,
-                   help="where the valve's angle comes from: encoder (default, the XL330's) or camera (the ArUco marker "
-                        "in the rig camera's frames, the lab's first rig; on the real backend with --camera or "
-                        "--camera-port)")
-    p.add_argument("--reward-contact", dest="reward_contact", type=_non_negative, default=None, metavar="W",
-                   help="add W x the fraction of fingertips touching to every step's reward (default 0: off)")
+    _add_env_args(p)
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--start-over", action="store_true",
                    help="start the run in --run-dir from the beginning, replacing its logs, result and checkpoints "
@@ -357,77 +362,52 @@ def _check_profile_against_file(profile: str | None, algo: str, file_values: dic
                          "learner, or remove those settings from the file")
 
 
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    values: dict[str, Any] = load_overrides(args.config)
+def _settings_from_args(args: argparse.Namespace, beneath: dict[str, Any]) -> dict[str, Any]:
+    """`beneath` (a resumed run's settings, or none), then what --config sets, then each flag given:
+    the flags of TRAIN_FLAGS, the env's files (--params, --randomize: read into their tables) and
+    the rig's options (refused on sim)."""
+    file_values = load_overrides(args.config)
+    values = {**beneath, **file_values}
     _check_profile_against_file(getattr(args, "profile", None), getattr(args, "algo", None) or values.get("algo", "td3"),
-                                values, args.config)
+                                file_values, args.config)
     for arg, key in TRAIN_FLAGS:
         v = getattr(args, arg, None)
         if v is not None:
-            values[key] = v
-    if getattr(args, "params", None) is not None:
-        values["params"] = _overlay_table(args.params)
-    if getattr(args, "randomize", None) is not None:
-        values["randomize"] = _randomize_table(args.randomize)
+            values[key] = _ENV_LOADS[key](v) if key in _ENV_LOADS else v
     options = _backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate, touch_port=args.touch_port,
                                                   camera=args.camera, camera_port=args.camera_port,
                                                   backend=values.get("backend", "sim")))
     if options:
         values["backend_options"] = {**values.get("backend_options", {}), **options}
-    return TrainConfig.from_dict(values, origin="command line").resolved()
+    return values
 
 
-def _overlay_table(path: Path) -> dict[str, Any]:
-    from twin.sim.overlay import ParamOverlay
-
-    return ParamOverlay.load(path).to_dict()
-
-
-def _randomize_table(source: str) -> dict[str, Any]:
-    from twin.sim.randomize import Randomization
-
-    return Randomization.load(source).to_dict()
+def config_from_args(args: argparse.Namespace, run_dir: Path | None = None, seed: int | None = None) -> TrainConfig:
+    """The settings a `train` command line asks for: a new run's (`run_dir` None), or those of the
+    run in `run_dir` resumed, its own config.json beneath what the command line names (an identity
+    it names otherwise -- algorithm, task, backend, seed, profile -- is refused). `seed`: the seed of
+    a lockstep group's run (`--seeds`), which is its identity there. The one merge of settings: a new
+    run, a resumed one and each run of a group are made by this rule. (Trainer checks the whole
+    identity again when it opens the folder: training.config.check_resumes.)"""
+    if run_dir is None:
+        return TrainConfig.from_dict(_settings_from_args(args, {}), origin="command line").resolved()
+    saved = TrainConfig.read(run_dir / "config.json").to_dict()
+    asked_identity = {"algo": args.algo, "task": args.task, "backend": args.backend,
+                      "seed": seed if seed is not None else args.seed, "profile": args.profile}
+    for key, asked in asked_identity.items():
+        if asked is not None and asked != saved[key]:
+            arg = "seeds" if key == "seed" and seed is not None else key
+            raise ValueError(
+                f"--resume continues the run in {run_dir} as it was made, and its {key} is {saved[key]!r}, "
+                f"not {asked!r}: leave out --{arg} to resume it, or start the new run in another --run-dir"
+            )
+    values = _settings_from_args(args, saved)
+    return TrainConfig.from_dict(values, origin=str(run_dir / "config.json")).resolved()
 
 
 def default_run_dir(cfg: TrainConfig) -> Path:
     suffix = "" if cfg.backend == "sim" else f"-{cfg.backend}"
     return Path("runs") / f"{cfg.algo}-{cfg.task}-seed{cfg.seed}{suffix}"
-
-
-def resumed_config(args: argparse.Namespace, run_dir: Path, seed: int | None = None) -> TrainConfig:
-    """The settings of the run in `run_dir` resumed: its own config.json, with what the command line
-    names explicitly on top; an identity it names otherwise (algorithm, task, backend, seed, profile)
-    is refused. `seed`: the seed of a lockstep group's run (`--seeds`), which is its identity there.
-    A single run and each run of a group resume by this one rule."""
-    saved = TrainConfig.read(run_dir / "config.json")
-    values = saved.to_dict()
-    asked_identity = {"algo": args.algo, "task": args.task, "backend": args.backend,
-                      "seed": seed if seed is not None else args.seed, "profile": args.profile}
-    for key, asked in asked_identity.items():
-        if asked is not None and asked != values[key]:
-            arg = "seeds" if key == "seed" and seed is not None else key
-            raise ValueError(
-                f"--resume continues the run in {run_dir} as it was made, and its {key} is {values[key]!r}, "
-                f"not {asked!r}: leave out --{arg} to resume it, or start the new run in another --run-dir"
-            )
-    for arg, key in TRAIN_FLAGS:
-        v = getattr(args, arg, None)
-        if v is not None and key != "seed":
-            values[key] = v
-    if args.config is not None:
-        values.update(load_overrides(args.config))
-    if args.params is not None:
-        values["params"] = _overlay_table(args.params)
-    if args.randomize is not None:
-        values["randomize"] = _randomize_table(args.randomize)
-    if any(v is not None for v in (args.port, args.baudrate, args.touch_port, args.camera, args.camera_port)):
-        values["backend_options"] = {**values.get("backend_options", {}),
-                                     **_backend_options(argparse.Namespace(port=args.port, baudrate=args.baudrate,
-                                                                           touch_port=args.touch_port,
-                                                                           camera=args.camera,
-                                                                           camera_port=args.camera_port,
-                                                                           backend=values["backend"]))}
-    return TrainConfig.from_dict(values, origin=str(run_dir / "config.json")).resolved()
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -440,7 +420,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         return _train_seeds(args)
     run_dir = args.run_dir
     if args.resume and run_dir is not None and (run_dir / "config.json").exists():
-        cfg = resumed_config(args, run_dir)
+        cfg = config_from_args(args, run_dir)
     else:
         cfg = config_from_args(args)
     run_dir = run_dir or default_run_dir(cfg)
@@ -487,7 +467,7 @@ def _train_seeds(args: argparse.Namespace) -> int:
     for seed in args.seeds:
         run_dir = root / run_name(base.algo, base.task, seed)
         if args.resume and (run_dir / "config.json").exists():  # as a single run resumes: from its own record
-            cfg = resumed_config(args, run_dir, seed=seed)
+            cfg = config_from_args(args, run_dir, seed=seed)
         else:
             cfg = base.replace(seed=seed)
         trainers.append(Trainer(cfg, run_dir, resume=args.resume, progress=False, start_over=args.start_over,
@@ -525,7 +505,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     try:
         result = evaluate_run(args.run_dir, steps=args.steps, backend=args.backend, seed=args.seed,
                               backend_options=options,
-                              params=_overlay_table(args.params) if args.params is not None else None,
+                              params=params_table(args.params) if args.params is not None else None,
                               label=args.params.stem if args.params is not None else None,
                               video=args.video, video_s=args.video_seconds, log_polls=args.log_polls,
                               protocol=args.protocol, policy=args.policy, task_def=args.task_def,

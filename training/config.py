@@ -21,19 +21,15 @@ from dataclasses import field
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 from training.algorithms.learners import is_builtin, learner_defaults
 from training.io import atomic_write_text
 from twin.backend import load_backend_class
-from twin.control import VELOCITY_PERIOD_S, check_control, check_velocity_period_s
-from twin.camera import check_valve_sensor
-from twin.observation import canonical_observe
-from twin.episode import DEFAULT_MAX_EPISODE_STEPS
+from twin.env_config import STRICT, Count, EnvConfig, NonNegative, one_line
 from twin.machine import available_cores
-from twin.task_def import DEFAULT_TASK_DEF, get_task_def, legacy_task_def
-from twin.tasks import TASKS
+from twin.task_def import get_task_def, legacy_task_def
 
 ALGOS = ("td3", "ddpg", "sac")
 IMPLS = ("fused", "torchrl")
@@ -211,36 +207,13 @@ SOURCES: dict[str, str] = {
 # Each section is a pydantic dataclass: types and ranges are checked from its annotations when a
 # config is built (strict: "300" is no whole number, 1 no boolean; floats finite). What needs
 # several fields or a registry (a task's name, a profile, the learner's combinations) is `validate`'s.
-_STRICT = ConfigDict(strict=True, allow_inf_nan=False, extra="forbid")
-Count = Annotated[int, Field(ge=1)]
+# The env section is the env's own record, twin.env_config.EnvConfig: its settings are defined there
+# once, for make_env, the env worker and the command line's flags alike.
 Amount = Annotated[int, Field(ge=0)]
 Rate = Annotated[float, Field(gt=0)]
-NonNegative = Annotated[float, Field(ge=0)]
 
 
-@pydantic_dataclass(config=_STRICT)
-class EnvConfig:
-    """What the agent acts in: the task, the backend and its twin, the task definition. Identity."""
-
-    task: str = "90"
-    backend: str = "sim"
-    max_episode_steps: Count = DEFAULT_MAX_EPISODE_STEPS  # the paper's 50, defined once in twin
-    task_def: str = DEFAULT_TASK_DEF  # twin.task_def.TASK_DEFINITIONS: reward, success test, step rule
-    # A parameter overlay of the twin (twin.sim.overlay; {} = the nominal twin), for sim backends.
-    params: dict[str, Any] = field(default_factory=dict)
-    # Domain randomisation per episode (twin.sim.randomize; {} = none), for sim backends.
-    randomize: dict[str, Any] = field(default_factory=dict)
-    control: Annotated[str, AfterValidator(check_control)] = "position"  # twin.control
-    # Readings added to the observation (twin.observation.OBSERVABLES), kept in their canonical order.
-    observe: Annotated[tuple[str, ...], Field(strict=False), AfterValidator(canonical_observe)] = ()
-    reward_contact: NonNegative = 0.0  # reward per step x the fraction of fingertips touching
-    # where the valve's angle comes from (twin.camera): the encoder, or the marker in the camera's frames
-    valve_sensor: Annotated[str, AfterValidator(check_valve_sensor)] = "encoder"
-    # how long a velocity action runs (control="velocity"), at most twin.control.VELOCITY_PERIOD_MAX_S
-    velocity_period_s: Annotated[float, AfterValidator(check_velocity_period_s)] = VELOCITY_PERIOD_S
-
-
-@pydantic_dataclass(config=_STRICT)
+@pydantic_dataclass(config=STRICT)
 class AlgorithmConfig:
     """The learner: algorithm, networks, hyperparameters, update path. Identity."""
 
@@ -276,7 +249,7 @@ class AlgorithmConfig:
     impl: str = "fused"
 
 
-@pydantic_dataclass(config=_STRICT)
+@pydantic_dataclass(config=STRICT)
 class ScheduleConfig:
     """How long and what when: the seed, the steps, evaluations, the final test, checkpoints.
     Identity, but for total_steps, which a resumed run may raise to extend it."""
@@ -293,7 +266,7 @@ class ScheduleConfig:
     twin_monitor: bool = False  # the twin predicts each training episode (training.run.twin_monitor)
 
 
-@pydantic_dataclass(config=_STRICT)
+@pydantic_dataclass(config=STRICT)
 class MachineConfig:
     """Where and how it runs, which computes the same: threads, the env beside the updates, poll
     logs, the backend's port. May change when a run is resumed."""
@@ -336,7 +309,7 @@ class TrainConfig:
             try:
                 section = cls(**mine)
             except ValidationError as exc:
-                raise ValueError(_type_error(exc, mine, origin)) from None
+                raise ValueError(one_line(exc, mine, origin, _OWN_WORDS)) from None
             object.__setattr__(self, name, section)
 
     def __getattr__(self, name: str) -> Any:
@@ -392,11 +365,9 @@ class TrainConfig:
     def validate(self) -> None:
         """What the sections' types cannot say: names from registries, and settings that depend on
         each other (ValueErrors naming the setting and the valid choices)."""
-        if self.task not in TASKS:
-            raise ValueError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASKS)}")
+        self.env.check_names()  # the task and the task definition (ValueErrors naming the valid ones)
         if self.impl not in IMPLS:
             raise ValueError(f"unknown impl {self.impl!r}; valid: {', '.join(IMPLS)}")
-        get_task_def(self.task_def)  # a ValueError naming the valid definitions
         if "pixels" in self.observe:  # the envs give them (twin.env); no learner here reads them yet
             raise ValueError("observe 'pixels' is the env's (twin.make_env(..., observe=('pixels',))), but no learner "
                              "of `train` reads pictures yet (a DrQ-v2-style one is issue 43's next step): leave "
@@ -477,6 +448,19 @@ class TrainConfig:
         return cls.from_dict(read_settings(path), origin=str(path))
 
 
+def check_resumes(saved: TrainConfig, cfg: TrainConfig, root: Path) -> None:
+    """The rule of resuming, in one place: `cfg` may continue the run in `root`, recorded as `saved`,
+    where its identity is the same (the machine section may differ, and total_steps grow); a
+    ValueError naming each difference otherwise. (The command line builds such a `cfg` from the
+    run's own config.json: training.commands.config_from_args.)"""
+    have, mine = saved.resolved().identity(), cfg.identity()
+    diff = {k: (have[k], mine[k]) for k in mine if mine[k] != have[k]}
+    if diff:
+        detail = ", ".join(f"{k}: run has {a!r}, asked {b!r}" for k, (a, b) in diff.items())
+        raise ValueError(f"--resume with other settings than the run in {root} ({detail}); "
+                         "leave them out to continue the run as configured")
+
+
 def _from_flat(values: dict[str, Any]) -> TrainConfig:
     return TrainConfig(**{k: _normalise(v, _FIELD_TYPES[k]) for k, v in values.items()})
 
@@ -554,13 +538,5 @@ def _base_type(hint: Any) -> Any:
     return hint
 
 
-def _type_error(exc: ValidationError, values: dict[str, Any], origin: str) -> str:
-    """A section's validation errors as one line naming each setting, what it must be, and its value."""
-    parts = []
-    for err in exc.errors():
-        name = str(err["loc"][0]) if err["loc"] else "?"
-        msg = err["msg"].replace("Input should be", "must be").replace("Tuple should have", "must have")
-        if err["type"] in ("too_short", "tuple_type") and name == "hidden_sizes":
-            msg = "must be a list of whole numbers, e.g. [256, 256]"
-        parts.append(f"{name} {msg}, got {values.get(name)!r}")
-    return f"{origin}: " + "; ".join(dict.fromkeys(parts))
+# a setting's own words where pydantic's would mislead (twin.env_config.one_line)
+_OWN_WORDS = {"hidden_sizes": "must be a list of whole numbers, e.g. [256, 256]"}

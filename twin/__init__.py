@@ -8,6 +8,9 @@ Importing `twin` also registers the Gymnasium ids GripperTwin/Valve90-v0,
 GripperTwin/Valve90_180_270-v0 and GripperTwin/Valve30_330-v0, and each with velocity control
 (GripperTwin/Valve90Velocity-v0, ...); readings go in as options:
 gymnasium.make("GripperTwin/Valve90-v0", observe=("load", "touch")).
+
+The env's settings are one record, `twin.EnvConfig` (twin/env_config.py): `make_env` takes one
+(`twin.make_env(twin.EnvConfig(task="90", control="velocity"))`) or its fields as keywords.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import gymnasium as _gym
 
 from twin.backend import Backend, BackendFault, RigUnavailableError, backend_names, make_backend
 from twin.control import CONTROL_MODES
+from twin.env_config import ENV_FIELDS, EnvConfig, env_config
 from twin.episode import EpisodeConfig
 from twin.rig import RigConfig
 from twin.task_def import TASK_DEFINITIONS, TaskDefinition, get_task_def
@@ -29,6 +33,7 @@ __all__ = [
     "TASK_DEFINITIONS",
     "Backend",
     "BackendFault",
+    "EnvConfig",
     "EpisodeConfig",
     "RigConfig",
     "RigUnavailableError",
@@ -40,15 +45,28 @@ __all__ = [
     "make_env",
 ]
 
-_EPISODE_OPTIONS = ("task_def", "max_episode_steps", "control", "observe", "reward_contact", "velocity_period_s",
-                    "valve_sensor")
+# EnvConfig's overlay and randomisation: as keywords of make_env, the sim backend's options in any
+# form it loads (a TOML path, "default", a mapping); in an EnvConfig, the tables a run records.
+_BACKEND_TABLES = ("params", "randomize")
 
 
-def _split_options(task: str, options: dict[str, Any]) -> tuple[EpisodeConfig, RigConfig | None, Path | None, dict[str, Any]]:
-    """Separate episode settings, the rig config and the fault log from the backend's own options."""
+def _split_options(task: "str | EnvConfig", backend: str | None,
+                   options: dict[str, Any]) -> tuple[EnvConfig, RigConfig | None, Path | None, dict[str, Any]]:
+    """The env's settings (an EnvConfig given, or built from the keywords that name its fields), the
+    rig config, the fault log, and the backend's own options."""
     options = dict(options)
-    episode_kwargs = {k: options.pop(k) for k in _EPISODE_OPTIONS if k in options}
-    config = EpisodeConfig(task=str(task), **episode_kwargs)
+    if isinstance(task, EnvConfig):
+        named = sorted(k for k in options if k in ENV_FIELDS)
+        if named:
+            raise ValueError(f"make_env: {', '.join(named)} belong in the EnvConfig given; "
+                             "dataclasses.replace(config, ...) makes a changed one")
+        if backend is not None and backend != task.backend:
+            raise ValueError(f"make_env: backend {backend!r}, but the EnvConfig given has backend {task.backend!r}")
+        config = task
+        options.update(config.backend_tables())
+    else:
+        settings = {k: options.pop(k) for k in ENV_FIELDS if k in options and k not in _BACKEND_TABLES}
+        config = env_config(task=str(task), backend=backend or "sim", **settings)
     rig = options.pop("rig", None)
     if isinstance(rig, dict):
         rig = RigConfig.from_dict(rig)
@@ -56,24 +74,28 @@ def _split_options(task: str, options: dict[str, Any]) -> tuple[EpisodeConfig, R
     return config, rig, (Path(fault_log) if fault_log is not None else None), options
 
 
-def make_env(task: str, backend: str = "sim", seed: int | None = None, **options: Any):
-    """The TorchRL environment for `task` ("90", "90-180-270" or "30-330") on `backend`.
+def make_env(task: "str | EnvConfig", backend: str | None = None, seed: int | None = None, **options: Any):
+    """The TorchRL environment for `task` ("90", "90-180-270" or "30-330") on `backend` (default
+    "sim"), or for an `EnvConfig` (its task, backend and settings; then `options` are the
+    backend's only).
 
-    Options: task_def (twin.task_def: "lab", the default, the lab's reward, success test and 5 s
-    steps; "strict" or "strict-goal-first", this project's earlier ones), max_episode_steps
-    (default 50), control ("position", the default, or "velocity": twin.control), observe
-    (readings added to the observation: "load", "touch"; twin.observation), reward_contact (a
-    reward per fingertip in contact, default 0), velocity_period_s, valve_sensor ("encoder", the
-    default, or "camera": the valve's ArUco marker in the rig camera's frames, twin.camera), rig (a RigConfig
-    or dict of its fields), fault_log (path of faults.csv); anything else goes to the backend's
-    constructor (e.g. port=..., baudrate=... for the real rig).
+    Options: EnvConfig's fields (twin/env_config.py): task_def (twin.task_def: "lab", the default,
+    the lab's reward, success test and 5 s steps; "strict" or "strict-goal-first", this project's
+    earlier ones), max_episode_steps (default 50), control ("position", the default, or
+    "velocity": twin.control), observe (readings added to the observation: "load", "touch";
+    twin.observation), reward_contact (a reward per fingertip in contact, default 0),
+    velocity_period_s, valve_sensor ("encoder", the default, or "camera": the valve's ArUco marker
+    in the rig camera's frames, twin.camera); params and randomize (the sim backend's overlay and
+    randomisation: a TOML path, "default" or a mapping); rig (a RigConfig or dict of its fields),
+    fault_log (path of faults.csv); anything else goes to the backend's constructor (e.g. port=...,
+    baudrate=... for the real rig).
     """
     from twin.env import ValveRotationEnv
 
-    config, rig, fault_log, backend_options = _split_options(task, options)
-    if backend not in backend_names():
-        raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(backend_names())}")
-    be = make_backend(backend, rig=rig, **backend_options)
+    config, rig, fault_log, backend_options = _split_options(task, backend, options)
+    if config.backend not in backend_names():
+        raise ValueError(f"unknown backend {config.backend!r}; valid backends: {', '.join(backend_names())}")
+    be = make_backend(config.backend, rig=rig, **backend_options)
     if fault_log is not None:
         be.set_fault_log(fault_log)
     try:

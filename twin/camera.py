@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,14 +36,10 @@ from twin.backend import BackendFault
 
 ROUND_TRIP_PX = 0.05  # a lens map entry is an inverse when it distorts back to within this of its pixel
 DETECTION_ATTEMPTS = 5  # frames tried per reading (gripper_gym b379990 observed_object_state: 5)
-VALVE_SENSORS = ("encoder", "camera")
-
-
-def check_valve_sensor(name: str) -> str:
-    if name not in VALVE_SENSORS:
-        raise ValueError(f"valve_sensor must be one of {', '.join(VALVE_SENSORS)}, got {name!r} "
-                         "(encoder: the XL330's, the paper's; camera: the ArUco marker on the valve, the lab's first rig)")
-    return name
+# Where the valve's angle comes from: "encoder", the XL330's (the paper's rig), or "camera", the ArUco
+# marker on the valve (the lab's first rig). The env setting `valve_sensor` (twin.env_config) is typed by it.
+ValveSensor = Literal["encoder", "camera"]
+VALVE_SENSORS: tuple[str, ...] = get_args(ValveSensor)
 
 
 class CameraFault(BackendFault):
@@ -257,6 +253,6 @@ __all__ = [
     "MarkerNotFound",
     "MarkerPose",
     "VALVE_SENSORS",
-    "check_valve_sensor",
+    "ValveSensor",
     "rotation_to_euler",
 ]

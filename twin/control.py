@@ -26,13 +26,15 @@ The lab's own library later added exactly this variant (cares_lib 0b933c9, 2023-
 from __future__ import annotations
 
 import numbers
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from twin.rig import N_JOINTS, RigConfig
 
-CONTROL_MODES = ("position", "velocity")
+ControlMode = Literal["position", "velocity"]  # the env setting `control` (twin.env_config) is typed by it
+CONTROL_MODES: tuple[str, ...] = get_args(ControlMode)
 # Seconds a velocity command runs before the joints hold: the lab's SLEEP_TIME after
 # `move_velocity` (gripper_gym b379990, scripts/environments/Environment.py).
 VELOCITY_PERIOD_S = 0.5
@@ -41,12 +43,6 @@ VELOCITY_PERIOD_S = 0.5
 # At the rig's speed limit a joint crosses its whole range in about 2.3 s; a longer period only
 # holds the joints at their limits, and 1e9 s would run for months with no output.
 VELOCITY_PERIOD_MAX_S = 10.0
-
-
-def check_control(control: str) -> str:
-    if control not in CONTROL_MODES:
-        raise ValueError(f"unknown control mode {control!r}; valid: {', '.join(CONTROL_MODES)} (--control)")
-    return control
 
 
 def check_velocity_period_s(value: object) -> float:

@@ -23,7 +23,8 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from twin.backend import Backend
-from twin.episode import EpisodeConfig, StepOutcome, ValveEpisode, steps_may_fault
+from twin.env_config import EnvConfig
+from twin.episode import StepOutcome, ValveEpisode, steps_may_fault
 from twin.observation import PIXELS_SIDE, observation_dim
 from twin.rig import N_JOINTS
 
@@ -35,7 +36,7 @@ def _flag(value: bool) -> torch.Tensor:
 class ValveRotationEnv(EnvBase):
     """In-hand valve rotation with the three-finger gripper (batch size [], CPU)."""
 
-    def __init__(self, backend: Backend, config: EpisodeConfig, seed: int | None = None) -> None:
+    def __init__(self, backend: Backend, config: EnvConfig, seed: int | None = None) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([]))
         self.backend = backend
         self.config = config

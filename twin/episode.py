@@ -18,17 +18,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from twin.backend import Backend, BackendClosedError, BackendFault, RigUnavailableError, StepReport
-from twin.camera import CameraValveSensor, FrameSource, check_valve_sensor
-from twin.control import VELOCITY_PERIOD_S, check_control, check_velocity_period_s, clip_action
-from twin.observation import build_observation, canonical_observe, pixels_from_frame
+from twin.camera import CameraValveSensor, FrameSource
+from twin.control import clip_action
+from twin.env_config import DEFAULT_MAX_EPISODE_STEPS, EnvConfig  # noqa: F401 - DEFAULT_MAX_EPISODE_STEPS: its earlier home
+from twin.observation import build_observation, pixels_from_frame
 from twin.sensing import TouchReader, contact_fraction
 from twin.rig import N_JOINTS, RigConfig
-from twin.task_def import DEFAULT_TASK_DEF, TaskDefinition, get_task_def
+from twin.task_def import TaskDefinition
 from twin.tasks import Task, get_task
 
 log = logging.getLogger(__name__)
-
-DEFAULT_MAX_EPISODE_STEPS = 50
 
 
 class TwinCannotRunError(ValueError):
@@ -37,49 +36,15 @@ class TwinCannotRunError(ValueError):
 RESET_ATTEMPTS = 3  # resets that hit a fault are retried this often before the rig is given up
 
 
-@dataclass(frozen=True)
-class EpisodeConfig:
-    task: str = "90"
-    task_def: str = DEFAULT_TASK_DEF  # twin.task_def: "lab" (the lab's code), "strict", "strict-goal-first"
-    max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS
-    control: str = "position"  # twin.control: "position" (the paper's) or "velocity"
-    observe: tuple[str, ...] = ()  # readings added to the observation (twin.observation.OBSERVABLES)
-    reward_contact: float = 0.0  # + this x the fraction of fingertips touching, on every step
-    velocity_period_s: float = VELOCITY_PERIOD_S  # how long a velocity action runs
-    # Where the valve's angle comes from (twin.camera): "encoder", the XL330's (the paper's), or
-    # "camera", the ArUco marker in the rig camera's frames (the lab's first rig).
-    valve_sensor: str = "encoder"
-
-    def __post_init__(self) -> None:
-        get_task(self.task)  # raises ValueError naming the valid tasks
-        get_task_def(self.task_def)  # the same for definitions
-        if int(self.max_episode_steps) < 1:
-            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
-        check_control(self.control)
-        object.__setattr__(self, "observe", canonical_observe(self.observe))
-        if not (np.isfinite(self.reward_contact) and self.reward_contact >= 0):
-            raise ValueError(f"reward_contact must be a number >= 0 (0: off), got {self.reward_contact}")
-        object.__setattr__(self, "velocity_period_s", check_velocity_period_s(self.velocity_period_s))
-        check_valve_sensor(self.valve_sensor)
-
-    @property
-    def needs_camera(self) -> bool:
-        return self.valve_sensor == "camera" or "pixels" in self.observe
-
-    @property
-    def needs_touch(self) -> bool:
-        return "touch" in self.observe or self.reward_contact > 0
-
-    @property
-    def definition(self) -> TaskDefinition:
-        return get_task_def(self.task_def)
+# The episode's settings are the env's (twin.env_config.EnvConfig): the earlier name stays for callers.
+EpisodeConfig = EnvConfig
 
 
-def steps_may_fault(backend: Backend | type[Backend], config: "EpisodeConfig | object") -> bool:
+def steps_may_fault(backend: Backend | type[Backend], config: "EnvConfig | object") -> bool:
     """Whether a step can end its episode faulted: where the backend's steps can
     (`Backend.steps_may_fault`), and wherever the valve is read from the camera, whose frames may
     miss the marker (twin.camera.MarkerNotFound) on every backend. `config`: anything with a
-    `valve_sensor` (an EpisodeConfig, a training config)."""
+    `valve_sensor` (an EnvConfig, a training config)."""
     return bool(backend.steps_may_fault) or getattr(config, "valve_sensor", "encoder") == "camera"
 
 
@@ -113,7 +78,7 @@ class StepOutcome:
 class ValveEpisode:
     """The task's episode logic over any `Backend`."""
 
-    def __init__(self, backend: Backend, config: EpisodeConfig, seed: int | None = None) -> None:
+    def __init__(self, backend: Backend, config: EnvConfig, seed: int | None = None) -> None:
         self.backend = backend
         self.config = config
         self.task: Task = get_task(config.task)

@@ -7,6 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from twin.env_config import EnvConfig
 from twin.episode import StepOutcome, ValveEpisode
 from twin.observation import PIXELS_SIDE, observation_dim
 from twin.rig import N_JOINTS
@@ -15,12 +16,13 @@ from twin.rig import N_JOINTS
 class ValveRotationGymEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, task: str = "90", backend: str = "sim", render_mode: str | None = None, **options: Any) -> None:
+    def __init__(self, task: "str | EnvConfig" = "90", backend: str | None = None, render_mode: str | None = None,
+                 **options: Any) -> None:
         from twin import _split_options  # local: twin/__init__ imports this module
         from twin.backend import make_backend
 
-        episode_config, rig, fault_log, backend_options = _split_options(task, options)
-        self.backend = make_backend(backend, rig=rig, **backend_options)
+        episode_config, rig, fault_log, backend_options = _split_options(task, backend, options)
+        self.backend = make_backend(episode_config.backend, rig=rig, **backend_options)
         if fault_log is not None:
             self.backend.set_fault_log(fault_log)
         try:

@@ -1,31 +1,32 @@
 """The environment a training run steps in, built from its config (shared by the training loop, its
-env worker process and `evaluate`, so that neither of those imports the other)."""
+env worker process and `evaluate`, so that neither of those imports the other). The env's settings
+are the config's `env` section, twin's own record of them (twin.env_config.EnvConfig)."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from training.config import TrainConfig
+if TYPE_CHECKING:
+    from training.config import TrainConfig
+    from twin.env_config import EnvConfig
 
 
-def default_env_factory(cfg: TrainConfig, fault_log: Path | None) -> Any:
-    """`twin.make_env` for `cfg`: its task, backend and options, overlay and randomisation; the
-    real rig also gets the run's faults.csv."""
+def make_run_env(env: "EnvConfig", seed: int | None, backend_options: dict[str, Any],
+                 fault_log: Path | None = None) -> Any:
+    """`twin.make_env` for a run's env settings, seed and backend options; the real rig also gets
+    the run's faults.csv."""
     import twin
 
-    options = dict(cfg.backend_options)
-    if fault_log is not None and cfg.backend != "sim":
+    options = dict(backend_options)
+    if fault_log is not None and env.backend != "sim":
         options["fault_log"] = fault_log
-    if cfg.params:
-        options["params"] = cfg.params
-    if cfg.randomize:
-        options["randomize"] = cfg.randomize
-    return twin.make_env(cfg.task, backend=cfg.backend, seed=cfg.seed, task_def=cfg.task_def,
-                         max_episode_steps=cfg.max_episode_steps, control=cfg.control, observe=cfg.observe,
-                         reward_contact=cfg.reward_contact, velocity_period_s=cfg.velocity_period_s,
-                         valve_sensor=cfg.valve_sensor,
-                         **options)
+    return twin.make_env(env, seed=seed, **options)
 
 
-__all__ = ["default_env_factory"]
+def default_env_factory(cfg: "TrainConfig", fault_log: Path | None) -> Any:
+    """The env of the run `cfg`: its env section, seed and backend options (`make_run_env`)."""
+    return make_run_env(cfg.env, cfg.seed, cfg.backend_options, fault_log)
+
+
+__all__ = ["default_env_factory", "make_run_env"]

@@ -72,21 +72,20 @@ def _from_arrays(arrays: dict[str, Any]) -> TensorDictBase:
 
 
 def serve(fd: int) -> None:
-    """The child (`python -c "...serve(FD)"`): build the envs from the configs that arrive first on
+    """The child (`python -c "...serve(FD)"`): build the envs from the settings that arrive first on
     the connection `fd` (one per lane: a seed of a lockstep group, or the one run), then answer
     commands until told to stop or the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it closes us
     torch.set_num_threads(1)
-    from training.config import TrainConfig
-    from training.run.env_factory import default_env_factory
+    from training.run.env_factory import make_run_env
 
     conn = _Channel(fd)
     envs: list[Any] = []
     try:
-        for values in conn.recv():
-            # the trainer resolved and validated these; the env needs none of the learner's settings
-            # (and a learner a lab brings need not be importable here)
-            envs.append(default_env_factory(TrainConfig.from_dict(values), None))
+        for env_settings, seed, backend_options in conn.recv():
+            # the run's env section (twin.env_config.EnvConfig), its seed and backend options: the env
+            # needs none of the learner's settings (and a learner a lab brings need not be importable here)
+            envs.append(make_run_env(env_settings, seed, backend_options))
         env = envs[0]
         conn.send(("ok", {"observation_spec": env.observation_spec, "action_spec": env.action_spec,
                           "steps_may_fault": bool(getattr(env, "steps_may_fault", True))}))
@@ -142,8 +141,8 @@ def serve(fd: int) -> None:
 
 
 class EnvProcess:
-    """The envs of one or more configs (one per lane, each built by
-    `training.run.env_factory.default_env_factory`) in one spawned process.
+    """The envs of one or more configs (one per lane, each built from its env section by
+    `training.run.env_factory.make_run_env`, as `default_env_factory` builds it) in one spawned process.
 
     With one config it stands in for that env (`set_seed`, `reset`, `step`, `step_send` /
     `step_recv`); with several, `lane(k)` is the stand-in for lane k's env and `steps_send` /
@@ -170,7 +169,7 @@ class EnvProcess:
         self.n_lanes = len(cfgs)
         self.last_step_s = 0.0
         try:
-            self._send([c.to_dict() for c in cfgs])
+            self._send([(c.env, c.seed, dict(c.backend_options)) for c in cfgs])
             info = self._reply(START_TIMEOUT_S * max(1, len(cfgs)) ** 0.5)
         except BaseException:
             self._proc.kill()

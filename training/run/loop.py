@@ -34,7 +34,7 @@ import torch
 
 from training.algorithms.agents import Agent, make_agent
 from training.algorithms.replay import ReplayBuffer
-from training.config import TrainConfig
+from training.config import TrainConfig, check_resumes
 from training.io import (
     EVAL_COLUMNS,
     TRAIN_COLUMNS,
@@ -199,13 +199,7 @@ class Trainer:
             (root / f".{ckpt.CHECKPOINT_NAME}.staged").unlink(missing_ok=True)
             return None
         if self.resume and self.paths.config.exists():
-            saved = TrainConfig.read(self.paths.config).resolved().identity()
-            mine = self.cfg.identity()  # the machine section may differ, and total_steps grow
-            diff = {k: (saved[k], mine[k]) for k in mine if mine[k] != saved[k]}
-            if diff:
-                detail = ", ".join(f"{k}: run has {a!r}, asked {b!r}" for k, (a, b) in diff.items())
-                raise ValueError(f"--resume with other settings than the run in {root} ({detail}); "
-                                 "leave them out to continue the run as configured")
+            check_resumes(TrainConfig.read(self.paths.config), self.cfg, root)
         if not self.resume:
             return None
         try:
