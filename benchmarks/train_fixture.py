@@ -4,6 +4,8 @@ Runs, each with `gripper-twin train` on the nominal twin (task 90, 300 steps, 10
 an evaluation every 2 episodes, a 100-step final test), in a fresh folder under --out:
   td3-k1, ddpg-k1, sac-k1     one seed (10)
   td3-k2, ddpg-k2, sac-k2     a group of two seeds (10, 11) in one process
+  lab-td3-k1, lab-td3-k2,     `--profile lab` (the lab's BatchNorm networks, TorchRL's objectives),
+  lab-sac-k1, lab-sac-k2      seed 10, and seeds 10, 11 in one process
   td3-resumed                 TD3 seed 10 stopped at 200 steps (a copy kept as td3-at200), then
                               `--resume` to 300
 and writes fixture.json: every run's train.csv / eval.csv / final_test.csv (less wall time) and
@@ -38,7 +40,11 @@ from training.run import checkpoint as ckpt  # noqa: E402
 
 EXTRA_ARGS: list[str] = []  # --train-args
 SETTINGS = "exploration_steps = 100\neval_every_episodes = 2\nfinal_test_steps = 100\n"
-RUNS = {f"{algo}-k{k}": (algo, seeds) for algo in ("td3", "ddpg", "sac") for k, seeds in ((1, "10"), (2, "10,11"))}
+GROUPS = ((1, "10"), (2, "10,11"))
+RUNS: dict[str, tuple[str, str, tuple[str, ...]]] = {
+    **{f"{algo}-k{k}": (algo, seeds, ()) for algo in ("td3", "ddpg", "sac") for k, seeds in GROUPS},
+    **{f"lab-{algo}-k{k}": (algo, seeds, ("--profile", "lab")) for algo in ("td3", "sac") for k, seeds in GROUPS},
+}
 CSVS = ("train.csv", "eval.csv", "final_test.csv")
 
 
@@ -52,8 +58,8 @@ def _train(out: Path, run: Path, algo: str, seeds: str, steps: int, *extra: str)
 def run_fixture(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=False)
     (out / "settings.toml").write_text(SETTINGS)
-    for name, (algo, seeds) in RUNS.items():
-        _train(out, out / name, algo, seeds, 300)
+    for name, (algo, seeds, extra) in RUNS.items():
+        _train(out, out / name, algo, seeds, 300, *extra)
     _train(out, out / "td3-resumed", "td3", "10", 200)
     shutil.copytree(out / "td3-resumed", out / "td3-at200")
     _train(out, out / "td3-resumed", "td3", "10", 300, "--resume")
