@@ -34,7 +34,7 @@ from twin.servo_io import AfterWait
 
 from training.algorithms.agents import make_agent
 from training.algorithms.replay import Layout
-from training.algorithms.fused import stack_seeds
+from training.algorithms.fused import FusedSeeds
 from training.config import TrainConfig
 
 OBS_DIM, ACT_DIM, G, BATCH = 19, 9, 7, 32
@@ -59,7 +59,7 @@ def _rows(k: int) -> torch.Tensor:
 def update_per_seed_s(algo: str, k: int, rounds: int, repeats: int) -> tuple[float, float]:
     """(K separate agents, one stack of K) seconds per seed for one call of G updates: best round."""
     separate = _agents(algo, list(range(k)))
-    stacked = stack_seeds(_agents(algo, list(range(k))))
+    stacked = FusedSeeds.of_agents(_agents(algo, list(range(k))))
     rows = _rows(k)
     best_sep = best_stk = float("inf")
     for _ in range(rounds):

@@ -25,7 +25,8 @@ from training.io import read_csv
 from training.run import checkpoint as ckpt
 from training.run.best import BestPolicy
 from training.run.evaluate import evaluate_run
-from training.run.lockstep import _note_best, _Stacked, train
+from training.algorithms.learner import make_learner
+from training.run.lockstep import _note_best, _update, train
 from training.run.loop import EpisodeResult, Trainer
 
 OBS, ACT = 19, 9
@@ -87,24 +88,23 @@ def test_a_run_keeps_the_actor_of_its_best_running_return(tmp_path: Path) -> Non
 
 def test_a_lane_of_a_stack_keeps_its_actor_from_the_stack() -> None:
     cfg = TrainConfig(algo="td3", hidden_sizes=(32, 32)).resolved()
+    learner = make_learner([cfg.replace(seed=seed) for seed in (3, 4)], OBS, ACT)
     lanes = []
-    for seed in (3, 4):
-        torch.manual_seed(seed)
-        agent = make_agent(cfg.replace(seed=seed), OBS, ACT, torch.Generator().manual_seed(seed))
-        tr = SimpleNamespace(agent=agent, best=BestPolicy(), counters=SimpleNamespace(total_steps=100, episodes=4),
-                             updates_stacked=0)
-        res = EpisodeResult(ret=2.5 + seed, length=7)
-        lanes.append(SimpleNamespace(tr=tr, res=res, fault=False))
-    group = _Stacked(lanes)
+    for k in range(2):
+        tr = SimpleNamespace(agent=learner.seed_agent(k), best=BestPolicy(),
+                             counters=SimpleNamespace(total_steps=100, episodes=4), updates_stacked=0)
+        res = EpisodeResult(ret=2.5 + k, length=7)
+        lanes.append(SimpleNamespace(tr=tr, res=res, fault=False, seed=k))
     rows = torch.randn(2, 7, 16, Layout(OBS, ACT).width, generator=torch.Generator().manual_seed(0))
     rows[..., -1] = 0.0
     before = [lane.tr.agent.policy_fingerprint() for lane in lanes]
-    group.update([rows[0], rows[1]])  # one update of the stack: each lane's agent is a view of its seed
+    _update(learner, lanes, [rows[0], rows[1]])  # one update of the stack: each lane's agent is a view of its seed
     _note_best(lanes)
+    stack = lanes[0].tr.agent.learner
     for k, (lane, old) in enumerate(zip(lanes, before)):
         kept = lane.tr.best.policy
-        assert lane.tr.agent.learner is group.learner and lane.tr.agent.index == k
-        assert torch.equal(kept, group.learner.seed_flat("actor", k))
+        assert lane.tr.agent.learner is stack and lane.tr.agent.index == k and lane.tr.updates_stacked == 7
+        assert torch.equal(kept, stack.seed_flat("actor", k))
         assert not torch.equal(kept, old)
         assert (lane.tr.best.steps, lane.tr.best.episode, lane.tr.best.return_) == (100, 5, lane.res.ret)
     assert not torch.equal(lanes[0].tr.best.policy, lanes[1].tr.best.policy)

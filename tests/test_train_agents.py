@@ -15,7 +15,7 @@ import torch
 
 from training.algorithms.agents import make_agent
 from training.algorithms.flat import flush_denormals
-from training.algorithms.fused import FusedLearner, SeedAgent, stack_seeds
+from training.algorithms.fused import FusedLearner, FusedSeeds, SeedAgent
 from training.algorithms.replay import split_rows
 from training.algorithms.torchrl_agents import TorchRLAgent, linears
 from training.config import TrainConfig
@@ -46,7 +46,8 @@ def _stack(algo: str, **kw) -> tuple[FusedLearner, list[SeedAgent], list[TorchRL
         agents.append(make_agent(_cfg(algo, seed=seed, **kw), OBS, ACT))
         torch.manual_seed(seed)
         refs.append(make_agent(_cfg(algo, "torchrl", seed=seed, **kw), OBS, ACT))
-    return stack_seeds(agents), agents, refs
+    seeds = FusedSeeds.of_agents(agents)
+    return seeds.part_of(0)[0], [seeds.seed_agent(k) for k in range(len(agents))], refs
 
 
 def _perturb_targets(learner: FusedLearner, refs: list[TorchRLAgent]) -> None:

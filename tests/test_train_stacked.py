@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from training.algorithms.agents import make_agent
-from training.algorithms.fused import SeedAgent, stack_seeds, stackable
+from training.algorithms.fused import FusedSeeds, SeedAgent
+from training.algorithms.learner import SeedLoop, make_learner
 from training.config import TrainConfig
 
 OBS, ACT, B, G = 19, 9, 32, 7
@@ -57,9 +58,9 @@ def _state(agent) -> dict[str, torch.Tensor]:
 
 
 def _stack(agents: list[SeedAgent]) -> list[SeedAgent]:
-    """The agents, now views of their seeds in one learner."""
-    stack_seeds(agents)
-    return agents
+    """The same seeds as the seed agents of one learner, one stack, holding the agents' states."""
+    learner = FusedSeeds.of_agents(agents)
+    return [learner.seed_agent(k) for k in range(len(agents))]
 
 
 @pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
@@ -124,8 +125,68 @@ def test_a_seed_of_a_stack_is_a_view_not_a_copy() -> None:
     assert torch.equal(agents[1].learner.seed_flat("actor", 1), other)
     assert torch.equal(agents[1].state_dict()["actor"], other)
     assert not torch.equal(agents[0].policy_fingerprint(), other)
-    with pytest.raises(RuntimeError, match="updates with the stack"):
-        agents[0].update(_rows(1))
+
+
+def test_a_seed_updated_alone_leaves_its_stack_and_rejoins_it_when_level() -> None:
+    """Seed 0 of a stack updated alone (a wrapped agent, a resumed seed catching up) moves to a
+    stack of its own and ends where it ends alone; once every seed has as many updates, the next
+    update of all of them runs as one stack again, and equals each seed's updates alone."""
+    seeds = [1, 2]
+    alone, stacked = _agents("td3", seeds), _stack(_agents("td3", seeds))
+    learner = stacked[0].seeds
+    r0 = _rows(1)
+    alone[0].update(r0)
+    stacked[0].update(r0)
+    assert stacked[0].learner is not stacked[1].learner and not learner.in_stack(0)
+    assert (stacked[0].n_updates, stacked[1].n_updates) == (G, 0)
+    r1 = _rows(2)
+    alone[1].update(r1)
+    learner.update(r1.unsqueeze(0), [1])  # the other seed catches up
+    rows = [_rows(3), _rows(4)]
+    for a, r in zip(alone, rows):
+        a.update(r)
+    learner.update(torch.stack(rows))
+    assert stacked[0].learner is stacked[1].learner and learner.in_stack(0) and learner.in_stack(1)
+    for a, b in zip(alone, stacked):
+        assert b.n_updates == a.n_updates == 2 * G
+        ref, got = _state(a), _state(b)
+        for key in ref:
+            assert torch.allclose(got[key], ref[key], rtol=1e-4, atol=1e-6), key
+
+
+def test_seeds_resumed_at_other_update_counts_load_into_stacks_of_their_own() -> None:
+    """A learner built for two seeds, given checkpoints of different update counts, keeps each
+    seed's state whole (its own update count and Adam step)."""
+    c, d = _agents("td3", [3, 4])
+    c.update(_rows(0))
+    learner = make_learner([c.cfg, d.cfg], OBS, ACT)
+    learner.load_seed(0, c.state_dict())
+    learner.load_seed(1, d.state_dict())
+    for k, a in enumerate((c, d)):
+        assert learner.seed_agent(k).n_updates == a.n_updates
+        ref, got = _state(a), _state(learner.seed_agent(k))
+        for key in ref:
+            assert torch.equal(got[key], ref[key]), key
+    assert not learner.in_stack(0)
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_a_learner_built_for_k_seeds_starts_where_each_seed_starts_alone(algo: str) -> None:
+    """make_learner draws each seed's initial weights after seeding torch with that seed, as the
+    seed's run alone does (Trainer: torch.manual_seed(seed), then its agent)."""
+    seeds = [10, 11]
+    cfgs = [TrainConfig(algo=algo, hidden_sizes=HIDDEN, seed=s).resolved() for s in seeds]
+    learner = make_learner(cfgs, OBS, ACT)
+    assert isinstance(learner, FusedSeeds) and learner.in_stack(0)
+    for k, s in enumerate(seeds):
+        torch.manual_seed(s)
+        ref = make_agent(cfgs[k], OBS, ACT, torch.Generator().manual_seed(s))
+        want, got = ref.state_dict(), learner.state_of(k)
+        for key in ("actor", "critic", "critic_target", "actor_target", "generator"):
+            if want[key] is None:
+                assert got[key] is None
+                continue
+            assert torch.equal(got[key], want[key]), key
 
 
 def test_a_stack_of_another_sac_scale_mapping_equals_its_seeds_alone() -> None:
@@ -142,26 +203,18 @@ def test_a_stack_of_another_sac_scale_mapping_equals_its_seeds_alone() -> None:
             assert torch.allclose(got[key], ref[key], rtol=1e-4, atol=1e-6), key
 
 
-def test_stack_refuses_what_it_cannot_stack() -> None:
-    with pytest.raises(TypeError, match="one-seed fused"):
-        stack_seeds([])
-    with pytest.raises(TypeError, match="one algorithm"):
-        stack_seeds([*_agents("td3", [1]), *_agents("ddpg", [2])])
-    a = _agents("td3", [1])[0]
-    b = make_agent(TrainConfig(algo="td3", hidden_sizes=HIDDEN, seed=2, actor_lr=3e-4).resolved(), OBS, ACT,
-                   torch.Generator().manual_seed(2))
+def test_learners_refuse_what_they_cannot_hold() -> None:
+    a = TrainConfig(algo="td3", hidden_sizes=HIDDEN, seed=1).resolved()
+    b = TrainConfig(algo="td3", hidden_sizes=HIDDEN, seed=2, actor_lr=3e-4).resolved()
     with pytest.raises(ValueError, match="actor_lr"):
-        stack_seeds([a, b])
-    c, d = _agents("td3", [3, 4])
-    c.update(_rows(0))
-    with pytest.raises(ValueError, match="same number of updates"):
-        stack_seeds([c, d])
+        make_learner([a, b], OBS, ACT)
     stacked = _stack(_agents("td3", [1, 2]))
-    assert not stackable(stacked[0])  # already a seed of a stack
     with pytest.raises(ValueError, match="2 seeds"):
-        stacked[0].learner.update(torch.zeros(3, G, B, 2 * OBS + ACT + 2))
-    ref = make_agent(TrainConfig(algo="td3", hidden_sizes=HIDDEN, impl="torchrl").resolved(), OBS, ACT)
-    assert not stackable(ref)  # the TorchRL path updates lane by lane
+        stacked[0].seeds.update(torch.zeros(3, G, B, 2 * OBS + ACT + 2))
+    with pytest.raises(ValueError, match="1 seeds"):
+        stacked[0].seeds.update(torch.zeros(2, G, B, 2 * OBS + ACT + 2), [0])
+    ref = make_learner([TrainConfig(algo="td3", hidden_sizes=HIDDEN, impl="torchrl").resolved()], OBS, ACT)
+    assert isinstance(ref, SeedLoop) and not ref.in_stack(0)  # the TorchRL path: seed by seed
 
 
 def test_the_elementwise_steps_of_a_seed_do_not_depend_on_how_many_share_its_tensor() -> None:

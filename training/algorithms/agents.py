@@ -1,6 +1,8 @@
-"""One agent interface for TD3, DDPG and SAC, and the factory that builds it.
+"""One seed's agent interface for TD3, DDPG and SAC, and the factory that builds it.
 
-Interface (both implementations):
+The loop drives a run's K seeds through a learner with a seed axis (training.algorithms.learner);
+this is the single-seed interface each seed of it also has (evaluation, tests, checkpoints) and
+all a learner brought by a lab needs to implement. Interface:
     act(obs (obs_dim,), explore: bool) -> action (act_dim,) in [-1, 1]
     random_action() -> action drawn uniformly (the exploration phase)
     policy(obs (B, obs_dim)) -> deterministic actions (B, act_dim)
@@ -62,7 +64,8 @@ def make_agent(cfg: TrainConfig, obs_dim: int, act_dim: int, generator: torch.Ge
 class AgentWrapper:
     """An Agent that is `inner` with one or more of its methods wrapped (a subclass overrides them),
     as a Gymnasium wrapper wraps an env: every other attribute, read or set, is the inner agent's.
-    A wrapped agent updates alone, never in a stack of seeds (training.algorithms.fused.stackable)."""
+    The loop drives wrapped agents through training.algorithms.learner.SeedLoop, so that the wrapper
+    sees every call; each updates alone, never in a stack of seeds."""
 
     def __init__(self, inner: Agent) -> None:
         object.__setattr__(self, "inner", inner)

@@ -20,11 +20,13 @@ math (training.algorithms.flat has the layouts and kernels):
   updates) are computed in one pass over their stacked batches: row for row the same numbers;
 - updates run with denormals flushed to zero (training.algorithms.flat.flush_denormals).
 
-A seed's agent (`SeedAgent`: acting, evaluation, checkpoint, best policy) is a view into the
-stack, never a copy. Seeds trained in one process start as K = 1 learners and, once their update
-counts agree, become one stack (`stack_seeds`); each seed's noise comes from its own generator,
-drawn as it would be alone, so a seed's updates in a stack of K equal its updates alone to float
-rounding (bit for bit on the kernels measured: tests/test_train_stacked.py).
+`FusedSeeds` is the learner of a run's K seeds (training.algorithms.learner.Learner): built once,
+each seed's initial weights drawn as its run alone draws them, one stack of K while the seeds'
+update counts agree (seeds resumed at other counts update in stacks of their own until level). A
+seed's agent (`SeedAgent`: acting, evaluation, checkpoint, best policy) is a view into the stack
+that holds it, never a copy. Each seed's noise comes from its own generator, drawn as it would be
+alone, so a seed's updates in a stack of K equal its updates alone to float rounding (bit for bit
+on the kernels measured: tests/test_train_stacked.py).
 """
 
 from __future__ import annotations
@@ -35,15 +37,11 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-try:  # TorchRL's own tanh with clamped output and the straight-through derivative SAC uses
-    from torchrl.modules.distributions.utils import safetanh_noeps as _safetanh
-except ImportError:  # pragma: no cover - older layouts
-    _safetanh = None
-
 from training.algorithms.flat import (
     FlatAdam, FlatParams, MLPSpec, backward, check_policy_size, flush_denormals, forward, loss_grad, loss_value,
     padded_zeros, plain_forward, seed_stack, seed_views, stack_shapes,
 )
+from training.algorithms.networks import safetanh
 from training.algorithms.replay import split_rows
 from training.timing import Timer
 
@@ -66,10 +64,12 @@ class FusedLearner:
     n_critics = 2
 
     def __init__(self, cfgs: list[Any], obs_dim: int, act_dim: int, generators: list[torch.Generator],
-                 init: bool = True) -> None:
+                 init: bool = True, reseed: bool = False, timer: Timer | None = None) -> None:
         """`init`: draw the initial weights from the global torch RNG, seed after seed (actor, then
         critics), as building each seed's TorchRL modules in that order would; False leaves zeros
-        for `load_seed` to fill."""
+        for `load_seed` to fill. `reseed`: seed the global RNG with each seed's own seed before its
+        weights (a seed's initial weights are then those it has alone: a run of K seeds built at
+        once). `timer`: where the update seconds go (a fresh Timer if None)."""
         if not cfgs or len(cfgs) != len(generators):
             raise ValueError("a learner needs one config and one generator per seed")
         first = _settings(cfgs[0])
@@ -87,6 +87,8 @@ class FusedLearner:
         self.critic = FlatParams(stack_shapes(self.critic_spec.sizes, self.k, self.n_critics))
         if init:
             for k in range(self.k):
+                if reseed:
+                    torch.manual_seed(int(cfgs[k].seed))
                 self.actor_spec.init_(self.seed_tensors("actor", k))
                 self.critic_spec.init_(self.seed_tensors("critic", k))
         # the targets as padded storages too (the soft update's lerp runs over them whole)
@@ -100,7 +102,7 @@ class FusedLearner:
         self.critic_opt = FlatAdam(self.critic.storage, self.critic.grad_storage, self.cfg.critic_lr,
                                    numel=self.critic.numel())
         self.n_updates = 0
-        self.timer = Timer()
+        self.timer = timer if timer is not None else Timer()
 
     def actor_out_dim(self) -> int:
         return self.act_dim
@@ -343,10 +345,8 @@ class FusedSAC(FusedLearner):
     n_critics = 2
 
     def __init__(self, cfgs: list[Any], obs_dim: int, act_dim: int, generators: list[torch.Generator],
-                 init: bool = True) -> None:
-        super().__init__(cfgs, obs_dim, act_dim, generators, init=init)
-        if _safetanh is None:  # pragma: no cover
-            raise ImportError("torchrl.modules.distributions.utils.safetanh_noeps is missing")
+                 init: bool = True, reseed: bool = False, timer: Timer | None = None) -> None:
+        super().__init__(cfgs, obs_dim, act_dim, generators, init=init, reseed=reseed, timer=timer)
         self._log_alpha_storage, self._log_alpha_grad_storage = padded_zeros(self.k), padded_zeros(self.k)
         self.log_alpha = self._log_alpha_storage[: self.k]
         self.log_alpha_grad = self._log_alpha_grad_storage[: self.k]
@@ -376,7 +376,7 @@ class FusedSAC(FusedLearner):
             scale_u = self._scale_map(raw)
         scale = scale_u.clamp_min(self.cfg.sac_scale_lb)
         u = loc + eps * scale
-        a = _safetanh(u)
+        a = safetanh(u)
         diff = u - loc
         var = scale * scale
         log_normal = -(diff**2) / (2 * var) - scale.log() - _LOG_SQRT_2PI
@@ -498,101 +498,214 @@ class FusedSAC(FusedLearner):
 FUSED_LEARNERS: dict[str, type[FusedLearner]] = {"td3": FusedTD3, "ddpg": FusedDDPG, "sac": FusedSAC}
 
 
-class SeedAgent:
-    """Seed k of a fused learner as the Agent interface (training.algorithms.agents): acting,
-    evaluation, checkpoint state and best policy all read the learner's stack."""
+class FusedSeeds:
+    """The learner (training.algorithms.learner.Learner) of K fused seeds of one config: one stack
+    (one FusedLearner of K seeds) while their update counts agree, which is always for seeds that
+    start together. Seeds resumed from checkpoints made at other update counts update in stacks of
+    their own until every seed is level; the first update of all K seeds after that runs them as
+    one stack again. Which stack holds a seed is this object's business: a seed's agent
+    (`seed_agent`) asks it every time, so nothing is re-bound."""
 
-    def __init__(self, learner: FusedLearner, k: int) -> None:
-        self._learner, self._k = learner, k
-        self.exploration_std = learner.cfg.exploration_noise  # the loop sets it per step (a decaying schedule)
+    def __init__(self, cfgs: list[Any], obs_dim: int, act_dim: int, generators: list[torch.Generator],
+                 reseed: bool = True) -> None:
+        """`reseed`: each seed's initial weights drawn after seeding the global torch RNG with its own
+        seed (as its run alone draws them); False draws them in sequence from the RNG as it is."""
+        self.algo, self.k = cfgs[0].algo, len(cfgs)
+        self.cfgs, self.gens = list(cfgs), list(generators)
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.timer = Timer()
+        self._cls = FUSED_LEARNERS[self.algo]
+        self._parts: list[tuple[list[int], FusedLearner]] = [
+            (list(range(self.k)), self._cls(self.cfgs, obs_dim, act_dim, self.gens, reseed=reseed, timer=self.timer))]
+        self._agents = [SeedAgent(self, k) for k in range(self.k)]
+
+    @classmethod
+    def of_agents(cls, agents: list["SeedAgent"]) -> "FusedSeeds":
+        """A learner of the seeds of these single-seed agents (of one config), their states copied in;
+        the agents stay as they are (tests and benchmarks compare the two)."""
+        learner = cls([a.cfg for a in agents], agents[0].obs_dim, agents[0].act_dim, [a.gen for a in agents],
+                      reseed=False)
+        for k, a in enumerate(agents):
+            learner.load_seed(k, a.state_dict())
+        return learner
+
+    # --- where a seed lives ------------------------------------------------------------------------
+    def part_of(self, k: int) -> tuple[FusedLearner, int]:
+        """(the stack holding seed k, its index there)."""
+        for members, part in self._parts:
+            if k in members:
+                return part, members.index(k)
+        raise IndexError(f"no seed {k} in a learner of {self.k} seeds")
+
+    def _stack_of(self, seeds: list[int], sources: list[tuple[FusedLearner, int]]) -> FusedLearner:
+        """A new stack of `seeds`, each seed's state moved from its (stack, index) in `sources`."""
+        part = self._cls([self.cfgs[s] for s in seeds], self.obs_dim, self.act_dim, [self.gens[s] for s in seeds],
+                         init=False, timer=self.timer)
+        for i, (src, j) in enumerate(sources):
+            part.load_seed(i, src.state_of(j))
+        return part
+
+    def _split(self, seeds: list[int]) -> None:
+        """`seeds` (all of one stack) into a stack of their own; the stack's other seeds stay together."""
+        members, part = next((m, p) for m, p in self._parts if seeds[0] in m)
+        if sorted(seeds) == members:
+            return
+        rest = [s for s in members if s not in seeds]
+        mine = sorted(seeds)
+        self._parts.remove((members, part))
+        self._parts += [(mine, self._stack_of(mine, [(part, members.index(s)) for s in mine])),
+                        (rest, self._stack_of(rest, [(part, members.index(s)) for s in rest]))]
+        self._parts.sort(key=lambda mp: mp[0][0])
+
+    def _merge(self) -> None:
+        """Every seed into one stack (their update counts agree)."""
+        everyone = list(range(self.k))
+        self._parts = [(everyone, self._stack_of(everyone, [self.part_of(s) for s in everyone]))]
+
+    def in_stack(self, k: int) -> bool:
+        """Whether seed k's updates run in one computation with other seeds'."""
+        return self.part_of(k)[0].k > 1
+
+    def seed_agent(self, k: int) -> "SeedAgent":
+        return self._agents[k]
+
+    # --- the seed axis -----------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, explore: bool, std: float | None = None,
+            seeds: list[int] | None = None) -> torch.Tensor:
+        """Actions (K', A) of `seeds` (default all K, in order) for their observations (K', O), each
+        seed with its own small matmuls and its own generator, as it acts alone. `std`: the
+        exploration noise's std (TD3 / DDPG), recorded in each seed's agent as the one it acts with."""
+        seeds = list(range(self.k)) if seeds is None else list(seeds)
+        out = []
+        for j, s in enumerate(seeds):
+            if std is not None:
+                self._agents[s].exploration_std = std
+            part, i = self.part_of(s)
+            out.append(part.act(i, obs[j], explore, self._agents[s].exploration_std))
+        return torch.stack(out)
+
+    def random_actions(self, seeds: list[int] | None = None) -> torch.Tensor:
+        """Uniform actions (K', A) in [-1, 1], each from its seed's generator (the exploration steps)."""
+        seeds = list(range(self.k)) if seeds is None else list(seeds)
+        return torch.stack([torch.rand(self.act_dim, generator=self.gens[s]) * 2.0 - 1.0 for s in seeds])
+
+    def update(self, rows: torch.Tensor, seeds: list[int] | None = None, draws: torch.Tensor | None = None) -> None:
+        """G updates of each seed of `seeds` (default all K): rows (K', G, B, W), row j seed seeds[j]'s.
+        `draws`: as FusedLearner.update's, given for all K seeds (one stack) only."""
+        seeds = list(range(self.k)) if seeds is None else list(seeds)
+        if rows.dim() != 4 or rows.shape[0] != len(seeds):
+            raise ValueError(f"rows must hold {len(seeds)} seeds' batches (K, G, B, W), got shape {tuple(rows.shape)}")
+        if len(self._parts) > 1 and sorted(seeds) == list(range(self.k)) \
+                and len({part.n_updates for _, part in self._parts}) == 1:
+            self._merge()
+        for members, _ in list(self._parts):  # a stack updates whole: seeds updating without its others leave it
+            chosen = [s for s in seeds if s in members]
+            if chosen and chosen != members:
+                self._split(chosen)
+        for members, part in self._parts:
+            chosen = [seeds.index(s) for s in members if s in seeds]
+            if not chosen:
+                continue
+            if draws is not None and len(self._parts) > 1:
+                raise ValueError("draws are given for one stack of every seed")
+            part.update(rows if chosen == list(range(len(seeds))) else rows[chosen], draws)
+
+    # --- seed k ------------------------------------------------------------------------------------
+    def state_of(self, k: int) -> dict[str, Any]:
+        part, i = self.part_of(k)
+        return part.state_of(i)
+
+    def load_seed(self, k: int, state: dict[str, Any]) -> None:
+        """Seed k from `state_of`'s format. A seed whose update count is not its stack's (a
+        checkpoint of another step) moves to a stack of its own first."""
+        part, i = self.part_of(k)
+        if part.k > 1 and int(state.get("n_updates", -1)) != part.n_updates:
+            self._split([k])
+            part, i = self.part_of(k)
+        part.load_seed(i, state)
+
+    def q_of_policy(self, k: int, obs: torch.Tensor) -> torch.Tensor:
+        part, i = self.part_of(k)
+        return part.q_of_policy(i, obs)
+
+    def n_updates_of(self, k: int) -> int:
+        return self.part_of(k)[0].n_updates
+
+
+class SeedAgent:
+    """Seed k of a fused learner (FusedSeeds) as the single-seed agent interface
+    (training.algorithms.agents): acting, evaluation, checkpoint state and best policy all read the
+    stack that holds the seed, asked of the learner each time."""
+
+    def __init__(self, seeds: FusedSeeds, k: int) -> None:
+        self._seeds, self._k = seeds, k
+        self.exploration_std = seeds.cfgs[k].exploration_noise  # the loop sets it per step (a decaying schedule)
 
     @property
     def learner(self) -> FusedLearner:
-        return self._learner
+        """The stack that holds this seed now."""
+        return self._seeds.part_of(self._k)[0]
 
     @property
     def index(self) -> int:
-        return self._k
+        """This seed's index in `learner`."""
+        return self._seeds.part_of(self._k)[1]
 
-    def _bind(self, learner: FusedLearner, k: int) -> None:
-        """Become seed k of `learner` (stack_seeds, when K single-seed learners become one stack)."""
-        self._learner, self._k = learner, k
+    @property
+    def seeds(self) -> FusedSeeds:
+        """The learner of the run's seeds this one is seed `seed_index` of."""
+        return self._seeds
 
-    algo = property(lambda self: self._learner.algo)
-    cfg = property(lambda self: self._learner.cfgs[self._k])
-    gen = property(lambda self: self._learner.gens[self._k])
-    obs_dim = property(lambda self: self._learner.obs_dim)
-    act_dim = property(lambda self: self._learner.act_dim)
-    n_updates = property(lambda self: self._learner.n_updates)
-    timer = property(lambda self: self._learner.timer)
-    last_losses = property(lambda self: self._learner.losses_of(self._k))
+    seed_index = property(lambda self: self._k)
+    algo = property(lambda self: self._seeds.algo)
+    cfg = property(lambda self: self._seeds.cfgs[self._k])
+    gen = property(lambda self: self._seeds.gens[self._k])
+    obs_dim = property(lambda self: self._seeds.obs_dim)
+    act_dim = property(lambda self: self._seeds.act_dim)
+    n_updates = property(lambda self: self._seeds.n_updates_of(self._k))
+    timer = property(lambda self: self._seeds.timer)
+    last_losses = property(lambda self: self.learner.losses_of(self.index))
 
     def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor:
-        return self._learner.act(self._k, obs, explore, self.exploration_std)
+        return self.learner.act(self.index, obs, explore, self.exploration_std)
 
     def random_action(self) -> torch.Tensor:
-        return torch.rand(self.act_dim, generator=self.gen) * 2.0 - 1.0
+        return self._seeds.random_actions([self._k])[0]
 
     def policy(self, obs: torch.Tensor) -> torch.Tensor:
-        return self._learner.policy(self._k, obs)
+        return self.learner.policy(self.index, obs)
 
     def q_of_policy(self, obs: torch.Tensor) -> torch.Tensor:
-        return self._learner.q_of_policy(self._k, obs)
+        return self._seeds.q_of_policy(self._k, obs)
 
     def update(self, rows: torch.Tensor, draws: torch.Tensor | None = None) -> None:
-        """G updates of this seed alone, rows (G, B, W): a learner of one seed."""
-        if self._learner.k != 1:
-            raise RuntimeError(f"seed {self._k} of a stack of {self._learner.k} updates with the stack "
-                               "(its learner's update, rows (K, G, B, W))")
-        self._learner.update(rows.unsqueeze(0), None if draws is None else draws.unsqueeze(0))
+        """G updates of this seed alone, rows (G, B, W) (in a stack of its own if it was in one)."""
+        self._seeds.update(rows.unsqueeze(0), [self._k], None if draws is None else draws.unsqueeze(0))
 
     def state_dict(self) -> dict[str, Any]:
-        return self._learner.state_of(self._k)
+        return self._seeds.state_of(self._k)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self._learner.load_seed(self._k, state)
+        self._seeds.load_seed(self._k, state)
 
     def tensors(self, which: str) -> dict[str, torch.Tensor]:
         """This seed's `which` (FusedLearner.seed_tensors) as views in the one-seed layout."""
-        return self._learner.seed_tensors(which, self._k)
+        return self.learner.seed_tensors(which, self.index)
 
     def policy_fingerprint(self) -> torch.Tensor:
-        return self._learner.seed_flat("actor", self._k)
+        return self.learner.seed_flat("actor", self.index)
 
     def load_policy(self, flat: torch.Tensor) -> None:
         """Set the actor's weights from `policy_fingerprint()`'s flat layout (critics untouched)."""
         check_policy_size(flat, sum(v.numel() for v in self.tensors("actor").values()))
-        self._learner.write_seed("actor", self._k, flat)
+        self.learner.write_seed("actor", self.index, flat)
 
 
 def fused_agent(cfg: Any, obs_dim: int, act_dim: int, generator: torch.Generator) -> SeedAgent:
-    """A single-seed run's agent: seed 0 of a learner of one seed."""
-    return SeedAgent(FUSED_LEARNERS[cfg.algo]([cfg], obs_dim, act_dim, [generator]), 0)
+    """A single-seed agent: seed 0 of a learner of one seed, its weights from the global RNG as it is."""
+    return FusedSeeds([cfg], obs_dim, act_dim, [generator], reseed=False).seed_agent(0)
 
 
-def stackable(agent: Any) -> bool:
-    """Whether `agent` can join a stack of seeds: the seed of a one-seed fused learner (not an
-    agent wrapped by training.algorithms.agents.AgentWrapper, nor the TorchRL path)."""
-    return type(agent) is SeedAgent and agent.learner.k == 1
-
-
-def stack_seeds(agents: list[SeedAgent]) -> FusedLearner:
-    """One learner of K seeds from K one-seed agents of one config (their update counts equal),
-    each agent becoming a view of its seed in it; returns the learner. The state moves once: no
-    copy is kept anywhere else."""
-    if not agents or not all(stackable(a) for a in agents):
-        raise TypeError("stack_seeds takes the agents of one-seed fused learners")
-    first = agents[0].learner
-    if any(type(a.learner) is not type(first) for a in agents):
-        raise TypeError("stack_seeds stacks the agents of one algorithm")
-    if len({a.n_updates for a in agents}) != 1:
-        raise ValueError("stacked seeds must have run the same number of updates (lockstep)")
-    learner = type(first)([a.cfg for a in agents], first.obs_dim, first.act_dim, [a.gen for a in agents], init=False)
-    for k, agent in enumerate(agents):
-        learner.load_seed(k, agent.state_dict())
-        agent._bind(learner, k)
-    return learner
-
-
-__all__ = ["FUSED_LEARNERS", "FusedDDPG", "FusedLearner", "FusedSAC", "FusedTD3", "SeedAgent", "fused_agent",
-           "stack_seeds", "stackable"]
+__all__ = ["FUSED_LEARNERS", "FusedDDPG", "FusedLearner", "FusedSAC", "FusedSeeds", "FusedTD3", "SeedAgent",
+           "fused_agent"]

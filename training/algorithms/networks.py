@@ -20,8 +20,12 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torchrl.modules.distributions.utils import safetanh_noeps as safetanh  # noqa: F401 - re-exported
 
 from training.config import CLAMPED_EXP, NETWORKS, WEIGHT_INITS
+
+# `safetanh`: TorchRL's tanh with clamped output and the straight-through derivative its TanhNormal
+# uses; both update paths squash SAC's Gaussian samples with it (fused.FusedSAC, torchrl_agents).
 
 # The lab's SAC actor clamps log_std to [log_sig_min, log_sig_max] before exp (networks/SAC/Actor.py)
 LAB_LOG_STD_MIN, LAB_LOG_STD_MAX = -20.0, 2.0

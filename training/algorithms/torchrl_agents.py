@@ -25,7 +25,9 @@ from torchrl.objectives import DDPGLoss, SACLoss, SoftUpdate, TD3Loss, ValueEsti
 
 from training.algorithms.flat import MLPSpec, check_policy_size, flush_denormals
 from training.algorithms.losses import MinQTD3Loss
-from training.algorithms.networks import CLAMPED_EXP, ClampedExpScale, QNet, actor_body, critic_body, initialise, linears
+from training.algorithms.networks import (
+    CLAMPED_EXP, ClampedExpScale, QNet, actor_body, critic_body, initialise, linears, safetanh,
+)
 from training.algorithms.replay import split_rows
 from training.timing import Timer
 
@@ -162,13 +164,11 @@ class TorchRLAgent:
     @torch.no_grad()
     def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor:
         if self.algo == "sac" and explore:
-            from training.algorithms.fused import _safetanh
-
             td = TensorDict({"observation": obs.reshape(1, -1)}, [1])
             with self._acting():
                 out = self.actor[0](td)
             eps = torch.randn(1, self.act_dim, generator=self.gen)
-            return _safetanh(out["loc"] + eps * out["scale"])[0]
+            return safetanh(out["loc"] + eps * out["scale"])[0]
         a = self.policy(obs.reshape(1, -1))[0]
         if explore:
             a = (a + torch.randn(self.act_dim, generator=self.gen) * self.exploration_std).clamp_(-1.0, 1.0)

@@ -9,10 +9,9 @@ still training makes one environment step, in the TD3 reference's order:
 Lanes start, end, evaluate and checkpoint their episodes on their own: a lane whose episode ends
 logs it, runs its evaluation episode when one is due (the other lanes wait; no updates run
 meanwhile) and starts its next episode in the next tick. What the lanes share is the work of a
-tick: their updates run as one stacked computation where the agents allow it
-(training.algorithms.fused.stack_seeds: the fused TD3 / DDPG / SAC lanes, once their update counts
-agree, are the seeds of one learner; any other agent updates lane by lane), and their envs step in
-one worker process, beside the updates, while
+tick: the lanes are the seeds of one learner (training.algorithms.learner: built once, before the
+first step; the fused TD3 / DDPG / SAC update as one stacked computation, any other learner seed by
+seed inside it), and their envs step in one worker process, beside the updates, while
 the rows those updates read are none that this tick writes (see `_rows_ahead`; the envs are one
 vector env, training.run.vector_env). A lane's results do
 not depend on its companions beyond float rounding: its episodes are seeded from its own seed
@@ -41,7 +40,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from training.algorithms.fused import stack_seeds, stackable
+from training.algorithms.learner import Learner, learner_of, make_learner
 from training.io import DiskFullError
 from training.run.env_worker import EnvProcess
 from training.run.episodes import EpisodeResult
@@ -61,6 +60,7 @@ class _Lane:
 
     tr: Trainer
     k: int  # its env's index in the lanes' vector env
+    seed: int  # its seed's index in the lanes' learner
     td: Any = None  # the env state the next action is for
     res: EpisodeResult | None = None  # the episode in flight (None: start one)
     recorder: Any = None  # --log-polls
@@ -74,56 +74,6 @@ class _Lane:
         return self.tr.counters.total_steps >= self.tr.cfg.total_steps and self.res is None
 
 
-# --- the updates of a tick ---------------------------------------------------------------------------------
-class _Separate:
-    """Lanes whose agents update one after the other (one lane; impl torchrl; seeds not yet level)."""
-
-    def __init__(self, lanes: list[_Lane]) -> None:
-        self.lanes = lanes
-
-    def update(self, rows: list[torch.Tensor]) -> None:
-        for lane, r in zip(self.lanes, rows):
-            lane.tr.agent.update(r)
-
-
-class _Stacked:
-    """Lanes whose seeds are one fused learner (training.algorithms.fused.stack_seeds): one update."""
-
-    def __init__(self, lanes: list[_Lane]) -> None:
-        self.lanes = lanes
-        self.learner = stack_seeds([lane.tr.agent for lane in lanes])
-
-    def update(self, rows: list[torch.Tensor]) -> None:
-        self.learner.update(torch.stack(rows))
-        for lane, r in zip(self.lanes, rows):
-            lane.tr.updates_stacked += r.shape[0]
-
-
-class _Updates:
-    """Which lanes update together. The fused lanes become one stack, once, at the first tick where
-    all of them learn with the same number of updates done (seeds started together: their first
-    update; seeds resumed from checkpoints made at different steps: when `_level` has brought them
-    level). Until then, and for any other agent (impl torchrl, a wrapped agent), lane by lane."""
-
-    def __init__(self, lanes: list[_Lane]) -> None:
-        self.fused = [lane for lane in lanes if stackable(lane.tr.agent)] if len(lanes) > 1 else []
-        self.stack: _Stacked | None = None
-
-    def groups(self, learners: list[_Lane]) -> list[_Separate | _Stacked]:
-        learning = {id(lane) for lane in learners}
-        if self.stack is None and len(self.fused) > 1 and all(id(lane) in learning for lane in self.fused) \
-                and len({lane.tr.agent.n_updates for lane in self.fused}) == 1:
-            self.stack = _Stacked(self.fused)
-        if self.stack is None:
-            return [_Separate(learners)]
-        stacked = {id(lane) for lane in self.stack.lanes}
-        if not stacked <= learning:
-            raise RuntimeError("a stacked seed's lane skipped a tick its companions learn in: the lanes of a "
-                               "stack step and update together")
-        rest = [lane for lane in learners if id(lane) not in stacked]
-        return [self.stack] + ([_Separate(rest)] if rest else [])
-
-
 # --- the loop ----------------------------------------------------------------------------------------------
 @dataclass
 class _Progress:
@@ -133,17 +83,22 @@ class _Progress:
     episodes: int = 0  # episodes when the figures were last shown
 
 
-def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
-    """Train every run of `trainers` (built, not finished) to its total steps in lockstep; then
-    each run's final test, summary and plot. Returns 0, or EXIT_RIG_UNAVAILABLE from a lane whose
-    rig gave up (a single-seed run on the real rig).
+def train_lanes(trainers: list[Trainer], progress: bool = True, learner: Learner | None = None,
+                seeds: list[int] | None = None) -> int:
+    """Train every run of `trainers` (started, not finished) to its total steps in lockstep; then
+    each run's final test, summary and plot. `learner`: the runs' learner (make_learner), each
+    trainer's agent its seed `seeds[i]` (default i); without it, or where a trainer's agent is not
+    its seed's agent (a wrapped one), the agents are driven seed by seed (learner.SeedLoop).
+    Returns 0, or EXIT_RIG_UNAVAILABLE from a lane whose rig gave up (a single-seed run on the
+    real rig).
 
     Each tick, every lane with the fewest steps: act -> step (the updates whose rows were drawn
     ahead run beside the step, where that computes the same: `_rows_ahead`) -> store -> the other
     updates -> log (the episode's row, its evaluation and checkpoint when due)."""
-    lanes = [_Lane(tr, k) for k, tr in enumerate(trainers)]
+    learner, index = learner_of([tr.agent for tr in trainers], learner,
+                                list(range(len(trainers))) if seeds is None else seeds)
+    lanes = [_Lane(tr, k, index[k]) for k, tr in enumerate(trainers)]
     envs = LaneEnvs([tr.env for tr in trainers], background=trainers[0].overlap)
-    updates = _Updates(lanes)
     for tr in trainers:
         tr.begin_session()
     bar = _progress(trainers, progress)
@@ -155,22 +110,20 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
                 if lane.res is None:
                     _start_episode(lane)
             with clock.section("acting"):
-                learners = [lane for lane in active if _act(lane)]
-            groups = updates.groups(learners) if learners else []
+                learners = _act(active, learner)
             with clock.section("sampling"):
-                beside = _rows_ahead(groups) if envs.background else []
+                beside = _rows_ahead(learners) if envs.background and learners else None
             envs.step_async([(lane.k, lane.td) for lane in active])
-            with clock.section("updates"):
-                for group, rows in beside:
-                    group.update(rows)
+            if beside is not None:
+                with clock.section("updates"):
+                    _update(learner, learners, beside)
             for lane, td in zip(active, envs.step_wait()):
                 lane.td = td
-            _account_step(clock, envs, beside)
+            _account_step(clock, envs, beside is not None)
             for lane in active:
                 _store(lane)
-            for group in groups:
-                if not any(group is g for g, _ in beside):
-                    _update_after(group, clock)
+            if learners and beside is None:
+                _update_after(learner, learners, clock)
             _note_best(active)
             for lane in learners:
                 lane.tr.monitor.updates(lane.tr)
@@ -202,8 +155,9 @@ def train_lanes(trainers: list[Trainer], progress: bool = True) -> int:
 def _level(lanes: list[_Lane]) -> list[_Lane]:
     """The lanes that step this tick: those with the fewest steps. Lanes started together stay
     level (one step each per tick). Lanes resumed from checkpoints made at different steps do not:
-    the ones ahead wait until the others have caught up, and from then on the group updates as one
-    stack (`_Updates`) instead of lane by lane. A lane's run does not depend on when it steps."""
+    the ones ahead wait until the others have caught up, and from then on the learner updates them
+    together (training.algorithms.fused.FusedSeeds: as one stack). A lane's run does not depend on
+    when it steps."""
     if not lanes:
         return lanes
     fewest = min(lane.tr.counters.total_steps for lane in lanes)
@@ -219,39 +173,53 @@ def _start_episode(lane: _Lane) -> None:
     tr.buffer.begin_episode()
 
 
-def _act(lane: _Lane) -> bool:
-    """The lane's action for this tick into its env state: a random one during the exploration
-    steps, the policy's with exploration noise after them. True when updates follow the step."""
-    tr = lane.tr
-    lane.idx, lane.fault, lane.beside = None, False, False
-    learning = tr.counters.total_steps >= tr.cfg.exploration_steps
-    if learning:
-        tr.agent.exploration_std = tr.cfg.exploration_noise_at(tr.counters.total_steps)
-        lane.action = tr.agent.act(lane.td["observation"], explore=True)
-    else:
-        lane.action = tr.agent.random_action()
-    lane.td["action"] = lane.action
+def _act(active: list[_Lane], learner: Learner) -> list[_Lane]:
+    """The lanes' actions for this tick into their env states, one learner call per kind: random
+    ones during the exploration steps, the policy's with exploration noise after them. Returns
+    the lanes whose updates follow the step."""
+    learning, exploring = [], []
+    for lane in active:
+        lane.idx, lane.fault, lane.beside = None, False, False
+        (learning if lane.tr.counters.total_steps >= lane.tr.cfg.exploration_steps else exploring).append(lane)
+    if exploring:
+        for lane, a in zip(exploring, learner.random_actions([lane.seed for lane in exploring])):
+            lane.action = a
+    by_std: dict[float | None, list[_Lane]] = {}  # lanes level in steps share it; resumed ones may not
+    for lane in learning:
+        by_std.setdefault(lane.tr.cfg.exploration_noise_at(lane.tr.counters.total_steps), []).append(lane)
+    for std, lanes in by_std.items():
+        obs = torch.stack([lane.td["observation"] for lane in lanes])
+        for lane, a in zip(lanes, learner.act(obs, explore=True, std=std, seeds=[lane.seed for lane in lanes])):
+            lane.action = a
+    for lane in active:
+        lane.td["action"] = lane.action
     return learning
 
 
-def _rows_ahead(groups: list[_Separate | _Stacked]) -> list[tuple[Any, list[torch.Tensor]]]:
+def _rows_ahead(learners: list[_Lane]) -> list[torch.Tensor] | None:
     """Each learning lane's rows for this tick's updates, drawn before its step (over the buffer
-    and the row the step will write), and the groups whose updates can run beside the step: those
-    none of whose lanes drew that row. Those updates then read the same data, in the same order,
-    with the same generators, as when they follow the step; the other groups' follow it."""
-    beside = []
-    for group in groups:
-        for lane in group.lanes:
-            lane.idx = lane.tr.buffer.draw(lane.tr.cfg.updates_per_step * lane.tr.cfg.batch_size, ahead=1)
-        if all(not bool((lane.idx == lane.tr.buffer.next_row).any()) for lane in group.lanes):
-            beside.append((group, [lane.tr.buffer.gather(lane.idx, lane.tr.cfg.updates_per_step) for lane in group.lanes]))
-            for lane in group.lanes:
-                lane.beside = True
-                lane.tr.steps_beside_updates += 1
-    return beside
+    and the row the step will write): the rows, when the updates can run beside the step (no lane
+    drew that row), else None (they follow it, on the same rows). Beside or after, the updates
+    read the same data, in the same order, with the same generators."""
+    for lane in learners:
+        lane.idx = lane.tr.buffer.draw(lane.tr.cfg.updates_per_step * lane.tr.cfg.batch_size, ahead=1)
+    if any(bool((lane.idx == lane.tr.buffer.next_row).any()) for lane in learners):
+        return None
+    for lane in learners:
+        lane.beside = True
+        lane.tr.steps_beside_updates += 1
+    return [lane.tr.buffer.gather(lane.idx, lane.tr.cfg.updates_per_step) for lane in learners]
 
 
-def _account_step(clock: Timers, envs: LaneEnvs, beside: list) -> None:
+def _update(learner: Learner, lanes: list[_Lane], rows: list[torch.Tensor]) -> None:
+    """The lanes' G updates each, one learner call."""
+    learner.update(torch.stack(rows), [lane.seed for lane in lanes])
+    for lane, r in zip(lanes, rows):
+        if learner.in_stack(lane.seed):
+            lane.tr.updates_stacked += r.shape[0]
+
+
+def _account_step(clock: Timers, envs: LaneEnvs, beside: bool) -> None:
     """The step's seconds: all of it "env" when nothing ran beside it; else its seconds in the
     worker, of which "env_wait" the time waited for it after the updates."""
     if not beside:
@@ -262,20 +230,20 @@ def _account_step(clock: Timers, envs: LaneEnvs, beside: list) -> None:
     clock.add("env_wait", envs.wait_s)
 
 
-def _update_after(group: _Separate | _Stacked, clock: Timers) -> None:
-    """A group's updates after the step (its rows drawn ahead, or sampled now): a faulted step is
-    no transition and is followed by none."""
-    kept = [lane for lane in group.lanes if not lane.fault]
+def _update_after(learner: Learner, lanes: list[_Lane], clock: Timers) -> None:
+    """The updates after the step (rows drawn ahead, or sampled now): a faulted step is no
+    transition and is followed by none."""
+    kept = [lane for lane in lanes if not lane.fault]
     if not kept:
         return
-    if len(kept) != len(group.lanes):
+    if len(kept) != len(lanes):
         raise RuntimeError("a step faulted in a lockstep group: only backends whose steps cannot fault train "
                            "several seeds at once")
     with clock.section("sampling"):
         rows = [(lane.tr.buffer.gather(lane.idx, lane.tr.cfg.updates_per_step) if lane.idx is not None
                  else lane.tr.buffer.sample(lane.tr.cfg.updates_per_step, lane.tr.cfg.batch_size)) for lane in kept]
     with clock.section("updates"):
-        group.update(rows)
+        _update(learner, kept, rows)
 
 
 def _show(bar: _Progress, trainers: list[Trainer], t_start: float) -> None:
@@ -394,18 +362,21 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
         _check_group(trainers)
         worker = EnvProcess([tr.cfg for tr in trainers])
     try:
-        started = []
         for k, tr in enumerate(trainers):
             existed = tr.paths.root.exists()
             try:
-                if tr.start(lane_env=worker.lane(k) if worker is not None else None, group_seeds=seeds):
-                    started.append(tr)
+                tr.open(lane_env=worker.lane(k) if worker is not None else None, group_seeds=seeds)
             except RigUnavailableError as exc:
                 tr.close()
                 _remove_unstarted_run(tr, made_folder=not existed)
                 print(f"gripper-twin train: cannot start on the {tr.cfg.backend} backend: {exc}", file=sys.stderr)
                 return EXIT_RIG_UNAVAILABLE
-        return train_lanes(started, progress=progress) if started else 0
+        # the one learner of the run's seeds, built once; each seed's run restores its checkpoint into it
+        learner = make_learner([tr.cfg for tr in trainers], trainers[0].obs_dim, trainers[0].act_dim)
+        started = [k for k, tr in enumerate(trainers) if tr.start(learner.seed_agent(k))]
+        if not started:
+            return 0
+        return train_lanes([trainers[k] for k in started], progress=progress, learner=learner, seeds=started)
     finally:
         for tr in trainers:
             tr.close()

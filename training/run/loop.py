@@ -166,7 +166,9 @@ class Trainer:
         self.group_seeds: list[int] = [self.cfg.seed]  # the seeds trained together with this one (start)
         self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin (begin_session)
         self.best = BestPolicy()  # the paper's code's `best_` model (training.run.best)
-        self._lock: RunLock | None = None  # held from start() to close(): one writer per run folder
+        self._lock: RunLock | None = None  # held from open() to close(): one writer per run folder
+        self._payload: dict[str, Any] | None = None  # the checkpoint read in open(), restored in start()
+        self.agent: Agent | None = None  # this run's seed of the learner (start)
         self.monitor = monitor if monitor is not None else NullMonitor()
 
     # --- set-up -------------------------------------------------------------------------------
@@ -253,16 +255,21 @@ class Trainer:
             log.info("extending a finished run: its result at %d steps moved to %s/ (%s)",
                      self.counters.total_steps, aside, ", ".join(moved))
 
-    def _build(self, payload: dict[str, Any] | None) -> None:
+    def _open_env(self) -> None:
+        """The run's env, the torch threads for its updates, and the dimensions its learner needs."""
         cfg = self.cfg
-        torch.manual_seed(cfg.seed)  # initial weights (and TorchRL's own draws for impl=torchrl)
+        torch.manual_seed(cfg.seed)  # an env built in this process draws from it as it always did
         self.env, self.overlap = self._make_env()
         self.update_threads = self._update_threads()
         torch.set_num_threads(self.update_threads)
-        obs_dim = int(self.env.observation_spec["observation"].shape[-1])
-        act_dim = int(self.env.action_spec.shape[-1])
-        self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.agent: Agent = make_agent(cfg, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed))
+        self.obs_dim = int(self.env.observation_spec["observation"].shape[-1])
+        self.act_dim = int(self.env.action_spec.shape[-1])
+
+    def _build(self, payload: dict[str, Any] | None) -> None:
+        """Everything of the run around its agent (set by `start`): the replay buffer, config.json,
+        the logs, and the checkpoint's state restored (the agent's seed loads its own)."""
+        cfg = self.cfg
+        obs_dim, act_dim = self.obs_dim, self.act_dim
         self.buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed + 1))
         cfg.write(self.paths.config)
         self.train_log = CsvLog(self.paths.train_csv, TRAIN_COLUMNS + (TWIN_MONITOR_COLUMNS if self.twin_monitor else ()))
@@ -373,14 +380,22 @@ class Trainer:
         return {**result, "policy": PAPER_TEST_POLICY, "best_policy": self.best.summary()}
 
     # --- the run ------------------------------------------------------------------------------
-    def start(self, lane_env: Any = None, group_seeds: list[int] | None = None) -> bool:
-        """Resume checks and set-up; False (and closed) when the run has finished already. A seed of
-        a lockstep group (training.run.lockstep) is given its env in the group's shared worker
-        (`lane_env`) and the group's seeds (`group_seeds`, for summary.json)."""
+    def open(self, lane_env: Any = None, group_seeds: list[int] | None = None) -> None:
+        """Resume checks and the run's env: what comes before its learner (built for all seeds of
+        the run at once, training.algorithms.learner.make_learner, from `obs_dim` / `act_dim`). A
+        seed of a lockstep group (training.run.lockstep) is given its env in the group's shared
+        worker (`lane_env`) and the group's seeds (`group_seeds`, for summary.json)."""
         self.lane_env = lane_env
         self.group_seeds = list(group_seeds) if group_seeds else [self.cfg.seed]
-        payload = self._prepare_dir()
+        self._payload = self._prepare_dir()
         self.commit = git_commit(Path(__file__).resolve().parent.parent)  # the code that runs, not the code at the end
+        self._open_env()
+
+    def start(self, agent: Agent) -> bool:
+        """The rest of the set-up with `agent`, this run's seed of the learner (after `open`); its
+        checkpoint restored on resume. False (and closed) when the run has finished already."""
+        self.agent = agent
+        payload, self._payload = self._payload, None
         self._build(payload)
         if not self.commits or self.commits[-1] != self.commit:
             self.commits.append(self.commit)
