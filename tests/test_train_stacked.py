@@ -170,6 +170,28 @@ def test_seeds_resumed_at_other_update_counts_load_into_stacks_of_their_own() ->
     assert not learner.in_stack(0)
 
 
+def test_level_seeds_stack_again_beside_a_finished_one() -> None:
+    """Seeds 0 and 1 resumed level, seed 2 finished at another count: 0 and 1 update as one stack."""
+    a, b, c = _agents("td3", [5, 6, 7])
+    for agent, n in ((a, 1), (b, 1), (c, 2)):
+        for i in range(n):
+            agent.update(_rows(20 + i))
+    learner = make_learner([a.cfg, b.cfg, c.cfg], OBS, ACT)
+    for k, agent in enumerate((a, b, c)):  # each loaded at a count its stack does not have: alone
+        learner.load_seed(k, agent.state_dict())
+    assert not any(learner.in_stack(k) for k in range(3))
+    rows = [_rows(10), _rows(11)]
+    learner.update(torch.stack(rows), [0, 1])
+    assert learner.in_stack(0) and learner.in_stack(1) and not learner.in_stack(2)
+    assert learner.seed_agent(0).learner is learner.seed_agent(1).learner
+    for agent, r in zip((a, b), rows):
+        agent.update(r)
+    for k, agent in enumerate((a, b)):
+        for key, want in _state(agent).items():
+            assert torch.allclose(_state(learner.seed_agent(k))[key], want, rtol=1e-4, atol=1e-6), key
+    assert learner.seed_agent(2).n_updates == 2 * G
+
+
 @pytest.mark.parametrize("algo", ["td3", "sac"])
 def test_a_learner_built_for_k_seeds_starts_where_each_seed_starts_alone(algo: str) -> None:
     """make_learner draws each seed's initial weights after seeding torch with that seed, as the

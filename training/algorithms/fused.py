@@ -502,8 +502,8 @@ class FusedSeeds:
     """The learner (training.algorithms.learner.Learner) of K fused seeds of one config: one stack
     (one FusedLearner of K seeds) while their update counts agree, which is always for seeds that
     start together. Seeds resumed from checkpoints made at other update counts update in stacks of
-    their own until every seed is level; the first update of all K seeds after that runs them as
-    one stack again. Which stack holds a seed is this object's business: a seed's agent
+    their own until level; an update of the seeds of several stacks, whole and level, runs them as
+    one stack again (a finished seed that no longer updates keeps its own). Which stack holds a seed is this object's business: a seed's agent
     (`seed_agent`) asks it every time, so nothing is re-bound."""
 
     def __init__(self, cfgs: list[Any], obs_dim: int, act_dim: int, generators: list[torch.Generator],
@@ -557,10 +557,12 @@ class FusedSeeds:
                         (rest, self._stack_of(rest, [(part, members.index(s)) for s in rest]))]
         self._parts.sort(key=lambda mp: mp[0][0])
 
-    def _merge(self) -> None:
-        """Every seed into one stack (their update counts agree)."""
-        everyone = list(range(self.k))
-        self._parts = [(everyone, self._stack_of(everyone, [self.part_of(s) for s in everyone]))]
+    def _merge(self, groups: list[list[int]]) -> None:
+        """The stacks of these seeds into one (their update counts agree)."""
+        seeds = sorted(s for m in groups for s in m)
+        merged = self._stack_of(seeds, [self.part_of(s) for s in seeds])
+        self._parts = sorted([mp for mp in self._parts if mp[0] not in groups] + [(seeds, merged)],
+                             key=lambda mp: mp[0][0])
 
     def in_stack(self, k: int) -> bool:
         """Whether seed k's updates run in one computation with other seeds'."""
@@ -596,9 +598,10 @@ class FusedSeeds:
         seeds = list(range(self.k)) if seeds is None else list(seeds)
         if rows.dim() != 4 or rows.shape[0] != len(seeds):
             raise ValueError(f"rows must hold {len(seeds)} seeds' batches (K, G, B, W), got shape {tuple(rows.shape)}")
-        if len(self._parts) > 1 and sorted(seeds) == list(range(self.k)) \
-                and len({part.n_updates for _, part in self._parts}) == 1:
-            self._merge()
+        hit = [(m, part) for m, part in self._parts if any(s in m for s in seeds)]
+        if len(hit) > 1 and sorted(seeds) == sorted(s for m, _ in hit for s in m) \
+                and len({part.n_updates for _, part in hit}) == 1:
+            self._merge([m for m, _ in hit])  # stacks that update whole and level: one stack
         for members, _ in list(self._parts):  # a stack updates whole: seeds updating without its others leave it
             chosen = [s for s in seeds if s in members]
             if chosen and chosen != members:
