@@ -42,6 +42,8 @@ GRIPPER_TWIN = str(REPO / ".venv" / "bin" / "gripper-twin") if (REPO / ".venv" /
 # bus's late window).
 FAULTS = "drop=0.004,crc=0.002,late=0.004,overload=0.004,vanish=0.002:1.0"
 SERVO_FAULTS = {"overload": "overload", "overheat": "overheat", "voltage": "voltage", "vanish": "lost"}
+ERROR_KINDS = ("overload", "overheat", "voltage")
+UNKNOWN_ERROR = "hardware-error"  # the bus's kind for an Alert bit whose Hardware Error Status could not be read
 RECOVERY_SLACK_S = 0.05  # a fault may strike a poll a moment before its recovery's first row
 CUT_BY_KILL_S = 5.0  # a servo fault this close before a SIGKILL may never have been polled
 DETECT_WITHIN_S = 10.0  # a fault is seen at the next poll: within a step, or after the recovery under way
@@ -80,11 +82,23 @@ def start_rig(seed: int, log_path: Path) -> tuple[subprocess.Popen, str]:
 
 def stop_rig(rig: subprocess.Popen, log_path: Path) -> list[dict]:
     """Stop a rig with SIGTERM (its pty goes, as a pulled cable's device does); the faults it says it
-    injected: kind, servo, goal write and monotonic time."""
+    injected."""
     rig.send_signal(signal.SIGTERM)
     rig.wait(timeout=60)
+    return injected_faults(log_path)
+
+
+def injected_faults(log_path: Path) -> list[dict]:
+    """The faults a stopped rig's log says it injected: kind, servo, goal write and monotonic time."""
     return [{"kind": k, "servo": int(sid), "goal_write": int(n), "t": float(t)}
             for k, sid, n, t in FAULT_LINE.findall(log_path.read_text())]
+
+
+def reanalyse(out: Path, kills: list[float]) -> dict:
+    """`account_faults` again over a finished soak's folder (its rigs' logs and faults.csv), with the
+    trainer's SIGKILL times (`kills_monotonic_s` of its JSON)."""
+    injected = [f for log in sorted(out.glob("rig-*.log")) for f in injected_faults(log)]
+    return account_faults(out / "run", injected, kills)
 
 
 def trainer(port: str, run: Path, cfg: Path, steps: int, resume: bool, log) -> subprocess.Popen:
@@ -126,8 +140,11 @@ def account_faults(run: Path, injected: list[dict], kills: list[float]) -> dict:
     """Every injected fault set against faults.csv (times: both processes' CLOCK_MONOTONIC).
 
     A servo fault is `detected` (a first detection, attempt 0, of its kind on its servo, within
-    DETECT_WITHIN_S after it with no SIGKILL between, each detection matched once), `absorbed` (a recovery under way when it struck named
-    its servo: a scan's detection or a failed attempt, inside that recovery), or `cut` (it struck
+    DETECT_WITHIN_S after it with no SIGKILL between, each detection matched once; an error bit whose
+    status could not be read is detected as "hardware-error" and matches any error kind), `absorbed`
+    (a recovery under way when it struck named its servo: a scan's detection or a failed attempt,
+    inside that recovery; or it struck just before another fault's recovery and that recovery's scan
+    named its servo within DETECT_WITHIN_S), or `cut` (it struck
     within CUT_BY_KILL_S before a SIGKILL of the trainer and no detection came before the kill);
     anything else is `unaccounted`. A detection no injected servo fault explains (its kind on its
     servo, injected before it and after the previous such detection) is `unexplained`: a late or
@@ -149,7 +166,8 @@ def account_faults(run: Path, injected: list[dict], kills: list[float]) -> dict:
     pending: list[tuple[str, str, float, float]] = []  # servo, kind, injected, its recovery's end
     for f in sorted((f for f in injected if f["kind"] in SERVO_FAULTS), key=lambda f: f["t"]):
         kind, sid, t = SERVO_FAULTS[f["kind"]], str(f["servo"]), f["t"]
-        match = next((i for i, d in enumerate(firsts) if i not in used and d["servo_id"] == sid and d["kind"] == kind
+        match = next((i for i, d in enumerate(firsts) if i not in used and d["servo_id"] == sid
+                      and d["kind"] in (kind, UNKNOWN_ERROR if kind in ERROR_KINDS else kind)
                       and t - RECOVERY_SLACK_S <= t_of(d) <= t + DETECT_WITHIN_S
                       and not any(t <= k <= t_of(d) for k in kills)), None)
         if match is not None:
@@ -158,6 +176,9 @@ def account_faults(run: Path, injected: list[dict], kills: list[float]) -> dict:
             outcome["detected"].append(f)
         elif any(a <= t <= b and any(r["servo_id"] == sid and a <= t_of(r) <= b for r in named) for a, b in windows):
             outcome["absorbed"].append(f)  # the recovery under way found it (a scan, a failed attempt)
+        elif any(r["servo_id"] == sid and t - RECOVERY_SLACK_S <= t_of(r) <= t + DETECT_WITHIN_S
+                 and not any(t <= k <= t_of(r) for k in kills) for r in named):
+            outcome["absorbed"].append(f)  # struck just before another fault's recovery, whose scan found it
         elif any(s == sid and k == kind and t0 <= t <= end for s, k, t0, end in pending):
             outcome["absorbed"].append(f)  # its servo had that fault already, not yet recovered
         elif any(0 <= k - t <= CUT_BY_KILL_S for k in kills):
@@ -196,7 +217,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--out", type=Path, default=Path("runs/soak"))
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--reanalyse", metavar="S1,S2,...", default=None,
+                    help="account a finished soak in --out again, given its SIGKILL times (kills_monotonic_s)")
     args = ap.parse_args(argv)
+    if args.reanalyse is not None:
+        text = json.dumps(reanalyse(args.out, [float(k) for k in args.reanalyse.split(",")]), indent=1)
+        print(text)
+        if args.json is not None:
+            args.json.write_text(text + "\n")
+        return 0
     if args.out.exists():
         raise SystemExit(f"soak: {args.out} exists; give a new --out")
     args.out.mkdir(parents=True)
@@ -254,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     for f in injected:
         by_kind[f["kind"]] = by_kind.get(f["kind"], 0) + 1
     result = {"minutes": round((time.monotonic() - t0) / 60, 1), "faults_spec": FAULTS, "events": events,
-              "rigs": rig_seed, "injected": by_kind, **account(run), "accounting": account_faults(run, injected, kills)}
+              "rigs": rig_seed, "injected": by_kind, **account(run), "accounting": account_faults(run, injected, kills),
+              "kills_monotonic_s": [round(k, 3) for k in kills]}  # to account again from the folder
     text = json.dumps(result, indent=2)
     print(text)
     if args.json is not None:
