@@ -42,8 +42,6 @@ GRIPPER_TWIN = str(REPO / ".venv" / "bin" / "gripper-twin") if (REPO / ".venv" /
 # bus's late window).
 FAULTS = "drop=0.004,crc=0.002,late=0.004,overload=0.004,vanish=0.002:1.0"
 SERVO_FAULTS = {"overload": "overload", "overheat": "overheat", "voltage": "voltage", "vanish": "lost"}
-ERROR_KINDS = ("overload", "overheat", "voltage")
-UNKNOWN_ERROR = "hardware-error"  # the bus's kind for an Alert bit whose Hardware Error Status could not be read
 RECOVERY_SLACK_S = 0.05  # a fault may strike a poll a moment before its recovery's first row
 CUT_BY_KILL_S = 5.0  # a servo fault this close before a SIGKILL may never have been polled
 DETECT_WITHIN_S = 10.0  # a fault is seen at the next poll: within a step, or after the recovery under way
@@ -150,7 +148,9 @@ def account_faults(run: Path, injected: list[dict], kills: list[float]) -> dict:
     servo, injected before it and after the previous such detection) is `unexplained`: a late or
     lost packet taken for a servo fault would be one. The port fault of a stopped rig is explained
     by the stop."""
+    from hardware.bus import UNKNOWN_HARDWARE_ERROR
     from hardware.fault_log import read_fault_log
+    from hardware.virtual.faults import ERROR_KINDS
 
     rows = read_fault_log(run / "faults.csv")
     t_of = lambda r: float(r["monotonic_s"])  # noqa: E731
@@ -166,8 +166,8 @@ def account_faults(run: Path, injected: list[dict], kills: list[float]) -> dict:
     pending: list[tuple[str, str, float, float]] = []  # servo, kind, injected, its recovery's end
     for f in sorted((f for f in injected if f["kind"] in SERVO_FAULTS), key=lambda f: f["t"]):
         kind, sid, t = SERVO_FAULTS[f["kind"]], str(f["servo"]), f["t"]
-        match = next((i for i, d in enumerate(firsts) if i not in used and d["servo_id"] == sid
-                      and d["kind"] in (kind, UNKNOWN_ERROR if kind in ERROR_KINDS else kind)
+        kinds = (kind, UNKNOWN_HARDWARE_ERROR) if kind in ERROR_KINDS else (kind,)
+        match = next((i for i, d in enumerate(firsts) if i not in used and d["servo_id"] == sid and d["kind"] in kinds
                       and t - RECOVERY_SLACK_S <= t_of(d) <= t + DETECT_WITHIN_S
                       and not any(t <= k <= t_of(d) for k in kills)), None)
         if match is not None:

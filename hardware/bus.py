@@ -88,6 +88,7 @@ T = TypeVar("T")
 PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, termios.error)
 RETRYABLE_KINDS = ("lost", "corrupt")  # a packet problem: the transaction is sent again
 STATUS_LENGTH_OVERHEAD = 4  # a status packet's LEN field beyond its data: instruction, error, CRC (2)
+UNKNOWN_HARDWARE_ERROR = "hardware-error"  # an Alert bit whose Hardware Error Status could not be read
 STALL_MS = 10.0  # a reader waking this late did not watch its time-out run out: it starts over (BusPort)
 
 
@@ -411,7 +412,7 @@ class DynamixelBus:
         if error & ALERT_BIT:
             status = self._try_error_status(servo_id)
             kinds = self.table(servo_id).decode_errors(status) if status else []
-            kind = "+".join(kinds) if kinds else "hardware-error"
+            kind = "+".join(kinds) if kinds else UNKNOWN_HARDWARE_ERROR
             self.stats.faults[kind] += 1
             detail = f"Hardware Error Status 0x{status:02x}" if status is not None else "Hardware Error Status unreadable"
             raise HardwareErrorFault(f"{what}: servo {servo_id} reports {kind} ({detail})", kind, servo_id, status)

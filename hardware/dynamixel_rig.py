@@ -104,16 +104,15 @@ class DynamixelRig:
         A hardware error (overload, overheat, voltage) stays latched until a reboot, and the servo
         answers every instruction with its Alert bit set, so no setting can be written: a rig left
         overloaded, or a run killed between an overload and its recovery, would never connect
-        again. The reboot is recovery's (scan's error decoded, REBOOT, wait for the boot), logged
-        to faults.csv as attempt "connect"; a servo whose error is back after it is a
+        again. The reboot and the wait are recovery's stages (`reboot`, `wait_boot`), logged to
+        faults.csv as attempt "connect"; a servo whose error is back after it is a
         RigConnectionError naming the error. A servo with no error sees the same traffic as before."""
         try:
             self.configure(sid)
             return
         except HardwareErrorFault as fault:
-            first = fault
-        kind = first.kind
-        self.events(sid, kind, "detected", "connect", "fault", str(first))
+            kind = fault.kind
+            self.events(sid, kind, "detected", "connect", "fault", str(fault))
         self.reboot([sid], kind, "connect")
         self.wait_boot([sid], kind, "connect")
         try:
