@@ -423,10 +423,21 @@ class DynamixelBus:
             raise RejectedFault(f"{what}: servo {servo_id} rejected it ({name} error)", "rejected", servo_id)
 
     def _try_error_status(self, servo_id: int) -> int | None:
+        """The servo's Hardware Error Status, read with the usual re-sends (a lossy bus must not turn
+        a known fault, e.g. an overload, into one of unknown kind); None if it stays unreadable."""
         reg = self.table(servo_id)["hardware_error_status"]
-        result, _, data = self._exchange(servo_id, Instruction.READ, _read_params(reg.address, reg.size), reg.size,
-                                         "read hardware_error_status")
-        return int(data[0]) if result == COMM_SUCCESS and data else None
+        what = "read hardware_error_status"
+
+        def once() -> list[int]:
+            return self._request(servo_id, Instruction.READ, _read_params(reg.address, reg.size), reg.size, what)[1]
+
+        try:
+            data = self._retrying(what, servo_id, once)
+        except CommFault as fault:
+            if fault.kind == "port":
+                raise
+            return None
+        return int(data[0]) if data else None
 
     # --- transactions -------------------------------------------------------------------------
     def _exchange(self, servo_id: int, instruction: int, params: list[int], n_data: int,

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from hardware.bus import CommFault, DynamixelBus
+from hardware.bus import CommFault, DynamixelBus, HardwareErrorFault
 from hardware.config import DEFAULT_LATE_WINDOW_MS, SDK_TIMEOUT_SLACK_MS, BusConfig
 from hardware.control_table import XL320, XL330_M077
 from hardware.virtual.faults import DEFAULT_LATE_S, SPEC_HELP
@@ -70,6 +70,24 @@ def test_a_late_ping_answer_is_not_read_as_the_hardware_error_status(rig_with):
     assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(1, "late")]
     assert rig.stats.late_packets == 1  # it was sent...
     assert late_beyond_retries(bus) == {1: 1}  # ...and counted as late, not taken
+
+
+def test_a_lost_answer_to_the_hardware_error_status_read_is_asked_again(rig_with):
+    # The 2-hour soak's finding: an overload whose Hardware Error Status read lost its answer was
+    # reported as of unknown kind. Servo 1 overloads at write 1; its first status packet after
+    # write 1 (the LED write's, with the Alert bit) goes through, its second (the answer to the
+    # error-status read) is dropped: the read is sent again and the fault keeps its kind.
+    rig = rig_with("overload=1@1,drop=1@1:2")
+    bus = open_bus(rig)
+    try:
+        arm(bus, rig)
+        with pytest.raises(HardwareErrorFault) as fault:
+            bus.write(1, "led", 1)
+        assert fault.value.kind == "overload" and fault.value.error_status == 1, fault.value
+    finally:
+        bus.close()
+    assert [(e.servo_id, e.kind) for e in rig.injector.events] == [(1, "overload"), (1, "drop")]
+    assert bus.stats.retries["lost"] >= 1
 
 
 def test_a_late_answer_inside_the_late_window_is_dropped_not_taken_by_a_read_of_its_shape(rig_with):

@@ -18,6 +18,8 @@ def test_parse_every_item():
     assert late.rates == {"late": 0.02} and late.late_rate_delay_s == 0.1
     assert late.scheduled == (Scheduled("late", 4, 7, DEFAULT_LATE_S), Scheduled("late", 5, 9, 2.0))
     assert FaultSpec.parse("late=0.5").late_rate_delay_s == DEFAULT_LATE_S
+    nth = FaultSpec.parse("drop=4@7:2, crc=5@9")
+    assert nth.scheduled == (Scheduled("drop", 4, 7, 0.0, 2), Scheduled("crc", 5, 9, 0.0, 1))
 
 
 @pytest.mark.parametrize("bad, wrong, form", [
@@ -30,6 +32,8 @@ def test_parse_every_item():
     ("encoder-delay=-1", "delay -1 is below 0", "encoder-delay=S"), ("encoder-delay=nan", "not a finite", "encoder-delay=S"),
     ("late=2", "probability 2 is outside 0-1", "late=ID@K[:S]"), ("late=1@3:-1", "-1 is below 0", "late=P[:S]"),
     ("late=0.1:soon", "'soon' is not a number", "late=P[:S]"), ("vanish=0.1:inf", "not a finite", "vanish=P:S"),
+    ("drop=3@1:0", "packet count N after ':' 0 is below 1", "drop=ID@K[:N]"),
+    ("crc=3@1:1.5", "not a whole number", "crc=ID@K[:N]"), ("drop=0.1:2", "not a number", "drop=ID@K[:N]"),
 ])
 def test_a_bad_item_says_what_is_wrong_and_its_valid_form(bad, wrong, form):
     """issue 45, item 16: 'seed=x', 'encoder-delay=-1' and 'first-reboot-silent=2' got one generic
@@ -52,6 +56,19 @@ def test_scheduled_faults_fire_at_their_write():
     assert inj.packet_fault(2) is None and inj.packet_fault(3) == PacketFault("drop") and inj.packet_fault(3) is None
     assert [s.servo_id for s in inj.on_goal_write()] == [4]
     assert [(e.servo_id, e.kind, e.goal_write) for e in inj.events] == [(3, "drop", 1), (4, "overload", 2)]
+
+
+def test_a_scheduled_drop_hits_the_nth_packet_after_its_write():
+    # drop=3@1:2 lets servo 3's first status packet after write 1 through and drops the second;
+    # a drop=3@1 beside it takes the first: each counts every packet of its servo.
+    inj = FaultInjector("drop=3@1:2", joint_ids=tuple(range(1, 10)))
+    inj.on_goal_write()
+    assert [inj.packet_fault(3), inj.packet_fault(2), inj.packet_fault(3), inj.packet_fault(3)] == [
+        None, None, PacketFault("drop"), None]
+    both = FaultInjector("drop=3@1:2,crc=3@1", joint_ids=tuple(range(1, 10)))
+    both.on_goal_write()
+    assert [both.packet_fault(3), both.packet_fault(3), both.packet_fault(3)] == [
+        PacketFault("crc"), PacketFault("drop"), None]
 
 
 def test_a_late_packet_fault_carries_its_delay_once_per_item():

@@ -2,9 +2,10 @@
 
     SPEC  := ITEM[,ITEM...]
     ITEM  := seed=N                    seed of every random draw below (default 0)
-           | drop=P | drop=ID@K        lose status packets: each with probability P, or the next
-                                       one servo ID sends after the K-th goal Sync Write
-           | crc=P  | crc=ID@K         corrupt the CRC of status packets (same two forms)
+           | drop=P | drop=ID@K[:N]    lose status packets: each with probability P, or the next
+                                       one servo ID sends after the K-th goal Sync Write (with
+                                       :N, the N-th one it sends after it; default 1)
+           | crc=P  | crc=ID@K[:N]     corrupt the CRC of status packets (same forms)
            | late=P[:S] | late=ID@K[:S]   send status packets S seconds late (default 0.051: past
                                        the SDK's 34 ms time-out, inside the bus's late window
                                        after it), or as the host's next instruction packet
@@ -48,6 +49,7 @@ class Scheduled:
     servo_id: int
     at_write: int  # the K-th goal Sync Write (1-based)
     duration_s: float = 0.0  # vanish: how long the servo is gone; late: how late its packet goes out
+    nth_packet: int = 1  # drop, crc: which status packet after the K-th write is hit (1: the next)
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,11 @@ class FaultSpec:
                     silent = value == "1"
                 else:
                     duration = DEFAULT_LATE_S if key == "late" else 0.0
+                    nth = 1
+                    if key in ("drop", "crc") and "@" in value:
+                        value, colon, n = value.partition(":")
+                        if colon:
+                            nth = int(_number(n, "the packet count N after ':'", whole=True, lo=1))
                     if key in ("vanish", "late"):
                         value, colon, dur = value.partition(":")
                         if colon:
@@ -113,7 +120,7 @@ class FaultSpec:
                         sid, _, k = value.partition("@")
                         servo_id = int(_number(sid, "the servo ID", whole=True, hi=252))
                         at_write = int(_number(k, "the goal write K", whole=True, lo=1))
-                        scheduled.append(Scheduled(key, servo_id, at_write, duration))
+                        scheduled.append(Scheduled(key, servo_id, at_write, duration, nth))
                     else:
                         rates[key] = _number(value, "the probability", hi=1.0)
                         if key == "vanish":
@@ -126,10 +133,12 @@ class FaultSpec:
 
 
 _RATE_OR_ONCE = "{k}=P (a probability in [0, 1]) or {k}=ID@K (servo ID 0-252, from goal write K >= 1), e.g. {k}={e}"
+_PACKET_ONCE = ("{k}=P (a probability in [0, 1]) or {k}=ID@K[:N] (servo ID 0-252, goal write K >= 1, the N-th status "
+                "packet after it, N >= 1, default 1), e.g. {k}={e}")
 # Each item's valid form, for the message on a bad one (the module docstring has the syntax).
 ITEM_FORMS: dict[str, str] = {
     "seed": "seed=N, a whole number >= 0, e.g. seed=3",
-    **{k: _RATE_OR_ONCE.format(k=k, e=e) for k, e in (("drop", "0.01"), ("crc", "2@5"))},
+    **{k: _PACKET_ONCE.format(k=k, e=e) for k, e in (("drop", "0.01"), ("crc", "2@5:2"))},
     "late": "late=P[:S] or late=ID@K[:S] (P in [0, 1], servo ID 0-252, K >= 1, S seconds late >= 0), e.g. late=3@10:0.2",
     **{k: _RATE_OR_ONCE.format(k=k, e="5@40") for k in ERROR_KINDS},
     "vanish": "vanish=P:S or vanish=ID@K:S (P in [0, 1], servo ID 0-252, K >= 1, S seconds gone >= 0), "
@@ -173,7 +182,8 @@ class FaultInjector:
         self.joint_ids = tuple(joint_ids)
         self.goal_writes = 0
         self.events: list[InjectedFault] = []
-        self._pending_packet: dict[tuple[str, int], list[float]] = {}  # (kind, id) -> per packet to hit: its delay
+        # (kind, id) -> per packet to hit: [status packets still to let through first, its delay]
+        self._pending_packet: dict[tuple[str, int], list[list]] = {}
 
     def _record(self, servo_id: int, kind: str) -> None:
         self.events.append(InjectedFault(time.monotonic(), self.goal_writes, servo_id, kind))
@@ -185,7 +195,7 @@ class FaultInjector:
         for s in self.spec.scheduled:
             if s.at_write == self.goal_writes:
                 if s.kind in PACKET_KINDS:
-                    self._pending_packet.setdefault((s.kind, s.servo_id), []).append(s.duration_s)
+                    self._pending_packet.setdefault((s.kind, s.servo_id), []).append([s.nth_packet - 1, s.duration_s])
                 else:
                     starting.append(s)
         for kind in ERROR_KINDS + ("vanish",):
@@ -199,11 +209,18 @@ class FaultInjector:
 
     def packet_fault(self, servo_id: int) -> PacketFault | None:
         """For a status packet about to go out from `servo_id`: None, or what happens to it."""
-        for kind in PACKET_KINDS:
-            pending = self._pending_packet.get((kind, servo_id))
-            if pending:
-                self._record(servo_id, kind)
-                return PacketFault(kind, pending.pop(0))
+        hit: PacketFault | None = None
+        for kind in PACKET_KINDS:  # every scheduled fault counts this packet; the first one due takes it
+            pending = self._pending_packet.get((kind, servo_id), [])
+            for entry in list(pending):
+                if entry[0] == 0 and hit is None:
+                    pending.remove(entry)
+                    hit = PacketFault(kind, entry[1])
+                elif entry[0] > 0:
+                    entry[0] -= 1
+        if hit is not None:
+            self._record(servo_id, hit.kind)
+            return hit
         for kind in PACKET_KINDS:
             p = self.spec.rates.get(kind, 0.0)
             if p > 0 and self.rng.random() < p:
