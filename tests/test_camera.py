@@ -101,6 +101,22 @@ def test_the_camera_reads_the_valve_angle_of_the_twin(sim: ServoSim) -> None:
     assert max(errors) < 1.5, errors  # benchmarks/camera_accuracy.py: median ~0.2 deg
 
 
+def test_rig_frames_skip_multisampling_and_leave_the_models_setting_alone(sim: ServoSim) -> None:
+    # The rig camera's context is made with offsamples 0 (twin.sim.camera: ~2.5x cheaper in software,
+    # the same readings); other pictures (videos) keep the model's multisampling.
+    samples = sim.model.vis.quality.offsamples
+    assert samples > 0
+    sim.reset(valve_angle_rad=math.radians(20.0))
+    plain = SimCamera(lambda: sim).pinhole()
+    assert sim.model.vis.quality.offsamples == samples
+    w, h = plain.shape[1], plain.shape[0]
+    smooth = sim.camera.render(sim.data, w, h, RIG_CAMERA, reflection=False)
+    again = sim.camera.render(sim.data, w, h, RIG_CAMERA, reflection=False, multisample=False)
+    edges = (plain != smooth).any(axis=-1).mean()
+    assert 0.001 < edges < 0.2, edges  # anti-aliased edges only, the picture otherwise the same
+    assert np.array_equal(again, plain)
+
+
 def test_no_marker_is_a_typed_reading_failure(sim: ServoSim) -> None:
     dark = ServoSim(params=DARK)
     try:

@@ -237,8 +237,10 @@ class LensModel:
     def noisy(image: NDArray[np.uint8], std: float, rng: np.random.Generator) -> NDArray[np.uint8]:
         if std <= 0:
             return image
-        noise = rng.standard_normal(image.shape, dtype=np.float32) * np.float32(std)
-        return np.clip(image.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+        noise = rng.standard_normal(image.shape, dtype=np.float32)
+        noise *= np.float32(std)  # in place: the same values as `image + noise * std`, fewer temporaries
+        noise += image
+        return np.clip(noise, 0, 255, out=noise).astype(np.uint8)
 
 
 __all__ = [

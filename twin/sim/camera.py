@@ -59,9 +59,12 @@ class SimCamera:
                 self.close()
                 self._own = Camera(sim.model)
             renderer = self._own
-        # no floor reflection: it halves the frame's cost, and the floor shows only at the frame's edges
+        # No floor reflection: it halves the frame's cost, and the floor shows only at the frame's
+        # edges. No multisampling: ~2.5x cheaper again, and the valve's reading is the same (ArUco's
+        # corners are whole-pixel contour points, refined by nothing: 72 angles read identically);
+        # the lens's bilinear remap and the pixels' area averaging smooth the edges anyway.
         return renderer.render(sim.data if data is None else data, self.intrinsics.width, self.intrinsics.height,
-                               RIG_CAMERA, reflection=False)
+                               RIG_CAMERA, reflection=False, multisample=False)
 
     def close(self) -> None:
         """Release this camera's own renderer (with a lock only; call it in the drawing thread)."""
