@@ -85,7 +85,9 @@ def test_the_lab_profile_sets_the_labs_values_beneath_explicit_ones() -> None:
     ({"profile": "lab2"}, "unknown profile 'lab2'"),
     ({"network": "lab-bn"}, "impl = \"torchrl\""),
     ({"algo": "sac", "td3_actor_loss": "min", "impl": "torchrl"}, "td3_actor_loss is TD3's"),
-    ({"network": "resnet", "impl": "torchrl"}, "unknown network 'resnet'"),
+    ({"network": "resnet", "impl": "torchrl"}, "network must be one of mlp, lab-bn, got 'resnet'"),
+    ({"impl": "jax"}, "impl must be one of fused, torchrl, got 'jax'"),
+    ({"critic_loss": "huber"}, "critic_loss must be one of l2, smooth_l1, got 'huber'"),
 ])
 def test_bad_learner_settings_name_the_problem(values: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):

@@ -19,7 +19,7 @@ import types
 import typing
 from dataclasses import field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import Field, ValidationError
 from pydantic.dataclasses import dataclass as pydantic_dataclass
@@ -32,7 +32,8 @@ from twin.machine import available_cores
 from twin.task_def import get_task_def, legacy_task_def
 
 ALGOS = ("td3", "ddpg", "sac")
-IMPLS = ("fused", "torchrl")
+Impl = Literal["fused", "torchrl"]
+IMPLS = get_args(Impl)
 # How `gripper-twin evaluate` tests (training/run/evaluate.py): this project's final test
 # (deterministic episodes), the paper's own final test (paper: its best policy, its acting, 1000 steps,
 # success over the last <= 100 episodes; training/run/paper_test.py), or this project's final test
@@ -41,7 +42,8 @@ TEST_PROTOCOLS = ("deterministic", "paper", "paper-acting")
 # Which of a run's policies `gripper-twin evaluate` tests: the last one, or the best one kept as the
 # paper's own code kept its `best_` model (training/run/best.py)
 TEST_POLICIES = ("last", "best")
-CRITIC_LOSSES = ("l2", "smooth_l1")
+CriticLoss = Literal["l2", "smooth_l1"]
+CRITIC_LOSSES = get_args(CriticLoss)
 
 # Values the paper leaves open, per algorithm. TD3/DDPG: Fujimoto et al. 2018's reference
 # implementation (github.com/sfujim/TD3, TD3.py and OurDDPG.py): 256x256 ReLU MLPs, gamma 0.99,
@@ -70,10 +72,14 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "sac": {"alpha_init": 0.01, "alpha_lr": 1e-3, "sac_scale_mapping": "clamp_exp", "sac_update": "critic-first"},
     },
 }
-SAC_UPDATES = ("joint", "critic-first")
-NETWORKS = ("mlp", "lab-bn")  # training.algorithms.networks builds them
-WEIGHT_INITS = ("torch", "orthogonal")
-TD3_ACTOR_LOSSES = ("q1", "min")  # min: training.algorithms.losses.MinQTD3Loss
+# The learner's choices, as the types of AlgorithmConfig's fields (a bad value is named when a config is
+# built); the tuples are for flags and messages.
+SacUpdate = Literal["joint", "critic-first"]
+Network = Literal["mlp", "lab-bn"]  # training.algorithms.networks builds them
+WeightInit = Literal["torch", "orthogonal"]
+TD3ActorLoss = Literal["q1", "min"]  # min: training.algorithms.losses.MinQTD3Loss
+SAC_UPDATES, NETWORKS = get_args(SacUpdate), get_args(Network)
+WEIGHT_INITS, TD3_ACTOR_LOSSES = get_args(WeightInit), get_args(TD3ActorLoss)
 CLAMPED_EXP = "clamp_exp"  # sac_scale_mapping: scale = exp(clamp(x)), the lab's SAC head
 
 
@@ -226,7 +232,7 @@ class AlgorithmConfig:
     hidden_sizes: Annotated[tuple[Count, ...], Field(min_length=1, strict=False)] = (256, 256)
     gamma: Annotated[float, Field(ge=0, le=1)] = 0.99
     tau: Annotated[float, Field(gt=0, le=1)] = 0.005
-    critic_loss: str = "l2"
+    critic_loss: CriticLoss = "l2"
     exploration_noise: NonNegative | None = None
     # The exploration noise's std on the n-th learning step (n = 1 on the first after the random
     # steps): max(exploration_noise_min, exploration_noise * exploration_noise_decay ** n).
@@ -242,11 +248,11 @@ class AlgorithmConfig:
     sac_scale_mapping: str = "biased_softplus_1.0"
     sac_scale_lb: Rate = 1e-4
     profile: str = "standard"  # PROFILES: what from_dict fills in beneath the given settings
-    network: str = "mlp"  # training.algorithms.networks.NETWORKS
-    weight_init: str = "torch"
-    td3_actor_loss: str = "q1"
-    sac_update: str = "joint"
-    impl: str = "fused"
+    network: Network = "mlp"
+    weight_init: WeightInit = "torch"
+    td3_actor_loss: TD3ActorLoss = "q1"
+    sac_update: SacUpdate = "joint"
+    impl: Impl = "fused"
 
 
 @pydantic_dataclass(config=STRICT)
@@ -366,15 +372,11 @@ class TrainConfig:
         """What the sections' types cannot say: names from registries, and settings that depend on
         each other (ValueErrors naming the setting and the valid choices)."""
         self.env.check_names()  # the task and the task definition (ValueErrors naming the valid ones)
-        if self.impl not in IMPLS:
-            raise ValueError(f"unknown impl {self.impl!r}; valid: {', '.join(IMPLS)}")
         if "pixels" in self.observe:  # the envs give them (twin.env); no learner here reads them yet
             raise ValueError("observe 'pixels' is the env's (twin.make_env(..., observe=('pixels',))), but no learner "
                              "of `train` reads pictures yet (a DrQ-v2-style one is issue 43's next step): leave "
                              "pixels out of --observe")
         self._validate_learner()
-        if self.critic_loss not in CRITIC_LOSSES:
-            raise ValueError(f"unknown critic_loss {self.critic_loss!r}; valid: {', '.join(CRITIC_LOSSES)}")
         if self.params or self.randomize:
             # twin.sim loads MuJoCo: only a config that changes the twin needs it here
             from twin.sim.overlay import ParamOverlay
@@ -393,11 +395,6 @@ class TrainConfig:
 
     def _validate_learner(self) -> None:
         profile_values(self.profile, self.algo)
-        choices = (("network", NETWORKS), ("weight_init", WEIGHT_INITS), ("td3_actor_loss", TD3_ACTOR_LOSSES),
-                   ("sac_update", SAC_UPDATES))
-        for name, valid in choices:
-            if getattr(self, name) not in valid:
-                raise ValueError(f"unknown {name} {getattr(self, name)!r}; valid: {', '.join(valid)}")
         if self.td3_actor_loss != "q1" and self.algo != "td3":
             raise ValueError(f"td3_actor_loss is TD3's; leave it out for {self.algo}")
         if self.sac_update != "joint" and self.algo != "sac":
