@@ -174,6 +174,36 @@ def test_csv_log_drops_a_torn_row_and_truncates(tmp_path: Path) -> None:
         CsvLog(path, ("x", "y"))
 
 
+def test_csv_log_appends_rows_in_one_sync_and_checks_them_all_first(tmp_path: Path, monkeypatch) -> None:
+    # A test episode's per-step rows go in one write and one fsync (one a step made the final tests
+    # fsync ~2,000 times); the file is the same as row by row.
+    import os
+
+    syncs = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (syncs.append(fd), real_fsync(fd)))
+    one, many = tmp_path / "one.csv", tmp_path / "many.csv"
+    rows = [(i, f"{i / 3:.4f}") for i in range(5)]
+    with CsvLog(one, ("a", "b")) as log:
+        for row in rows:
+            log.append(row)
+    with CsvLog(many, ("a", "b")) as log:
+        syncs.clear()
+        log.append_rows(rows)
+        assert len(syncs) == 1
+        with pytest.raises(ValueError, match="row has 1 values, expected 2"):
+            log.append_rows([(7, "x"), (8,)])
+        log.append_rows([])
+    assert many.read_bytes() == one.read_bytes()
+    from training.run.episodes import EpisodeResult, TestStepLog
+
+    with TestStepLog(tmp_path / "final_test.csv") as per_step:
+        syncs.clear()
+        per_step.episode(0, EpisodeResult(goal_deg=90.0, valve_deg=[0.0, 30.0, 60.0, 89.0], rewards=[-1, -1, 10]))
+        assert len(syncs) == 1  # one episode, one sync
+    assert len(read_csv(tmp_path / "final_test_steps.csv")) == 4
+
+
 def test_checkpoint_corrupt_or_foreign_falls_back_to_previous(tmp_path: Path) -> None:
     ident = {"algo": "td3", "seed": 10}
     ckpt.save(tmp_path, {"identity": ident, "counters": {"episodes": 1}, "x": torch.ones(3)})

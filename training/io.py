@@ -102,7 +102,8 @@ def prepare_output_dir(path: Path, flag: str = "--run-dir") -> Path:
 
 
 class CsvLog:
-    """An append-only CSV whose every row is written whole: one write, flush and fsync per row.
+    """An append-only CSV whose every row is written whole: one write, flush and fsync per row (or
+    per batch of rows, `append_rows`).
 
     `truncate_to(n)` cuts the file back to its header and first n data rows (used on resume, so
     that rows written after the last checkpoint are not counted twice). A torn last line (the
@@ -145,9 +146,17 @@ class CsvLog:
             atomic_write_text(self.path, text[: text.rfind("\n") + 1])
 
     def append(self, row: Sequence[Any]) -> None:
-        if len(row) != len(self.columns):
-            raise ValueError(f"{self.path.name}: row has {len(row)} values, expected {len(self.columns)}")
-        line = self._format(row)
+        self.append_rows([row])
+
+    def append_rows(self, rows: Sequence[Sequence[Any]]) -> None:
+        """The rows in one write, flush and fsync (a test episode's steps: one sync, not one a step;
+        a crash inside it leaves whole rows and a torn last one, which opening drops)."""
+        for row in rows:
+            if len(row) != len(self.columns):
+                raise ValueError(f"{self.path.name}: row has {len(row)} values, expected {len(self.columns)}")
+        if not rows:
+            return
+        line = "".join(self._format(row) for row in rows)
         try:
             self._file.write(line)
             self._file.flush()

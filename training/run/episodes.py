@@ -137,9 +137,9 @@ class TestStepLog:
         self.log = CsvLog.fresh(csv_path.with_name(csv_path.stem + "_steps.csv"), TEST_STEP_COLUMNS)
 
     def episode(self, k: int, res: EpisodeResult) -> None:
-        for step, valve in enumerate(res.valve_deg):
-            reward = f"{res.rewards[step - 1]:.6g}" if step else ""
-            self.log.append((k, step, f"{valve:.4f}", f"{res.goal_deg:.4f}", reward))
+        self.log.append_rows([(k, step, f"{valve:.4f}", f"{res.goal_deg:.4f}",
+                               f"{res.rewards[step - 1]:.6g}" if step else "")
+                              for step, valve in enumerate(res.valve_deg)])
 
     def __enter__(self) -> "TestStepLog":
         return self
