@@ -32,7 +32,7 @@ import torch
 from training.algorithms.agents import AgentWrapper, make_agent
 from training.config import TrainConfig
 from training.run.lockstep import train
-from training.run.loop import Trainer
+from training.run.loop import RunHooks, Trainer
 from training.timing import Timer
 
 PAPER_STEPS, PAPER_EXPLORATION = 60_000, 1_000
@@ -61,28 +61,22 @@ def fused_loop(algo: str, steps: int, exploration: int, threads: int, task: str,
                 # the sampling of this first batch happened before the reset: count it again
             self.inner.update(rows)
 
-    class TimedTrainer(Trainer):
-        train_end_time = float("nan")
+    def fill_buffer(tr: Trainer) -> None:
+        # Synthetic rows, so that the share of steps whose batches miss their own new row (and
+        # so run beside the env) is a full run's, not that of a buffer of a few hundred rows.
+        g = torch.Generator().manual_seed(0)
+        for _ in range(buffer_rows):
+            tr.buffer.add(torch.rand(tr.obs_dim, generator=g) * 2 - 1, torch.rand(tr.act_dim, generator=g) * 2 - 1,
+                          -1.0, torch.rand(tr.obs_dim, generator=g) * 2 - 1, False)
 
-        def finish(self, train_wall_s: float) -> int:
-            self.train_end_time = time.perf_counter()  # the training loop ends here: the final test, plots and summary follow
-            return super().finish(train_wall_s)
+    def training_ended(tr: Trainer) -> None:
+        marks["end"] = time.perf_counter()  # the training loop ends here: the final test, plots and summary follow
 
-        def _build(self, payload) -> None:
-            super()._build(payload)
-            self.agent = MarksTheFirstUpdate(self.agent, self)
-            # Synthetic rows, so that the share of steps whose batches miss their own new row (and
-            # so run beside the env) is a full run's, not that of a buffer of a few hundred rows.
-            g = torch.Generator().manual_seed(0)
-            for _ in range(buffer_rows):
-                self.buffer.add(torch.rand(self.obs_dim, generator=g) * 2 - 1,
-                                torch.rand(self.act_dim, generator=g) * 2 - 1,
-                                -1.0, torch.rand(self.obs_dim, generator=g) * 2 - 1, False)
-
+    hooks = RunHooks(wrap_agent=MarksTheFirstUpdate, started=fill_buffer, training_ended=training_ended)
     with tempfile.TemporaryDirectory() as tmp:
-        tr = TimedTrainer(cfg, Path(tmp) / "run", progress=False)
+        tr = Trainer(cfg, Path(tmp) / "run", progress=False, hooks=hooks)
         train(tr)
-        wall = tr.train_end_time - marks["t0"]  # the training loop only, not the plots and summary after it
+        wall = marks["end"] - marks["t0"]  # the training loop only, not the plots and summary after it
         n_steps = tr.counters.total_steps - marks["steps0"]
         t = tr.timer.as_dict()
         u = tr.agent.timer.as_dict()

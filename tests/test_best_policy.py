@@ -28,6 +28,7 @@ from training.run.evaluate import evaluate_run
 from training.algorithms.learner import make_learner
 from training.run.lockstep import _note_best, _update, train
 from training.run.loop import EpisodeResult, Trainer
+from training.run.state import Counters, RunState
 
 OBS, ACT = 19, 9
 REWARD_COL = OBS + ACT  # the replay layout: observation, action, reward, ...
@@ -91,8 +92,8 @@ def test_a_lane_of_a_stack_keeps_its_actor_from_the_stack() -> None:
     learner = make_learner([cfg.replace(seed=seed) for seed in (3, 4)], OBS, ACT)
     lanes = []
     for k in range(2):
-        tr = SimpleNamespace(agent=learner.seed_agent(k), best=BestPolicy(),
-                             counters=SimpleNamespace(total_steps=100, episodes=4), updates_stacked=0)
+        state = RunState(10, counters=Counters(total_steps=100, episodes=4))
+        tr = SimpleNamespace(agent=learner.seed_agent(k), state=state, best=state.best, counters=state.counters)
         res = EpisodeResult(ret=2.5 + k, length=7)
         lanes.append(SimpleNamespace(tr=tr, res=res, fault=False, seed=k))
     rows = torch.randn(2, 7, 16, Layout(OBS, ACT).width, generator=torch.Generator().manual_seed(0))
@@ -103,7 +104,7 @@ def test_a_lane_of_a_stack_keeps_its_actor_from_the_stack() -> None:
     stack = lanes[0].tr.agent.learner
     for k, (lane, old) in enumerate(zip(lanes, before)):
         kept = lane.tr.best.policy
-        assert lane.tr.agent.learner is stack and lane.tr.agent.index == k and lane.tr.updates_stacked == 7
+        assert lane.tr.agent.learner is stack and lane.tr.agent.index == k and lane.tr.state.updates_stacked == 7
         assert torch.equal(kept, stack.seed_flat("actor", k))
         assert not torch.equal(kept, old)
         assert (lane.tr.best.steps, lane.tr.best.episode, lane.tr.best.return_) == (100, 5, lane.res.ret)

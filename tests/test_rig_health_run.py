@@ -30,9 +30,7 @@ def test_the_whole_runs_faults_are_counted_across_its_sessions(tmp_path: Path) -
                       "episodes_logged": 2, "episodes_faulted": 1}
     # beside this session's own counts (here a stand-in backend that saw only the second session)
     backend = SimpleNamespace(health=lambda: {"faults": 1, "recoveries": 1})
-    tr = SimpleNamespace(env=SimpleNamespace(backend=backend), paths=SimpleNamespace(faults=path))
-    health = rig_health(tr)
+    health = rig_health(SimpleNamespace(backend=backend), path)
     assert health["faults"] == 1 and health["whole_run"]["faults"] == 3 and health["whole_run"]["given_up"] == 1
     # in sim there is no faults.csv and nothing is added
-    sim = SimpleNamespace(env=SimpleNamespace(), paths=SimpleNamespace(faults=tmp_path / "none.csv"))
-    assert rig_health(sim) == {}
+    assert rig_health(SimpleNamespace(), tmp_path / "none.csv") == {}

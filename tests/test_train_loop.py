@@ -20,7 +20,7 @@ from training.config import TrainConfig
 from training.io import CsvLog, read_csv
 from training.run import checkpoint as ckpt
 from training.run.lockstep import train
-from training.run.loop import EVAL_COLUMNS, TRAIN_COLUMNS, Trainer, episode_seed
+from training.run.loop import EVAL_COLUMNS, TRAIN_COLUMNS, RunHooks, Trainer, episode_seed
 from twin.backend import Backend, RigUnavailableError, StepReport
 from twin.env import ValveRotationEnv
 from twin.episode import EpisodeConfig
@@ -327,12 +327,8 @@ def test_killed_then_resumed_equals_uninterrupted(tmp_path: Path, kill_at_update
                 raise Killed
             self.inner.update(rows)
 
-    class DyingTrainer(Trainer):
-        def _build(self, payload):
-            super()._build(payload)
-            self.agent = KilledOnUpdate(self.agent)
-
-    victim = DyingTrainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory())
+    victim = Trainer(cfg, tmp_path / "run", progress=False, env_factory=toy_factory(),
+                     hooks=RunHooks(wrap_agent=lambda agent, tr: KilledOnUpdate(agent)))
     with pytest.raises(Killed):
         train(victim)
     victim.close()

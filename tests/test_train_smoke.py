@@ -23,12 +23,11 @@ from training.config import TrainConfig
 from training.io import read_csv
 from training.reports.grid import GridSpec, find_runs, run_grid, write_report
 from training.run import checkpoint as ckpt
-from training.run import loop as loop_module
 from training.run.env_factory import default_env_factory
 from training.run.env_worker import EnvProcess
 from training.run.lockstep import train
 from training.io import TEST_COLUMNS
-from training.run.loop import EVAL_COLUMNS, TRAIN_COLUMNS, Trainer
+from training.run.loop import EVAL_COLUMNS, TRAIN_COLUMNS, RunHooks, Trainer
 from twin.machine import available_cores
 
 REPO = Path(__file__).resolve().parent.parent
@@ -133,12 +132,11 @@ class Killed(BaseException):
 
 @pytest.mark.heavy
 @pytest.mark.parametrize("impl", ["fused", "torchrl"])
-def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkeypatch, impl: str) -> None:
+def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, impl: str) -> None:
     """Both update paths: the fused one draws from explicit generators, TorchRL's losses from torch's
     global generator, which the checkpoint carries."""
     cfg = sim_cfg(total_steps=260, exploration_steps=60, hidden_sizes=(64, 64), final_test_steps=50, paper_test_steps=50, impl=impl)
     assert train(Trainer(cfg, tmp_path / "ref", progress=False)) == 0
-    monkeypatch.setattr(loop_module, "git_commit", lambda path: "aaaa")  # the first session's code
     # the kill comes mid-episode, after a checkpoint (episodes 2 and 4 ended at steps 100 and 200),
     # from the env the run steps: its worker process (the default) or, without a second core, the env itself
     calls = [0]
@@ -161,15 +159,14 @@ def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, monkey
     def dying_env(cfg, fault_log):
         return TransformedEnv(default_env_factory(cfg, fault_log), DieOnStep())
 
-    monkeypatch.setattr(loop_module, "EnvProcess", DyingWorker)
-    monkeypatch.setattr(loop_module, "default_env_factory", dying_env)
-    victim = Trainer(cfg, tmp_path / "run", progress=False)
+    # the first session's code, and its env: the worker beside the updates, or (one core) in this process
+    victim = Trainer(cfg, tmp_path / "run", progress=False, hooks=RunHooks(commit="aaaa", env_worker=DyingWorker),
+                     env_factory=None if available_cores() >= 2 else dying_env)
     with pytest.raises(Killed):
         train(victim)
     victim.close()
-    monkeypatch.undo()  # the resumed session's env steps to the end
-    monkeypatch.setattr(loop_module, "git_commit", lambda path: "bbbb")  # resumed on newer code
-    assert train(Trainer(cfg, tmp_path / "run", resume=True, progress=False)) == 0
+    # the resumed session's env steps to the end, on newer code
+    assert train(Trainer(cfg, tmp_path / "run", resume=True, progress=False, hooks=RunHooks(commit="bbbb"))) == 0
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["git_commit"] == "bbbb" and summary["git_commits"] == ["aaaa", "bbbb"]  # both sessions named
     for name in ("train.csv", "eval.csv", "final_test.csv"):

@@ -28,7 +28,7 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
 
@@ -39,7 +39,6 @@ from training.timing import Timer
 
 if TYPE_CHECKING:
     from training.run.episodes import EpisodeResult
-    from training.run.loop import Trainer
 
 log = logging.getLogger(__name__)
 
@@ -52,19 +51,42 @@ RIG_ACTIONS = {"detected": "faults", "recovered": "recoveries", "reboot": "reboo
                "given-up": "given_up"}
 
 
+class WatchedRun(Protocol):
+    """What a monitor reads of the run it watches (training.run.loop.Trainer has it; a test's stand-in
+    may): named here, so that the monitor does not import the loop that calls it."""
+
+    cfg: Any
+    agent: Any
+    buffer: Any
+    env: Any
+    obs_dim: int
+    final: dict[str, Any] | None
+    paper: dict[str, Any] | None
+    timer: Timer
+
+    @property
+    def counters(self) -> Any: ...
+
+    @property
+    def recent(self) -> Any: ...
+
+    @property
+    def paths(self) -> Any: ...
+
+
 class NullMonitor:
     """Watches nothing (no --logger, no --notify)."""
 
     seconds = 0.0
 
-    def open(self, tr: Trainer, resumed: bool) -> None: ...
-    def updates(self, tr: Trainer) -> None: ...
-    def episode(self, tr: Trainer, res: EpisodeResult) -> None: ...
-    def evaluation(self, tr: Trainer, res: EpisodeResult) -> None: ...
-    def test(self, tr: Trainer, name: str, result: dict[str, Any] | None) -> None: ...
-    def checkpoint(self, tr: Trainer) -> None: ...
-    def stopped(self, tr: Trainer, cause: str, detail: str) -> None: ...
-    def finished(self, tr: Trainer) -> None: ...
+    def open(self, tr: WatchedRun, resumed: bool) -> None: ...
+    def updates(self, tr: WatchedRun) -> None: ...
+    def episode(self, tr: WatchedRun, res: EpisodeResult) -> None: ...
+    def evaluation(self, tr: WatchedRun, res: EpisodeResult) -> None: ...
+    def test(self, tr: WatchedRun, name: str, result: dict[str, Any] | None) -> None: ...
+    def checkpoint(self, tr: WatchedRun) -> None: ...
+    def stopped(self, tr: WatchedRun, cause: str, detail: str) -> None: ...
+    def finished(self, tr: WatchedRun) -> None: ...
     def close(self) -> None: ...
 
 
@@ -122,7 +144,7 @@ class RunMonitor:
         # (benchmarks/monitor_cost.py; live.json "monitor_s_by_call")
         self.timer = Timer()
         self.calls: dict[str, int] = {}
-        self.tr: Trainer | None = None
+        self.tr: WatchedRun | None = None
         self.scalars = Scalars({})
         self.notifier: Notifier | None = None
         self.watchdog: Watchdog | None = None
@@ -130,7 +152,7 @@ class RunMonitor:
         self._live_at = -math.inf
 
     # --- set-up -----------------------------------------------------------------------------------
-    def open(self, tr: Trainer, resumed: bool) -> None:
+    def open(self, tr: WatchedRun, resumed: bool) -> None:
         t0 = time.perf_counter()
         self.tr = tr
         root = tr.paths.root
@@ -157,7 +179,7 @@ class RunMonitor:
         self._spent("open", t0)
 
     # --- the loop's calls --------------------------------------------------------------------------
-    def updates(self, tr: Trainer) -> None:
+    def updates(self, tr: WatchedRun) -> None:
         if tr.agent.n_updates < self._next_learner:
             return
         t0 = time.perf_counter()
@@ -173,7 +195,7 @@ class RunMonitor:
                                    "is diverging")
         self._spent("learner", t0)
 
-    def learner_vitals(self, tr: Trainer) -> dict[str, float]:
+    def learner_vitals(self, tr: WatchedRun) -> dict[str, float]:
         """The last update's losses (SAC: its alpha and entropy), and the critic's Q1(s, pi(s)) over
         up to Q_STATES evenly spaced replay states against the return bound (summary.json's check)."""
         out = {LEARNER_KEYS[k]: float(v) for k, v in tr.agent.last_losses.items() if k in LEARNER_KEYS}
@@ -186,7 +208,7 @@ class RunMonitor:
             out.update(q_mean=float(q.mean()), q_max=float(q.max()), q_upper_bound=float(self.bound))
         return out
 
-    def episode(self, tr: Trainer, res: EpisodeResult) -> None:
+    def episode(self, tr: WatchedRun, res: EpisodeResult) -> None:
         t0 = time.perf_counter()
         c, now = tr.counters, self.clock()
         t_mark, steps_mark, updates_mark = self._mark
@@ -211,7 +233,7 @@ class RunMonitor:
         self._spent("episode", t0)
         self._write_live(force=False)
 
-    def eta_s(self, tr: Trainer) -> float | None:
+    def eta_s(self, tr: WatchedRun) -> float | None:
         """Seconds to the run's last training step at this session's mean speed."""
         t0, steps0, _ = self._session0
         done, dt = tr.counters.total_steps - steps0, self.clock() - t0
@@ -219,7 +241,7 @@ class RunMonitor:
             return None
         return max(0, tr.cfg.total_steps - tr.counters.total_steps) / (done / dt)
 
-    def rig_values(self, tr: Trainer) -> dict[str, float]:
+    def rig_values(self, tr: WatchedRun) -> dict[str, float]:
         """The rig's scalars ({} in sim): each servo's temperature, voltage, load and hardware-error
         bits from the backend's one read of them per episode (`vitals()`, between episodes), the
         packets retried this session, and the whole run's faults, recoveries, reboots, operator
@@ -247,7 +269,7 @@ class RunMonitor:
                             "servos_with_error": sorted(s for s, r in vitals.items() if r.get("hardware_error"))}
         return values
 
-    def evaluation(self, tr: Trainer, res: EpisodeResult) -> None:
+    def evaluation(self, tr: WatchedRun, res: EpisodeResult) -> None:
         t0 = time.perf_counter()
         self.scalars.log({"eval/return": res.ret, "eval/success": float(res.success),
                           "eval/episode_length": float(res.length), "eval/fault": float(res.fault)},
@@ -256,7 +278,7 @@ class RunMonitor:
                                   "success": bool(res.success)}
         self._spent("evaluation", t0)
 
-    def test(self, tr: Trainer, name: str, result: dict[str, Any] | None) -> None:
+    def test(self, tr: WatchedRun, name: str, result: dict[str, Any] | None) -> None:
         if not result:
             return
         rate = result.get("success_rate") if name == "final" else result.get("success")
@@ -264,19 +286,19 @@ class RunMonitor:
         self.scalars.log({k: float(v) for k, v in values.items() if v is not None}, tr.counters.total_steps)
         self.live[f"{name}_test"] = {"success": rate, "episodes": result.get("episodes")}
 
-    def checkpoint(self, tr: Trainer) -> None:
+    def checkpoint(self, tr: WatchedRun) -> None:
         t0 = time.perf_counter()
         self.scalars.flush()
         self._spent("checkpoint", t0)
         self._write_live(force=True)
 
-    def stopped(self, tr: Trainer, cause: str, detail: str) -> None:
+    def stopped(self, tr: WatchedRun, cause: str, detail: str) -> None:
         self.live["state"] = f"stopped: {cause}"
         self._write_live(force=True)
         self._notify(cause, f"stopped at step {tr.counters.total_steps}/{tr.cfg.total_steps}: {detail}. Fix it, "
                             "then rerun the same command with --resume")
 
-    def finished(self, tr: Trainer) -> None:
+    def finished(self, tr: WatchedRun) -> None:
         final = (tr.final or {}).get("success_rate")
         paper = (tr.paper or {}).get("success")
         self.live["state"] = "finished"

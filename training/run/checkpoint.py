@@ -1,5 +1,5 @@
 """Checkpoints written atomically, checked on load, with the previous good one kept as a fallback,
-and what a run's checkpoint holds (`run_payload`, `restore_run`).
+and what a run's checkpoint holds (`run_payload`, `restore_learning`).
 
 File format: a magic line, the SHA-256 of the payload, then the payload (torch.save of plain
 dicts, tensors and numbers; loaded with weights_only=True, so a foreign file cannot run code).
@@ -21,7 +21,7 @@ from typing import Any
 import torch
 
 from training.config import TrainConfig
-from training.io import _fsync_dir, atomic_write_bytes, read_csv, tmp_prefix
+from training.io import _fsync_dir, atomic_write_bytes, tmp_prefix
 
 log = logging.getLogger(__name__)
 
@@ -125,34 +125,25 @@ def identity_of(cfg: TrainConfig) -> dict[str, Any]:
             "hidden_sizes": list(cfg.hidden_sizes), "buffer_size": cfg.buffer_size}
 
 
-def run_payload(run: Any) -> dict[str, Any]:
-    """A run's checkpoint record (`run`: a training.run.loop.Trainer): its identity and config, the
-    learner, the replay buffer, torch's RNG, the counters, the commits it ran on, the best policy."""
+def run_payload(cfg: TrainConfig, agent: Any, buffer: Any, state: Any) -> dict[str, Any]:
+    """A run's checkpoint record: its identity and config, the learner's seed (`agent`), the replay
+    buffer, torch's RNG, and of its `state` (training.run.state.RunState) the counters, the commits
+    it ran on and the best policy."""
     return {
-        "identity": identity_of(run.cfg),
-        "config": run.cfg.to_dict(),
-        "agent": run.agent.state_dict(),
-        "buffer": run.buffer.state_dict(),
+        "identity": identity_of(cfg),
+        "config": cfg.to_dict(),
+        "agent": agent.state_dict(),
+        "buffer": buffer.state_dict(),
         "rng": {"torch": torch.get_rng_state()},
-        "counters": run.counters.as_dict(),
-        "git_commits": list(run.commits),
-        "best_policy": run.best.state_dict(),
+        "counters": state.counters.as_dict(),
+        "git_commits": list(state.commits),
+        "best_policy": state.best.state_dict(),
     }
 
 
-def restore_run(run: Any, payload: dict[str, Any]) -> None:
-    """Put a run back where `payload` (run_payload's) left it; rows its logs hold beyond it belong to
-    episodes that are run again, so they are dropped."""
+def restore_learning(payload: dict[str, Any], agent: Any, buffer: Any) -> None:
+    """Put torch's RNG, the agent and the replay buffer back where `payload` (run_payload's) left
+    them; the rest of the run comes back as a new state (training.run.state.state_from_payload)."""
     torch.set_rng_state(payload["rng"]["torch"])  # first: an older TorchRL agent's checkpoint takes its draws from it
-    run.agent.load_state_dict(payload["agent"])
-    run.buffer.load_state_dict(payload["buffer"])
-    run.counters = type(run.counters)(**payload["counters"])
-    if payload.get("best_policy") is not None:  # checkpoints from before it was kept have none
-        run.best.load_state_dict(payload["best_policy"])
-    # checkpoints from before the list was kept: the sessions before this one are unknown
-    run.commits = list(payload.get("git_commits", ["unknown (before git_commits were kept)"]))
-    run.train_log.truncate_to(run.counters.train_rows)
-    run.eval_log.truncate_to(run.counters.eval_rows)
-    kept = [r for r in read_csv(run.paths.train_csv) if r["fault"] != "1"]
-    for row in kept[-run.recent.maxlen:]:
-        run.recent.append((float(row["return"]), row["success"] == "1"))
+    agent.load_state_dict(payload["agent"])
+    buffer.load_state_dict(payload["buffer"])

@@ -33,6 +33,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,7 +46,7 @@ from training.io import DiskFullError
 from training.run.env_worker import EnvProcess
 from training.run.episodes import EpisodeResult
 from training.run.loop import EXIT_RIG_UNAVAILABLE, Trainer
-from training.run.run_lock import LOCK_NAME
+from training.run.state import count_step, count_stacked_updates, count_step_beside_updates
 from training.run.vector_env import LaneEnvs
 from training.timing import Timers
 from twin.backend import RigUnavailableError, load_backend_class
@@ -56,7 +57,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class _Lane:
-    """The per-tick state of one seed's training episode."""
+    """One seed's training episode in flight, between the loop's ticks."""
 
     tr: Trainer
     k: int  # its env's index in the lanes' vector env
@@ -70,8 +71,12 @@ class _Lane:
     fault: bool = False
 
     @property
+    def steps(self) -> int:
+        return self.tr.counters.total_steps
+
+    @property
     def done(self) -> bool:
-        return self.tr.counters.total_steps >= self.tr.cfg.total_steps and self.res is None
+        return self.steps >= self.tr.cfg.total_steps and self.res is None
 
 
 # --- the loop ----------------------------------------------------------------------------------------------
@@ -90,11 +95,8 @@ def train_lanes(trainers: list[Trainer], progress: bool = True, learner: Learner
     trainer's agent its seed `seeds[i]` (default i); without it, or where a trainer's agent is not
     its seed's agent (a wrapped one), the agents are driven seed by seed (learner.SeedLoop).
     Returns 0, or EXIT_RIG_UNAVAILABLE from a lane whose rig gave up (a single-seed run on the
-    real rig).
-
-    Each tick, every lane with the fewest steps: act -> step (the updates whose rows were drawn
-    ahead run beside the step, where that computes the same: `_rows_ahead`) -> store -> the other
-    updates -> log (the episode's row, its evaluation and checkpoint when due)."""
+    real rig). Lanes resumed at different steps catch up first (`catch_up`), then `run_loop`
+    steps them all together."""
     learner, index = learner_of([tr.agent for tr in trainers], learner,
                                 list(range(len(trainers))) if seeds is None else seeds)
     lanes = [_Lane(tr, k, index[k]) for k, tr in enumerate(trainers)]
@@ -103,35 +105,10 @@ def train_lanes(trainers: list[Trainer], progress: bool = True, learner: Learner
         tr.begin_session()
     bar = _progress(trainers, progress)
     t_start = time.perf_counter()
+    shown = (lambda: _show(bar, trainers, t_start)) if bar is not None else None
     try:
-        while active := _level([lane for lane in lanes if not lane.done]):
-            clock = Timers([lane.tr.timer for lane in active])
-            for lane in active:
-                if lane.res is None:
-                    _start_episode(lane)
-            with clock.section("acting"):
-                learners = _act(active, learner)
-            with clock.section("sampling"):
-                beside = _rows_ahead(learners) if envs.background and learners else None
-            envs.step_async([(lane.k, lane.td) for lane in active])
-            if beside is not None:
-                with clock.section("updates"):
-                    _update(learner, learners, beside)
-            for lane, td in zip(active, envs.step_wait()):
-                lane.td = td
-            _account_step(clock, envs, beside is not None)
-            for lane in active:
-                _store(lane)
-            if learners and beside is None:
-                _update_after(learner, learners, clock)
-            _note_best(active)
-            for lane in learners:
-                lane.tr.monitor.updates(lane.tr)
-            for lane in active:
-                if _episode_over(lane):
-                    _end_episode(lane)
-            if bar is not None:
-                _show(bar, trainers, t_start)
+        catch_up(lanes, learner, envs, shown)
+        run_loop(lanes, learner, envs, shown)
     except RigUnavailableError as exc:
         if bar is not None:
             bar.bar.close()
@@ -152,25 +129,75 @@ def train_lanes(trainers: list[Trainer], progress: bool = True, learner: Learner
     return max(tr.finish(train_wall) for tr in trainers)
 
 
-def _level(lanes: list[_Lane]) -> list[_Lane]:
-    """The lanes that step this tick: those with the fewest steps. Lanes started together stay
-    level (one step each per tick). Lanes resumed from checkpoints made at different steps do not:
-    the ones ahead wait until the others have caught up, and from then on the learner updates them
-    together (training.algorithms.fused.FusedSeeds: as one stack). A lane's run does not depend on
-    when it steps."""
-    if not lanes:
-        return lanes
-    fewest = min(lane.tr.counters.total_steps for lane in lanes)
-    return [lane for lane in lanes if lane.tr.counters.total_steps == fewest]
+def catch_up(lanes: list[_Lane], learner: Learner, envs: LaneEnvs, on_tick: Callable[[], None] | None = None) -> None:
+    """Lanes resumed from checkpoints made at different steps, level: the lanes with the fewest
+    steps run alone (`run_loop`) until they reach the next lanes' steps, then with those, until all
+    unfinished lanes have the same steps. Lanes started together are level already (nothing runs).
+    A lane's run does not depend on when it steps; from here on the learner updates the lanes together
+    (training.algorithms.fused.FusedSeeds: as one stack)."""
+    while len(counts := sorted({lane.steps for lane in lanes if not lane.done})) > 1:
+        run_loop([lane for lane in lanes if not lane.done and lane.steps == counts[0]], learner, envs, on_tick,
+                 until_steps=counts[1])
 
 
-def _start_episode(lane: _Lane) -> None:
-    tr = lane.tr
-    t0 = tr.timer.now()
-    lane.td, lane.recorder = tr.begin_training_episode()
-    tr.timer.add("env", tr.timer.now() - t0)
-    lane.res = EpisodeResult()
-    tr.buffer.begin_episode()
+def run_loop(lanes: list[_Lane], learner: Learner, envs: LaneEnvs, on_tick: Callable[[], None] | None = None,
+             until_steps: int | None = None) -> None:
+    """The training loop over level lanes, in the TD3 reference's order, every tick one env step of
+    each lane that is still training (or, with `until_steps`, below that many steps):
+
+        act -> step the envs -> store the transitions -> G gradient updates each -> log
+
+    The updates run beside the step (the one `if` below) where that computes the same: the envs step
+    in a worker process and none of the rows the updates read is one that this step writes (the
+    rows are drawn before the step, `_rows_ahead`); else they follow it, on the same rows. A lane whose
+    episode ends logs it, with its evaluation and checkpoint when due (training.run.loop.Trainer)."""
+    while active := [lane for lane in lanes if not lane.done and (until_steps is None or lane.steps < until_steps)]:
+        clock = Timers([lane.tr.timer for lane in active])
+        for lane in active:  # a lane whose episode ended last tick starts its next one
+            if lane.res is None:
+                t0 = lane.tr.timer.now()
+                lane.td, lane.recorder = lane.tr.begin_training_episode()
+                lane.tr.timer.add("env", lane.tr.timer.now() - t0)
+                lane.res = EpisodeResult()
+                lane.tr.buffer.begin_episode()
+        # act: random actions in the exploration steps, the policy's with exploration noise after them
+        with clock.section("acting"):
+            learning = _act(active, learner)
+        # step the envs, the updates beside the step where their rows allow it
+        with clock.section("sampling"):
+            rows = _rows_ahead(learning) if envs.background and learning else None
+        envs.step_async([(lane.k, lane.td) for lane in active])
+        if rows is not None:
+            with clock.section("updates"):
+                _update(learner, learning, rows)
+        for lane, td in zip(active, envs.step_wait()):
+            lane.td = td
+        if rows is None:  # the step's seconds: all "env"; beside the updates, its worker's, and the wait
+            clock.add("env", envs.wait_s)
+        else:
+            clock.add("env", envs.step_s)
+            clock.add("env_beside_updates", envs.step_s)
+            clock.add("env_wait", envs.wait_s)
+        # store the transitions
+        for lane in active:
+            _store(lane)
+        # the updates that follow the step (a faulted step is no transition and is followed by none)
+        if learning and rows is None:
+            _update_after(learner, learning, clock)
+        # log: the best policy, the monitor, and the episodes that ended
+        _note_best(active)
+        for lane in learning:
+            lane.tr.monitor.updates(lane.tr)
+        for lane in active:
+            nxt = lane.td["next"]
+            if not (lane.fault or bool(nxt["done"]) or lane.steps >= lane.tr.cfg.total_steps):
+                lane.td = nxt
+                continue
+            lane.tr.buffer.end_episode()
+            lane.tr.end_training_episode(lane.res, lane.recorder)
+            lane.res, lane.recorder = None, None
+        if on_tick is not None:
+            on_tick()
 
 
 def _act(active: list[_Lane], learner: Learner) -> list[_Lane]:
@@ -180,13 +207,13 @@ def _act(active: list[_Lane], learner: Learner) -> list[_Lane]:
     learning, exploring = [], []
     for lane in active:
         lane.idx, lane.fault, lane.beside = None, False, False
-        (learning if lane.tr.counters.total_steps >= lane.tr.cfg.exploration_steps else exploring).append(lane)
+        (learning if lane.steps >= lane.tr.cfg.exploration_steps else exploring).append(lane)
     if exploring:
         for lane, a in zip(exploring, learner.random_actions([lane.seed for lane in exploring])):
             lane.action = a
-    by_std: dict[float | None, list[_Lane]] = {}  # lanes level in steps share it; resumed ones may not
+    by_std: dict[float | None, list[_Lane]] = {}  # lanes level in steps share it
     for lane in learning:
-        by_std.setdefault(lane.tr.cfg.exploration_noise_at(lane.tr.counters.total_steps), []).append(lane)
+        by_std.setdefault(lane.tr.cfg.exploration_noise_at(lane.steps), []).append(lane)
     for std, lanes in by_std.items():
         obs = torch.stack([lane.td["observation"] for lane in lanes])
         for lane, a in zip(lanes, learner.act(obs, explore=True, std=std, seeds=[lane.seed for lane in lanes])):
@@ -207,7 +234,7 @@ def _rows_ahead(learners: list[_Lane]) -> list[torch.Tensor] | None:
         return None
     for lane in learners:
         lane.beside = True
-        lane.tr.steps_beside_updates += 1
+        count_step_beside_updates(lane.tr.state)
     return [lane.tr.buffer.gather(lane.idx, lane.tr.cfg.updates_per_step) for lane in learners]
 
 
@@ -216,18 +243,7 @@ def _update(learner: Learner, lanes: list[_Lane], rows: list[torch.Tensor]) -> N
     learner.update(torch.stack(rows), [lane.seed for lane in lanes])
     for lane, r in zip(lanes, rows):
         if learner.in_stack(lane.seed):
-            lane.tr.updates_stacked += r.shape[0]
-
-
-def _account_step(clock: Timers, envs: LaneEnvs, beside: bool) -> None:
-    """The step's seconds: all of it "env" when nothing ran beside it; else its seconds in the
-    worker, of which "env_wait" the time waited for it after the updates."""
-    if not beside:
-        clock.add("env", envs.wait_s)
-        return
-    clock.add("env", envs.step_s)
-    clock.add("env_beside_updates", envs.step_s)
-    clock.add("env_wait", envs.wait_s)
+            count_stacked_updates(lane.tr.state, r.shape[0])
 
 
 def _update_after(learner: Learner, lanes: list[_Lane], clock: Timers) -> None:
@@ -283,41 +299,9 @@ def _store(lane: _Lane) -> None:
                     tr.counters.episodes + 1, res.length)
         return
     res.add_step(nxt)
-    tr.counters.total_steps += 1
+    count_step(tr.state)
     tr.buffer.add(lane.td["observation"], lane.action, float(nxt["reward"]), nxt["observation"],
                   bool(nxt["terminated"]))
-
-
-def _episode_over(lane: _Lane) -> bool:
-    nxt = lane.td["next"]
-    over = lane.fault or bool(nxt["done"]) or lane.tr.counters.total_steps >= lane.tr.cfg.total_steps
-    if not over:
-        lane.td = nxt
-    return over
-
-
-def _end_episode(lane: _Lane) -> None:
-    """Log the lane's episode; its evaluation and checkpoint when due."""
-    tr, res, c, cfg = lane.tr, lane.res, lane.tr.counters, lane.tr.cfg
-    tr.buffer.end_episode()
-    monitored = tr.end_training_episode(lane.recorder, res.fault)
-    lane.res, lane.recorder = None, None
-    c.episodes += 1
-    c.wall_s = tr.session_wall_s()
-    c.fault_episodes += int(res.fault)
-    tr.train_log.append((c.episodes, c.total_steps, f"{res.ret:.6g}", int(res.success), res.length,
-                         f"{c.wall_s:.3f}", int(res.fault), *monitored))
-    c.train_rows += 1
-    if not res.fault:
-        tr.recent.append((res.ret, res.success))
-    tr.monitor.episode(tr, res)
-    eval_due = c.episodes % cfg.eval_every_episodes == 0
-    ckpt_due = c.episodes % cfg.checkpoint_every_episodes == 0 or c.total_steps >= cfg.total_steps
-    if eval_due:
-        tr.evaluate_now()
-    if ckpt_due:
-        c.training_done = c.total_steps >= cfg.total_steps
-        tr.save_checkpoint()
 
 
 def _progress(trainers: list[Trainer], enabled: bool) -> _Progress | None:
@@ -368,7 +352,7 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
                 tr.open(lane_env=worker.lane(k) if worker is not None else None, group_seeds=seeds)
             except RigUnavailableError as exc:
                 tr.close()
-                _remove_unstarted_run(tr, made_folder=not existed)
+                tr.folder.remove_unstarted(made_folder=not existed)
                 print(f"gripper-twin train: cannot start on the {tr.cfg.backend} backend: {exc}", file=sys.stderr)
                 return EXIT_RIG_UNAVAILABLE
         # the one learner of the run's seeds, built once; each seed's run restores its checkpoint into it
@@ -382,24 +366,6 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
             tr.close()
         if worker is not None:
             worker.close()
-
-
-def _remove_unstarted_run(tr: Trainer, made_folder: bool) -> None:
-    """After a start that failed on the rig (the port would not open, the rig did not answer): a
-    folder that holds no run (no config.json, train.csv or checkpoint: the env comes before them)
-    loses what the failed start left, its .lock and the faults.csv of the rig's first contact (a
-    later run there, in sim, would keep that as its own), and goes if this start made it. A run
-    that was there (a resume) keeps everything, its faults.csv included."""
-    root = tr.paths.root
-    if tr.paths.config.exists() or tr.paths.train_csv.exists() or any(root.glob("checkpoint*.pt")):
-        return
-    for path in (tr.paths.faults, root / LOCK_NAME):
-        path.unlink(missing_ok=True)
-    if made_folder:
-        try:
-            root.rmdir()  # only if empty: nothing else is removed
-        except OSError:
-            pass
 
 
 def _check_group(trainers: list[Trainer]) -> None:
@@ -421,4 +387,4 @@ def _check_group(trainers: list[Trainer]) -> None:
         raise ValueError("each seed of --seeds needs its own run folder")
 
 
-__all__ = ["run_seeds", "train_lanes"]
+__all__ = ["run_seeds", "train_lanes", "catch_up", "run_loop"]

@@ -20,7 +20,6 @@ them are in the checkpoint.
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 import time
@@ -34,26 +33,23 @@ import torch
 
 from training.algorithms.agents import Agent, make_agent
 from training.algorithms.replay import ReplayBuffer
-from training.config import TrainConfig, check_resumes
-from training.io import (
-    EVAL_COLUMNS,
-    TRAIN_COLUMNS,
-    CsvLog,
-    atomic_write_text,
-    prepare_output_dir,
-    read_csv,
-)
+from training.config import TrainConfig
+from training.io import EVAL_COLUMNS, TRAIN_COLUMNS, CsvLog, read_csv
 from training.run import checkpoint as ckpt
-from training.run.checkpoint import identity_of, restore_run, run_payload
 from training.run.best import BestPolicy
+from training.run.checkpoint import identity_of, restore_learning, run_payload
 from training.run.curves import plot_run
 from training.monitor.hook import NullMonitor
 from training.run.env_worker import EnvProcess
 from training.run.episodes import (  # noqa: F401 - EpisodeResult, episode_seed: the loop's names for them
     KIND_EVAL, KIND_TEST, KIND_TRAIN, EpisodeResult, PollLogs, episode_seed, run_episode, run_test, start_episode,
 )
-from training.run.run_lock import RunLock
-from training.run.summary import git_commit, run_summary
+from training.run.folder import RESULT_FILES, RunExistsError, RunFolder  # noqa: F401 - callers import them here
+from training.run.state import (
+    Counters, RunState, count_episode, count_evaluation, count_row, mark_training_done, note_commit, roll_back_steps,
+    set_wall_s, state_from_payload,
+)
+from training.run.summary import Session, git_commit, run_summary
 from training.run.env_factory import default_env_factory
 from training.run.paper_test import PAPER_TEST_POLICY, PaperActingPolicy, policy_swapped, run_paper_test
 from training.run.policy_file import read_policy_file, write_policy_file
@@ -67,188 +63,96 @@ log = logging.getLogger(__name__)
 
 
 EXIT_RIG_UNAVAILABLE = 3
-# The files of a finished run's result: what an extension sets aside and a fresh start would replace
-RESULT_FILES = ("summary.json", "final_test.csv", "final_test_steps.csv", "paper_test.csv", "paper_test_steps.csv",
-                "policy.pt")
-
-
-class RunExistsError(ValueError):
-    """The run folder already holds a run and --resume was not given."""
 
 
 @dataclass
-class Counters:
-    total_steps: int = 0
-    episodes: int = 0
-    evals: int = 0
-    train_rows: int = 0
-    eval_rows: int = 0
-    wall_s: float = 0.0
-    fault_episodes: int = 0
-    training_done: bool = False
+class RunHooks:
+    """Seams for tests and benchmarks, handed in (no subclass of Trainer, no patched module):
+    `wrap_agent`: the agent the loop drives, built around the learner's seed and given the trainer
+    (a timer, a kill: training.algorithms.agents.AgentWrapper);
+    `started`: called with the trainer once it is set up, before its first step (to fill its
+    buffer, to reset its timers); `training_ended`: when the training loop ends, before the final
+    test; `commit`: this session's code (default: git's HEAD of the checkout);
+    `env_worker`: the env worker process the run's env steps in beside the updates (default
+    training.run.env_worker.EnvProcess)."""
 
-    def as_dict(self) -> dict[str, Any]:
-        return dict(self.__dict__)
-
-
-@dataclass
-class RunPaths:
-    root: Path
-
-    @property
-    def config(self) -> Path:
-        return self.root / "config.json"
-
-    @property
-    def train_csv(self) -> Path:
-        return self.root / "train.csv"
-
-    @property
-    def eval_csv(self) -> Path:
-        return self.root / "eval.csv"
-
-    @property
-    def test_csv(self) -> Path:
-        return self.root / "final_test.csv"
-
-    @property
-    def paper_test_csv(self) -> Path:
-        return self.root / "paper_test.csv"
-
-    @property
-    def summary(self) -> Path:
-        return self.root / "summary.json"
-
-    @property
-    def curves(self) -> Path:
-        return self.root / "learning_curves.png"
-
-    @property
-    def faults(self) -> Path:
-        return self.root / "faults.csv"
+    wrap_agent: Callable[[Agent, Trainer], Agent] | None = None
+    started: Callable[[Trainer], None] | None = None
+    training_ended: Callable[[Trainer], None] | None = None
+    commit: str | None = None
+    env_worker: Callable[[TrainConfig], Any] | None = None
 
 
 class Trainer:
-    """Runs (or resumes) one training run in `run_dir`."""
+    """Runs (or resumes) one training run in `run_dir`: its folder (training.run.folder.RunFolder),
+    its state (training.run.state.RunState), its env, its seed of the learner, buffer and logs."""
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, resume: bool = False, progress: bool = True,
                  env_factory: Callable[[TrainConfig, Path | None], Any] | None = None, start_over: bool = False,
-                 monitor: Any = None) -> None:
+                 monitor: Any = None, hooks: RunHooks | None = None) -> None:
         """`env_factory`: builds the env in this process instead of the default (the run's own env,
         in a worker process in sim); a seed of a lockstep group gets its env in `start`.
         `start_over`: the run starts from the beginning, replacing whatever the folder holds (logs,
         result, checkpoints); without it a folder with a run's logs and no checkpoint is refused.
         `monitor`: what watches the run live (training.monitor.hook.RunMonitor: --logger, --notify);
-        None watches nothing."""
+        None watches nothing. `hooks`: RunHooks."""
         self.cfg = cfg.resolved()
-        self.paths = RunPaths(Path(run_dir))
+        self.folder = RunFolder(Path(run_dir))
         self.resume = resume
         self.start_over = start_over
         self.progress = progress
         self.env_factory = env_factory or default_env_factory
+        self.hooks = hooks or RunHooks()
         self.timer = Timer()
-        self.counters = Counters()
-        self.recent: deque[tuple[float, bool]] = deque(maxlen=self.cfg.rolling_window_episodes)
+        self.state = RunState(self.cfg.rolling_window_episodes)
         self.env: Any = None
         self._env_closed = False
         self.final: dict[str, Any] | None = None
         self.paper: dict[str, Any] | None = None  # the paper's final test (paper_test)
         self._episode_steps_in_flight: int | None = None  # total steps when the training episode began
-        self.overlap = False  # env steps beside the updates (set in _build, see _make_env)
+        self.overlap = False  # env steps beside the updates (set in _open_env, see _make_env)
         self.update_threads = self.cfg.num_threads
         self.commit = "unknown"
-        self.commits: list[str] = []  # the commit of every session that trained this run, in order
-        self.steps_beside_updates = 0  # this session's env steps that ran beside their updates
-        self.updates_stacked = 0  # this session's gradient updates run in a stack of seeds (training.algorithms.fused.stack_seeds)
-        self.polls = PollLogs(self.paths.root / "polls", self.cfg.backend, self.cfg.params) if self.cfg.log_polls else None
+        self.polls = PollLogs(self.folder.polls, self.cfg.backend, self.cfg.params) if self.cfg.log_polls else None
         self.twin_monitor = TwinMonitor(self.cfg.params) if self.cfg.twin_monitor else None  # --twin-monitor
         self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (start)
         self.group_seeds: list[int] = [self.cfg.seed]  # the seeds trained together with this one (start)
         self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin (begin_session)
-        self.best = BestPolicy()  # the paper's code's `best_` model (training.run.best)
-        self._lock: RunLock | None = None  # held from open() to close(): one writer per run folder
         self._payload: dict[str, Any] | None = None  # the checkpoint read in open(), restored in start()
         self.agent: Agent | None = None  # this run's seed of the learner (start)
         self.monitor = monitor if monitor is not None else NullMonitor()
 
+    # --- the run's record, read ---------------------------------------------------------------
+    @property
+    def paths(self) -> RunFolder:
+        """The run's folder (its files)."""
+        return self.folder
+
+    @property
+    def counters(self) -> Counters:
+        return self.state.counters
+
+    @property
+    def recent(self) -> deque[tuple[float, bool]]:
+        return self.state.recent
+
+    @property
+    def best(self) -> BestPolicy:
+        return self.state.best
+
+    @property
+    def commits(self) -> list[str]:
+        return self.state.commits
+
+    @property
+    def steps_beside_updates(self) -> int:
+        return self.state.steps_beside_updates
+
+    @property
+    def updates_stacked(self) -> int:
+        return self.state.updates_stacked
+
     # --- set-up -------------------------------------------------------------------------------
-    def _prepare_dir(self) -> dict[str, Any] | None:
-        """Lock the folder (one writer per run: training.run.run_lock), then check it and read the
-        checkpoint to resume from; the lock is let go again if the checks refuse the run."""
-        root = prepare_output_dir(self.paths.root)  # a clear error for a file in the way or no write access
-        self._lock = RunLock(root).acquire("resume" if self.resume else "train")
-        try:
-            payload = self._check_dir(root)
-            if payload is None:  # a run from its beginning: a fault log left by an earlier start is not its own
-                self.paths.faults.unlink(missing_ok=True)
-            return payload
-        except BaseException:
-            self._lock.release()
-            raise
-
-    def _check_dir(self, root: Path) -> dict[str, Any] | None:
-        has_run = self.paths.config.exists() or self.paths.train_csv.exists() or (root / ckpt.CHECKPOINT_NAME).exists()
-        if has_run and not self.resume and not self.start_over:
-            raise RunExistsError(
-                f"{root} already holds a run; add --resume to continue it, or choose another --run-dir"
-            )
-        if self.start_over:  # from the beginning, whatever the folder holds: nothing of it is resumed
-            logged = self._logged_results(root)
-            if logged:
-                log.warning("--start-over: replacing the run in %s (%s)", root, ", ".join(logged))
-            for path in root.glob("checkpoint*.pt"):
-                path.unlink()
-            (root / f".{ckpt.CHECKPOINT_NAME}.staged").unlink(missing_ok=True)
-            return None
-        if self.resume and self.paths.config.exists():
-            check_resumes(TrainConfig.read(self.paths.config), self.cfg, root)
-        if not self.resume:
-            return None
-        try:
-            payload, path = ckpt.load(root, identity_of(self.cfg))
-        except FileNotFoundError:
-            logged = self._logged_results(root)
-            if logged:
-                raise RunExistsError(
-                    f"{root} holds a run's logs ({', '.join(logged)}) but no checkpoint to resume it from: "
-                    "--resume cannot continue it, and starting it again would replace them. Keep them and choose "
-                    "another --run-dir, or add --start-over to replace them (they are lost)") from None
-            log.info("no run in %s yet: starting it", root)
-            return None
-        done = int(payload["counters"]["total_steps"])
-        log.info("resuming from %s (episode %d, %d steps)", path, payload["counters"]["episodes"], done)
-        if done > self.cfg.total_steps:
-            raise ValueError(
-                f"--steps {self.cfg.total_steps} is below the {done} steps the run in {root} has done "
-                f"already: give --steps {done} or more to extend it, or leave --steps out to finish it"
-            )
-        return payload
-
-    def _logged_results(self, root: Path) -> list[str]:
-        """What a run folder holds that starting the run again would replace, in words."""
-        found = []
-        for path in (self.paths.train_csv, self.paths.eval_csv):
-            if path.exists() and (rows := len(read_csv(path))):
-                found.append(f"{rows} {path.name} rows")
-        found += [name for name in RESULT_FILES if (root / name).exists()]
-        return found
-
-    def _set_aside_result(self) -> None:
-        """A finished run extended (more --steps): its result belongs to the shorter run, so it is moved
-        into `result-at-<steps>/` before training goes on; until the run finishes again it has none
-        (reports, rescoring and compare read summary.json as a finished run's)."""
-        aside = self.paths.root / f"result-at-{self.counters.total_steps}"
-        moved = []
-        for name in RESULT_FILES:
-            src = self.paths.root / name
-            if src.exists():
-                aside.mkdir(exist_ok=True)
-                src.replace(aside / name)
-                moved.append(name)
-        if moved:
-            log.info("extending a finished run: its result at %d steps moved to %s/ (%s)",
-                     self.counters.total_steps, aside, ", ".join(moved))
-
     def _open_env(self) -> None:
         """The run's env, the torch threads for its updates, and the dimensions its learner needs."""
         cfg = self.cfg
@@ -265,18 +169,21 @@ class Trainer:
         cfg = self.cfg
         obs_dim, act_dim = self.obs_dim, self.act_dim
         self.buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed + 1))
-        cfg.write(self.paths.config)
-        self.train_log = CsvLog(self.paths.train_csv, TRAIN_COLUMNS + (TWIN_MONITOR_COLUMNS if self.twin_monitor else ()))
-        self.eval_log = CsvLog(self.paths.eval_csv, EVAL_COLUMNS)
+        cfg.write(self.folder.config)
+        self.train_log = CsvLog(self.folder.train_csv, TRAIN_COLUMNS + (TWIN_MONITOR_COLUMNS if self.twin_monitor else ()))
+        self.eval_log = CsvLog(self.folder.eval_csv, EVAL_COLUMNS)
         if payload is not None:
-            restore_run(self, payload)
+            # rows the logs hold beyond the checkpoint belong to episodes that are run again: dropped
+            restore_learning(payload, self.agent, self.buffer)
+            self.train_log.truncate_to(int(payload["counters"]["train_rows"]))
+            self.eval_log.truncate_to(int(payload["counters"]["eval_rows"]))
+            self.state = state_from_payload(payload, cfg.rolling_window_episodes, self.folder.train_csv)
             if self.twin_monitor is not None:
-                self.twin_monitor.restore(read_csv(self.paths.train_csv))
-        else:  # a run from its beginning: no rows and no result yet (_check_dir allowed replacing them)
+                self.twin_monitor.restore(read_csv(self.folder.train_csv))
+        else:  # a run from its beginning: no rows and no result yet (RunFolder.open allowed replacing them)
             self.train_log.truncate_to(0)
             self.eval_log.truncate_to(0)
-            for name in RESULT_FILES:
-                (self.paths.root / name).unlink(missing_ok=True)
+            self.folder.clear_result()
 
     def _make_env(self) -> tuple[Any, bool]:
         """The env, and whether its steps run beside the updates (training.run.env_worker): asked for
@@ -291,10 +198,10 @@ class Trainer:
                      "--log-polls" if cfg.log_polls else "--twin-monitor")
         elif cfg.overlap_env and self.env_factory is default_env_factory and available_cores() >= 2:
             if not steps_may_fault(load_backend_class(cfg.backend), cfg):
-                return EnvProcess(cfg), True
+                return (self.hooks.env_worker or EnvProcess)(cfg), True
             log.info("env steps and updates run one after the other: the %s backend's steps can fault%s",
                      cfg.backend, " (the valve is read from the camera)" if cfg.valve_sensor == "camera" else "")
-        return self.env_factory(cfg, self.paths.faults), False
+        return self.env_factory(cfg, self.folder.faults), False
 
     def _update_threads(self) -> int:
         """Torch threads for the updates: num_threads, less the core the env worker steps on."""
@@ -303,8 +210,9 @@ class Trainer:
         return max(1, min(self.cfg.num_threads, available_cores() - 1))
 
     def save_checkpoint(self) -> None:
+        """The run's checkpoint (training.run.checkpoint.run_payload) into its folder."""
         t0 = time.perf_counter()
-        ckpt.save(self.paths.root, run_payload(self))
+        self.folder.save_checkpoint(run_payload(self.cfg, self.agent, self.buffer, self.state))
         self.timer.add("checkpoint", time.perf_counter() - t0)
         self.monitor.checkpoint(self)
 
@@ -324,15 +232,27 @@ class Trainer:
         return start_episode(self.env, episode_seed(self.cfg.seed, KIND_TRAIN, self.counters.episodes), self.polls,
                              self.twin_monitor.recorder if self.twin_monitor is not None else None)
 
-    def end_training_episode(self, recorder: Any, faulted: bool = False) -> tuple[str, ...]:
-        """The episode's poll log saved (--log-polls) and its twin prediction made (--twin-monitor):
-        the extra train.csv columns of the latter (none without it)."""
+    def end_training_episode(self, res: EpisodeResult, recorder: Any) -> None:
+        """The training episode `res` has ended: its poll log saved (--log-polls) and its twin
+        prediction made (--twin-monitor, extra train.csv columns), its train.csv row, then its
+        evaluation and the checkpoint when they are due."""
+        cfg, c = self.cfg, self.counters
         self._episode_steps_in_flight = None
         if recorder is not None and self.polls is not None:
-            self.polls.save(self.env, recorder, KIND_TRAIN, self.counters.episodes)
-        if self.twin_monitor is None:
-            return ()
-        return self.twin_monitor.end_episode(self.env, recorder, faulted)
+            self.polls.save(self.env, recorder, KIND_TRAIN, c.episodes)
+        monitored = self.twin_monitor.end_episode(self.env, recorder, res.fault) if self.twin_monitor is not None else ()
+        count_episode(self.state, res, self.session_wall_s())
+        self.train_log.append((c.episodes, c.total_steps, f"{res.ret:.6g}", int(res.success), res.length,
+                               f"{c.wall_s:.3f}", int(res.fault), *monitored))
+        count_row(self.state, "train")
+        self.monitor.episode(self, res)
+        eval_due = c.episodes % cfg.eval_every_episodes == 0
+        ckpt_due = c.episodes % cfg.checkpoint_every_episodes == 0 or c.total_steps >= cfg.total_steps
+        if eval_due:
+            self.evaluate_now()
+        if ckpt_due:
+            mark_training_done(self.state, cfg.total_steps)
+            self.save_checkpoint()
 
     def run_episode(self, kind: int, index: int, explore: bool = False) -> EpisodeResult:
         """One episode of this run without learning (training.run.episodes.run_episode)."""
@@ -344,11 +264,11 @@ class Trainer:
         t0 = time.perf_counter()
         for _ in range(self.cfg.eval_episodes):
             res = self.run_episode(KIND_EVAL, self.counters.evals)
-            self.counters.evals += 1
+            count_evaluation(self.state)
             mean_r = res.ret / res.length if res.length else float("nan")
             self.eval_log.append((self.counters.episodes, self.counters.total_steps, f"{mean_r:.6g}",
                                   f"{res.ret:.6g}", int(res.success), res.length, int(res.fault)))
-            self.counters.eval_rows += 1
+            count_row(self.state, "eval")
             self.monitor.evaluation(self, res)
         self.timer.add("evaluation", time.perf_counter() - t0)
 
@@ -381,8 +301,9 @@ class Trainer:
         worker (`lane_env`) and the group's seeds (`group_seeds`, for summary.json)."""
         self.lane_env = lane_env
         self.group_seeds = list(group_seeds) if group_seeds else [self.cfg.seed]
-        self._payload = self._prepare_dir()
-        self.commit = git_commit(Path(__file__).resolve().parent.parent)  # the code that runs, not the code at the end
+        self._payload = self.folder.open(self.cfg, self.resume, self.start_over)
+        # the code that runs, not the code at the end
+        self.commit = self.hooks.commit or git_commit(Path(__file__).resolve().parent.parent)
         self._open_env()
 
     def start(self, agent: Agent) -> bool:
@@ -391,20 +312,25 @@ class Trainer:
         self.agent = agent
         payload, self._payload = self._payload, None
         self._build(payload)
-        if not self.commits or self.commits[-1] != self.commit:
-            self.commits.append(self.commit)
+        if self.hooks.wrap_agent is not None:  # around the seed, its checkpoint restored
+            self.agent = self.hooks.wrap_agent(self.agent, self)
+        note_commit(self.state, self.commit)
         cfg, c = self.cfg, self.counters
         if c.training_done and c.total_steps >= cfg.total_steps and self.paths.summary.exists():
             log.info("%s has finished already (%d steps); nothing to do", self.paths.root, c.total_steps)
             self.close()
             return False
         if c.training_done and c.total_steps < cfg.total_steps:
-            self._set_aside_result()
+            self.folder.set_aside_result(c.total_steps)
         self.monitor.open(self, resumed=payload is not None)
+        if self.hooks.started is not None:
+            self.hooks.started(self)
         return True
 
     def finish(self, train_wall_s: float) -> int:
         """After training: the final test, summary.json and the learning-curve plot; closes the run."""
+        if self.hooks.training_ended is not None:
+            self.hooks.training_ended(self)
         steps0, updates0, wall0 = self._session
         c = self.counters
         steps_done, updates_done = c.total_steps - steps0, self.agent.n_updates - updates0
@@ -415,7 +341,7 @@ class Trainer:
             self.monitor.test(self, "paper", self.paper)
         except RigUnavailableError as exc:
             return self.stop_for_rig(exc)
-        c.wall_s = time.perf_counter() - wall0
+        set_wall_s(self.state, time.perf_counter() - wall0)
         write_policy_file(self.paths.root, self.cfg, self.agent, self.best, c.total_steps, self.obs_dim, self.act_dim)
         # The env (the rig: homed, then relaxed) is closed before the record is written: a fault on
         # that last move is the run's too, and summary.json's rig_health counts it as faults.csv does.
@@ -430,7 +356,7 @@ class Trainer:
         """The rig cannot go on: drop the episode in flight, save, and stop with a clear message."""
         if self._episode_steps_in_flight is not None:
             self.buffer.rollback_episode()
-            self.counters.total_steps = self._episode_steps_in_flight
+            roll_back_steps(self.state, self._episode_steps_in_flight)
         self.save_checkpoint()
         self.monitor.stopped(self, "fault", f"the rig is unavailable ({exc})")
         self.close()
@@ -443,13 +369,15 @@ class Trainer:
         return EXIT_RIG_UNAVAILABLE
 
     def _write_summary(self, train_wall_s: float, steps: int, updates: int) -> None:
-        summary = run_summary(self, train_wall_s, steps, updates)
-        atomic_write_text(self.paths.summary, json.dumps(summary, indent=2) + "\n")
+        session = Session(train_wall_s, steps, updates, self.update_threads, self.overlap, self.group_seeds, self.commit)
+        self.folder.write_summary(run_summary(
+            self.cfg, self.state, session, agent=self.agent, buffer=self.buffer, obs_dim=self.obs_dim, env=self.env,
+            faults_csv=self.folder.faults, timers=self.timer.as_dict(), final=self.final, paper=self.paper,
+            twin_monitor=self.twin_monitor))
 
     def close(self) -> None:
         self.monitor.close()
-        if self._lock is not None:
-            self._lock.release()
+        self.folder.close()
         for name in ("train_log", "eval_log"):
             logger = getattr(self, name, None)
             if logger is not None:
@@ -474,7 +402,7 @@ def load_agent_from_run(run_dir: Path, newest_only: bool = False) -> tuple[Train
     committed results run), of its policy.pt: the last and best actors, all a test needs. The
     payload's "loaded_from" names the file."""
     run_dir = Path(run_dir)
-    paths = RunPaths(run_dir)
+    paths = RunFolder(run_dir)
     if not paths.config.exists():
         raise FileNotFoundError(f"{run_dir} is not a training run (no config.json)")
     cfg = TrainConfig.read(paths.config).resolved()
@@ -499,4 +427,4 @@ def payload_agent(cfg: TrainConfig, payload: dict[str, Any]) -> Agent:
     return agent
 
 
-__all__ = ["Trainer", "load_agent_from_run", "TRAIN_COLUMNS", "EVAL_COLUMNS"]
+__all__ = ["Trainer", "RunHooks", "load_agent_from_run", "TRAIN_COLUMNS", "EVAL_COLUMNS"]

@@ -7,18 +7,17 @@ import logging
 import os
 import platform
 import subprocess
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
 from training.io import read_csv
 from training.paper import paper_success
 from training.versions import lock_differences, package_versions
+from training.run.state import RunState
 from twin.task_def import get_task_def
-
-if TYPE_CHECKING:
-    from training.run.loop import Trainer
 
 log = logging.getLogger(__name__)
 
@@ -34,45 +33,63 @@ def git_commit(path: Path) -> str:
         return "unknown"
 
 
-def run_summary(tr: Trainer, train_wall_s: float, steps: int, updates: int) -> dict[str, Any]:
-    """summary.json of a run after its training and final test; `steps`, `updates`: this session's."""
-    cfg, c = tr.cfg, tr.counters
-    breakdown = {**tr.timer.as_dict(), **{f"update_{k}": v for k, v in tr.agent.timer.as_dict().items()}}
+@dataclass
+class Session:
+    """What summary.json says of the session that wrote it."""
+
+    train_wall_s: float  # the training loop's wall-clock seconds
+    env_steps: int  # this session's env steps and gradient updates
+    gradient_updates: int
+    update_threads: int  # torch threads of the updates
+    env_beside_updates: bool  # the env stepped beside the updates
+    seeds_in_lockstep: list[int]  # the seeds trained together with this one
+    commit: str  # this session's code
+
+
+def run_summary(cfg: Any, state: RunState, session: Session, *, agent: Any, buffer: Any, obs_dim: int, env: Any,
+                faults_csv: Path, timers: dict[str, float], final: dict[str, Any] | None,
+                paper: dict[str, Any] | None, twin_monitor: Any = None) -> dict[str, Any]:
+    """summary.json of a run after its training and final test (`final`, and `paper`: the paper's own
+    final test, training/run/paper_test.py); `timers`: the run's seconds by section this session."""
+    c, wall = state.counters, session.train_wall_s
+    steps, updates = session.env_steps, session.gradient_updates
+    breakdown = {**timers, **{f"update_{k}": v for k, v in agent.timer.as_dict().items()}}
     summary = {
         "algo": cfg.algo, "task": cfg.task, "backend": cfg.backend, "seed": cfg.seed, "impl": cfg.impl,
-        "final_success_rate": tr.final["success_rate"] if tr.final else None,
-        "final_test": tr.final,
-        "paper_test": tr.paper,  # the paper's own final test (training/run/paper_test.py)
+        "final_success_rate": final["success_rate"] if final else None,
+        "final_test": final,
+        "paper_test": paper,
         "paper_real_rig_success_rate": paper_success(cfg.algo, cfg.task),
         "total_steps": c.total_steps, "episodes": c.episodes, "evaluations": c.evals,
-        "fault_episodes": c.fault_episodes, "gradient_updates": tr.agent.n_updates,
+        "fault_episodes": c.fault_episodes, "gradient_updates": agent.n_updates,
         "wall_s": round(c.wall_s, 3),
         "this_session": {
-            "train_wall_s": round(train_wall_s, 3), "env_steps": steps, "gradient_updates": updates,
-            "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
-            "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
+            "train_wall_s": round(wall, 3), "env_steps": steps, "gradient_updates": updates,
+            "env_steps_per_s": round(steps / wall, 2) if wall > 0 else None,
+            "gradient_updates_per_s": round(updates / wall, 1) if wall > 0 else None,
             "time_breakdown_s": {k: round(v, 3) for k, v in sorted(breakdown.items())},
             "num_threads": cfg.num_threads,
-            "update_threads": tr.update_threads,
-            "env_beside_updates": tr.overlap,
-            "steps_beside_updates": tr.steps_beside_updates,
-            "updates_stacked": tr.updates_stacked,
-            "seeds_in_lockstep": tr.group_seeds,
+            "update_threads": session.update_threads,
+            "env_beside_updates": session.env_beside_updates,
+            "steps_beside_updates": state.steps_beside_updates,
+            "updates_stacked": state.updates_stacked,
+            "seeds_in_lockstep": session.seeds_in_lockstep,
         },
-        "env_steps_per_s": round(steps / train_wall_s, 2) if train_wall_s > 0 else None,
-        "gradient_updates_per_s": round(updates / train_wall_s, 1) if train_wall_s > 0 else None,
-        "best_policy": tr.best.summary(),
-        "critic": critic_check(tr.agent, tr.buffer, tr.obs_dim, cfg.task_def, cfg.gamma, cfg.reward_contact),
-        "rig_health": rig_health(tr),
+        "env_steps_per_s": round(steps / wall, 2) if wall > 0 else None,
+        "gradient_updates_per_s": round(updates / wall, 1) if wall > 0 else None,
+        "best_policy": state.best.summary(),
+        "critic": critic_check(agent, buffer, obs_dim, cfg.task_def, cfg.gamma, cfg.reward_contact),
+        "rig_health": rig_health(env, faults_csv),
         "versions": package_versions(),
         "versions_vs_lock": lock_differences(),  # the tested set (requirements.lock) and what differs
-        "git_commit": tr.commit,  # this session's code
-        "git_commits": list(tr.commits),  # every session's, in order: a resumed run may span several
+        "git_commit": session.commit,  # this session's code
+        "git_commits": list(state.commits),  # every session's, in order: a resumed run may span several
         "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
     }
-    if tr.twin_monitor is not None:  # --twin-monitor: how far the twin's predictions of the episodes were
-        summary["twin_monitor"] = tr.twin_monitor.summary()
+    if twin_monitor is not None:  # --twin-monitor: how far the twin's predictions of the episodes were
+        summary["twin_monitor"] = twin_monitor.summary()
     return summary
+
 
 def critic_check(agent: Any, buffer: Any, obs_dim: int, task_def: str, gamma: float,
                  reward_contact: float = 0.0) -> dict[str, Any] | None:
@@ -96,13 +113,13 @@ def critic_check(agent: Any, buffer: Any, obs_dim: int, task_def: str, gamma: fl
     return out
 
 
-def rig_health(tr: Trainer) -> dict[str, Any]:
+def rig_health(env: Any, faults_csv: Path) -> dict[str, Any]:
     """The backend's counts of retried packets, faults and recoveries this session ({} in sim), and
     under "whole_run" the faults.csv counts of every session of the run (a resumed run's earlier
     faults and give-ups included: the backend's own counts start again with each connect)."""
-    backend = getattr(tr.env, "backend", None)
+    backend = getattr(env, "backend", None)
     health = dict(backend.health()) if backend is not None else {}
-    whole = fault_log_counts(tr.paths.faults)
+    whole = fault_log_counts(faults_csv)
     if whole is not None:
         health["whole_run"] = whole
     return health
