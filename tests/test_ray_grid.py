@@ -1,4 +1,4 @@
-"""The grid on Ray (training.reports.ray_grid): snapshots shipped back, a dead worker's run resumed.
+"""The grid on Ray (training.grid.ray_executor): snapshots shipped back, a dead worker's run resumed.
 
 The cluster test starts a real two-node Ray cluster on this machine (a head and one more node,
 one CPU each: ray.cluster_utils.Cluster, Ray's own multi-node test harness) and needs the `ray`
@@ -19,8 +19,9 @@ from pathlib import Path
 import pytest
 
 from training.io import read_csv
-from training.reports.grid import GridSpec, run_grid
-from training.reports.ray_grid import RayOptions, read_snapshot, write_snapshot
+from training.grid.local import run_grid
+from training.grid.spec import GridSpec
+from training.grid.ray_executor import RayOptions, read_snapshot, write_snapshot
 
 
 def test_snapshot_round_trip_keeps_the_previous_checkpoint(tmp_path: Path) -> None:
@@ -95,7 +96,7 @@ def test_grid_on_a_two_node_ray_cluster_survives_a_killed_worker(tmp_path: Path,
     out = tmp_path / "grid"
     opts = RayOptions(address=cluster.address, cpus_per_run=1, memory_per_run_gb=0.5, sync_every_s=0.0)
     seen: dict[str, int] = {}
-    caplog.set_level(logging.WARNING, logger="training.reports.ray_grid")
+    caplog.set_level(logging.WARNING, logger="training.grid.ray_executor")
 
     def kill_seed_1_mid_run() -> None:
         """Once seed 1 has shipped a checkpoint back, kill the Ray worker that runs it (and seed 2)."""
@@ -200,7 +201,7 @@ def test_an_address_where_no_cluster_listens_is_one_clear_line(tmp_path: Path, c
 
 
 def test_a_job_no_node_can_hold_is_an_error_naming_the_resource(tmp_path: Path) -> None:
-    from training.reports.ray_grid import RayJob, check_feasible
+    from training.grid.ray_executor import RayJob, check_feasible
 
     nodes = [{"Alive": True, "Resources": {"CPU": 2.0, "memory": 8 * 2**30}},
              {"Alive": False, "Resources": {"CPU": 64.0, "memory": 512 * 2**30}}]  # a dead node holds nothing

@@ -197,7 +197,8 @@ def _small_config(tmp_path: Path) -> Path:
 
 
 def test_the_grid_runs_seed_groups_in_lockstep(tmp_path: Path) -> None:
-    from training.reports.grid import GridSpec, run_grid
+    from training.grid.local import run_grid
+    from training.grid.spec import GridSpec
 
     spec = GridSpec.parse("td3", "90", "10,11,12", steps=100, config=_small_config(tmp_path), seeds_per_job=2)
     todo = spec.runs()

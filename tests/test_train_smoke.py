@@ -21,7 +21,9 @@ from training.algorithms.replay import ReplayBuffer
 from training.cli import main
 from training.config import TrainConfig
 from training.io import read_csv
-from training.reports.grid import GridSpec, find_runs, run_grid, write_report
+from training.grid.local import run_grid
+from training.grid.spec import GridSpec
+from training.reports.grid import find_runs, write_report
 from training.run import checkpoint as ckpt
 from training.run.env_factory import default_env_factory
 from training.run.env_worker import EnvProcess

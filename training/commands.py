@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from training.config import (
-    IMPLS, PROFILES, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, load_overrides, profile_values,
+    IMPLS, PROFILES, TEST_POLICIES, TEST_PROTOCOLS, TrainConfig, check_profile_against_file, load_overrides,
 )
 from twin.control import VELOCITY_PERIOD_S
 from twin.env_config import EnvConfig, choices_of, params_table
@@ -347,28 +347,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=cmd_compare)
 
 
-def _check_profile_against_file(profile: str | None, algo: str, file_values: dict[str, Any], path: Path | None) -> None:
-    """--profile P with a --config file that sets P's own settings otherwise: the file wins (a run's
-    config.json fixes every learner value), so the run would be recorded as P and train the file's
-    learner. An error naming both; single flags still override a profile on purpose."""
-    if profile is None or not file_values:
-        return
-    mine = profile_values(profile, algo)
-    clash = {k: (mine[k], file_values[k]) for k in mine if k in file_values and file_values[k] != mine[k]}
-    if clash:
-        detail = ", ".join(f"{k}: profile {a!r}, file {b!r}" for k, (a, b) in sorted(clash.items()))
-        raise ValueError(f"--profile {profile} and --config {path} contradict each other ({detail}): the file's values "
-                         f"would train and the record would say {profile}; leave out --profile to train the file's "
-                         "learner, or remove those settings from the file")
-
-
 def _settings_from_args(args: argparse.Namespace, beneath: dict[str, Any]) -> dict[str, Any]:
     """`beneath` (a resumed run's settings, or none), then what --config sets, then each flag given:
     the flags of TRAIN_FLAGS, the env's files (--params, --randomize: read into their tables) and
     the rig's options (refused on sim)."""
     file_values = load_overrides(args.config)
     values = {**beneath, **file_values}
-    _check_profile_against_file(getattr(args, "profile", None), getattr(args, "algo", None) or values.get("algo", "td3"),
+    check_profile_against_file(getattr(args, "profile", None), getattr(args, "algo", None) or values.get("algo", "td3"),
                                 file_values, args.config)
     for arg, key in TRAIN_FLAGS:
         v = getattr(args, arg, None)
@@ -455,7 +440,7 @@ def _warn_unused_velocity_period(cfg: TrainConfig) -> None:
 def _train_seeds(args: argparse.Namespace) -> int:
     """`train --seeds`: the seeds in lockstep (training.run.lockstep), a run folder each."""
     from training.monitor.hook import make_monitor
-    from training.reports.grid import run_name
+    from training.grid.spec import run_name
     from training.run.lockstep import run_seeds
     from training.run.loop import Trainer
 
@@ -518,7 +503,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
-    from training.reports.grid import GridSpec, run_grid
+    from training.grid.local import run_grid
+    from training.grid.spec import GridSpec
 
     spec = GridSpec.parse(args.algos, args.tasks, args.seeds, steps=args.steps, backend=args.backend,
                           config=args.config, seeds_per_job=args.seeds_per_job, profile=args.profile,
@@ -526,13 +512,13 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     monitor_config_from_args(args)  # a bad monitor flag is refused before any job starts
     ray_options = None
     if args.executor == "ray":
-        from training.reports.ray_grid import RayOptions
+        from training.grid.ray_executor import RayOptions
 
         ray_options = RayOptions(address=args.address, cpus_per_run=args.cpus_per_run,
                                  memory_per_run_gb=args.memory_per_run_gb, sync_every_s=args.sync_every_s)
         ray_options.check()
         if args.address not in (None, "auto") and not args.report_only:
-            from training.reports.ray_grid import check_reachable
+            from training.grid.ray_executor import check_reachable
 
             check_reachable(args.address)  # before any run is listed as started
     elif args.address is not None:

@@ -497,6 +497,21 @@ def load_overrides(path: Path | None) -> dict[str, Any]:
     return {k: getattr(cfg, k) for k in raw}
 
 
+def check_profile_against_file(profile: str | None, algo: str, file_values: dict[str, Any], path: Path | None) -> None:
+    """--profile P with a --config file that sets P's own settings otherwise: the file wins (a run's
+    config.json fixes every learner value), so the run would be recorded as P and train the file's
+    learner. An error naming both; single flags still override a profile on purpose."""
+    if profile is None or not file_values:
+        return
+    mine = profile_values(profile, algo)
+    clash = {k: (mine[k], file_values[k]) for k in mine if k in file_values and file_values[k] != mine[k]}
+    if clash:
+        detail = ", ".join(f"{k}: profile {a!r}, file {b!r}" for k, (a, b) in sorted(clash.items()))
+        raise ValueError(f"--profile {profile} and --config {path} contradict each other ({detail}): the file's values "
+                         f"would train and the record would say {profile}; leave out --profile to train the file's "
+                         "learner, or remove those settings from the file")
+
+
 _FIELD_TYPES: dict[str, Any] = {name: hint for cls in SECTIONS.values()
                                  for name, hint in typing.get_type_hints(cls).items()}
 

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from training.grid.spec import JOB_FILE
 from training.io import atomic_write_bytes
 
 log = logging.getLogger(__name__)
@@ -148,11 +149,12 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
         pass
 
 
-def remote_run(job: str, argv: list[str], files: dict[str, dict[str, bytes]], config_file: tuple[str, str] | None,
+def remote_run(job: str, argv: list[str], files: dict[str, dict[str, bytes]], settings: str,
                sync_every_s: float) -> Iterator[dict[str, Any]]:
     """The body of a job's Ray task (a generator): train in a private folder, yield snapshots.
 
-    `files` maps each run's name to what the driver holds of it. One run trains in
+    `files` maps each run's name to what the driver holds of it; `settings` is the job's settings
+    file (training.grid.spec.job_text), written into the work folder for its `--config`. One run trains in
     `<work>/<run>` (`--run-dir` the run); a group's `train --seeds` writes `<work>/<run>` per seed
     (`--run-dir` the work folder), its log going with the first seed's run, as with the local
     executor. Yields {"kind": "started", "host", "pid", "version"}, then {"kind": "progress",
@@ -163,12 +165,10 @@ def remote_run(job: str, argv: list[str], files: dict[str, dict[str, bytes]], co
     for name, snap in files.items():
         write_snapshot(run_dirs[name], snap)
     first = run_dirs[next(iter(files))]
-    group = len(files) > 1  # a `train --seeds` job (training.reports.grid.job_args)
-    cmd = [sys.executable, "-m", "training.cli", "train", *argv, "--run-dir", str(work if group else first)]
-    if config_file is not None:  # the driver's --config, by name (its suffix picks the format) and text
-        cfg_path = work / Path(config_file[0]).name
-        cfg_path.write_text(config_file[1])
-        cmd += ["--config", str(cfg_path)]
+    group = len(files) > 1  # a `train --seeds` job (training.grid.spec.job_args)
+    (work / JOB_FILE).write_text(settings)
+    cmd = [sys.executable, "-m", "training.cli", "train", *argv, "--run-dir", str(work if group else first),
+           "--config", str(work / JOB_FILE)]
     yield {"kind": "started", "host": socket.gethostname(), "pid": os.getpid(), "version": mine}
     with open(first / "train.log", "ab") as logf:
         proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
@@ -253,16 +253,17 @@ def connect(ray: Any, opts: RayOptions) -> bool:
 
 @dataclass(frozen=True)
 class RayJob:
-    """One Ray task: `train` arguments (less --run-dir and --config) and the driver-side folder of
-    each run it trains, by run name (more than one: a `train --seeds` group, see `remote_run`)."""
+    """One Ray task: `train` arguments (less --run-dir and --config: JOB_FILE in the task's work
+    folder), the driver-side folder of each run it trains, by run name (more than one: a
+    `train --seeds` group, see `remote_run`), and the job's settings file (training.grid.spec.job_text)."""
 
     name: str
     argv: list[str]
     run_dirs: dict[str, Path]
+    settings: str = "{}\n"
 
 
-def run_on_ray(jobs: list[RayJob], config_file: tuple[str, str] | None, opts: RayOptions,
-               bar: Any = None) -> RayGridStats:
+def run_on_ray(jobs: list[RayJob], opts: RayOptions, bar: Any = None) -> RayGridStats:
     """Run `jobs` as Ray tasks until each has finished, failed, or used up its restarts. Blocks;
     Ctrl-C / SIGTERM cancel the tasks. Stats count jobs (a group's runs finish or fail together)."""
     opts.check()
@@ -278,7 +279,7 @@ def run_on_ray(jobs: list[RayJob], config_file: tuple[str, str] | None, opts: Ra
         _, memory = job_needs(job, opts)  # the request check_feasible held against the nodes
         gen = task.options(
             num_cpus=opts.cpus_per_run, memory=int(memory), max_retries=0,
-        ).remote(job.name, job.argv, files, config_file, opts.sync_every_s)
+        ).remote(job.name, job.argv, files, job.settings, opts.sync_every_s)
         active[gen] = job
         stats.submitted.append(job.name)
 
