@@ -33,7 +33,7 @@ from training.config import TrainConfig
 from training.io import read_csv
 from training.run import checkpoint as ckpt
 from training.run.lockstep import run_seeds, train
-from training.run.loop import Trainer
+from training.run.loop import RunHooks, Trainer
 
 pytestmark = pytest.mark.heavy  # whole training runs (make test-all)
 
@@ -138,20 +138,18 @@ def test_a_killed_group_resumes_to_the_uninterrupted_outputs(tmp_path: Path) -> 
     seeds = (10, 11)
     ref = [Trainer(lane_cfg(s), tmp_path / "ref" / f"seed{s}", progress=False) for s in seeds]
     assert run_seeds(ref, progress=False) == 0
-    class DiesAtItsSecondEvaluation(Trainer):
+    evaluations = [0]
+
+    def dies_at_its_second_evaluation(tr: Trainer) -> None:
         """Seed 11 dies in its evaluation after episode 4, before that episode's checkpoint: seed 10,
         a step of the tick ahead, has checkpointed episode 4, seed 11 only episode 2."""
-
-        evaluations = 0
-
-        def evaluate_now(self) -> None:
-            self.evaluations += 1
-            if self.evaluations == 2:
-                raise Killed
-            super().evaluate_now()
+        evaluations[0] += 1
+        if evaluations[0] == 2:
+            raise Killed
 
     victims = [Trainer(lane_cfg(10), tmp_path / "run" / "seed10", progress=False),
-               DiesAtItsSecondEvaluation(lane_cfg(11), tmp_path / "run" / "seed11", progress=False)]
+               Trainer(lane_cfg(11), tmp_path / "run" / "seed11", progress=False,
+                       hooks=RunHooks(evaluating=dies_at_its_second_evaluation))]
     with pytest.raises(Killed):
         run_seeds(victims, progress=False)
     at_kill = [ckpt.load(tmp_path / "run" / f"seed{s}", {})[0]["counters"] for s in seeds]

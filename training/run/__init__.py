@@ -1,7 +1,9 @@
 """The run: one seed's or K seeds' training, from set-up to final test, on the twin or the rig.
 
-    loop.py         Trainer: a run's set-up, resume checks, evaluations, checkpoints
-    lockstep.py     the training loop that drives one Trainer (`train`) or K in lockstep (`run_seeds`)
+    loop.py         Trainer: a run's set-up, env, learner seed, buffer, logs, evaluations; RunHooks
+    folder.py       RunFolder: a run's files, lock, resume checks, checkpoint and summary written
+    state.py        RunState: counters, recent episodes, best policy, commits, and what advances them
+    lockstep.py     the training loop (`run_loop`, after `catch_up`) for one Trainer (`train`) or K (`run_seeds`)
     episodes.py     episodes without learning (evaluations, tests, `evaluate`) as free functions
     summary.py      a run's summary.json
     vector_env.py   the lanes' envs as one step_async / step_wait vector env

@@ -17,7 +17,10 @@ vector env, training.run.vector_env). A lane's results do
 not depend on its companions beyond float rounding: its episodes are seeded from its own seed
 alone, its draws come from its own generators, and stacked updates equal single-seed ones to float
 rounding (tests/test_train_stacked.py, tests/test_train_lockstep.py). One seed is the K = 1 case:
-its one lane updates its learner of one seed.
+its one lane updates its learner of one seed. The loop is one function, `run_loop`; lanes resumed
+from checkpoints made at different steps are levelled before it by `catch_up` (the same loop over
+the lanes behind). A lane's run state changes only through training.run.state's functions and its
+Trainer's own methods (an episode's end: `Trainer.end_training_episode`).
 
 Why the K twins are K `twin.make_env` envs stepped one after the other in the worker, and not one
 `mujoco.batch.Batch`: the firmware emulation and the step rule run in Python between every 10 ms

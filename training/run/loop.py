@@ -71,13 +71,15 @@ class RunHooks:
     `wrap_agent`: the agent the loop drives, built around the learner's seed and given the trainer
     (a timer, a kill: training.algorithms.agents.AgentWrapper);
     `started`: called with the trainer once it is set up, before its first step (to fill its
-    buffer, to reset its timers); `training_ended`: when the training loop ends, before the final
+    buffer, to reset its timers); `evaluating`: before each periodic evaluation (a test's kill
+    there); `training_ended`: when the training loop ends, before the final
     test; `commit`: this session's code (default: git's HEAD of the checkout);
     `env_worker`: the env worker process the run's env steps in beside the updates (default
     training.run.env_worker.EnvProcess)."""
 
     wrap_agent: Callable[[Agent, Trainer], Agent] | None = None
     started: Callable[[Trainer], None] | None = None
+    evaluating: Callable[[Trainer], None] | None = None
     training_ended: Callable[[Trainer], None] | None = None
     commit: str | None = None
     env_worker: Callable[[TrainConfig], Any] | None = None
@@ -261,6 +263,8 @@ class Trainer:
 
     def evaluate_now(self) -> None:
         """The paper's periodic evaluation: frozen deterministic policy, `eval_episodes` episodes."""
+        if self.hooks.evaluating is not None:
+            self.hooks.evaluating(self)
         t0 = time.perf_counter()
         for _ in range(self.cfg.eval_episodes):
             res = self.run_episode(KIND_EVAL, self.counters.evals)
