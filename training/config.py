@@ -185,6 +185,8 @@ SOURCES: dict[str, str] = {
     "weight_init": "torch: nn.Linear's default; orthogonal: the lab's TD3 (weight_bias_init.py)",
     "td3_actor_loss": "q1: -Q1 (TD3 paper, TorchRL TD3Loss); min: -min(Q1, Q2), the lab's TD3 until 2023-10-31",
     "sac_update": "joint: TorchRL SACLoss's one backward of all losses; critic-first: the lab's SAC.train_policy order",
+    "pixel_state": "drqv2's input beside the picture: goal (the goal angle, which the picture does not show); "
+                   "joints adds the 9 joint angles (training/algorithms/drqv2.py)",
     "impl": "'fused': lean update path proven equal to TorchRL's loss modules (tests/test_train_agents.py)",
     "num_threads": "the cores available, at most 2 (benchmarks/train_speed.py --threads 1,2 on 2 cores); "
                    "with the env beside the updates, one core less (summary.json: update_threads)",
@@ -253,6 +255,9 @@ class AlgorithmConfig:
     td3_actor_loss: TD3ActorLoss = "q1"
     sac_update: SacUpdate = "joint"
     impl: Impl = "fused"
+    # a pixel learner's (drqv2) input beside the picture: parts of the vector observation,
+    # training.algorithms.drqv2.STATE_PARTS ("joints", "goal"); the others read the whole vector
+    pixel_state: Annotated[tuple[str, ...], Field(strict=False)] = ("goal",)
 
 
 @pydantic_dataclass(config=STRICT)
@@ -413,6 +418,7 @@ class TrainConfig:
         d = {name: getattr(getattr(self, section), name) for name, section in FIELD_SECTION.items()}
         d["hidden_sizes"] = list(d["hidden_sizes"])
         d["observe"] = list(d["observe"])
+        d["pixel_state"] = list(d["pixel_state"])
         return d
 
     def write(self, path: Path) -> None:

@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from typing import Any, Protocol
 
 import torch
+from tensordict import TensorDictBase
 
 from training.algorithms.agents import Agent, make_agent
 from training.algorithms.fused import FusedSeeds
@@ -81,9 +82,12 @@ class SeedLoop:
     def random_actions(self, seeds: Sequence[int] | None = None) -> torch.Tensor:
         return torch.stack([self.agents[s].random_action() for s in self._seeds(seeds)])
 
-    def update(self, rows: torch.Tensor, seeds: Sequence[int] | None = None) -> None:
+    def update(self, rows: torch.Tensor | TensorDictBase, seeds: Sequence[int] | None = None) -> None:
+        """Each seed's G updates on its rows: a tensor (K, G, B, W) of the vector replay's rows, or a
+        TensorDict (K, G, B) of the image replay's transitions (training.algorithms.image_replay)."""
         seeds = self._seeds(seeds)
-        if rows.dim() != 4 or rows.shape[0] != len(seeds):
+        batch_dims = rows.batch_dims if isinstance(rows, TensorDictBase) else rows.dim() - 1
+        if batch_dims != 3 or rows.shape[0] != len(seeds):
             raise ValueError(f"rows must hold {len(seeds)} seeds' batches (K, G, B, W), got shape {tuple(rows.shape)}")
         for j, s in enumerate(seeds):
             self.agents[s].update(rows[j])
