@@ -27,7 +27,7 @@ def one_thread():
 
 
 def config(seed: int = 0, **kw) -> TrainConfig:
-    return TrainConfig(algo="drqv2", seed=seed, hidden_sizes=(32, 32), **kw).resolved()
+    return TrainConfig(algo="drqv2", observe=("pixels",), seed=seed, hidden_sizes=(32, 32), **kw).resolved()
 
 
 def agent(seed: int = 0, spec: PixelSpec | None = None, **kw) -> DrQv2Agent:
@@ -142,8 +142,19 @@ def test_state_round_trip_then_identical_updates() -> None:
         agent(0, spec=PixelSpec(side=20)).load_state_dict(a.state_dict())
 
 
+def test_config_pairs_pictures_with_a_learner_that_reads_them() -> None:
+    with pytest.raises(ValueError, match="add --observe pixels"):
+        TrainConfig(algo="drqv2").resolved()
+    with pytest.raises(ValueError, match="--algo drqv2"):
+        TrainConfig(algo="td3", observe=("pixels",)).resolved()
+    with pytest.raises(ValueError, match="unknown pixel_state 'valve'"):
+        TrainConfig(algo="drqv2", observe=("pixels",), pixel_state=("valve",)).resolved()
+    assert PixelSpec.of(config(pixel_state=("joints", "goal"))).state_dim == 10
+
+
 def test_the_seed_axis_by_name_each_seed_as_alone() -> None:
-    cfgs = [TrainConfig(algo="drqv2", seed=s, hidden_sizes=(32, 32), pixel_state=("goal",)) for s in (3, 4)]
+    cfgs = [TrainConfig(algo="drqv2", observe=("pixels",), seed=s, hidden_sizes=(32, 32), pixel_state=("goal",))
+            for s in (3, 4)]
     learner = make_learner(cfgs, OBS, ACT)
     alone = make_learner(cfgs[1:], OBS, ACT)
     assert isinstance(learner, SeedLoop) and isinstance(learner.seed_agent(0), DrQv2Agent)

@@ -31,7 +31,7 @@ ENV_FLAGS: dict[str, str] = {f.name: f.metadata["flag"] for f in dataclasses.fie
 # `gripper-twin train` flags that set a TrainConfig field directly: (argparse dest, field)
 TRAIN_FLAGS = (("algo", "algo"), ("steps", "total_steps"), ("seed", "seed"), ("threads", "num_threads"),
                ("impl", "impl"), ("overlap", "overlap_env"), ("log_polls", "log_polls"), ("profile", "profile"),
-               ("twin_monitor", "twin_monitor"), *((name, name) for name in ENV_FLAGS))
+               ("twin_monitor", "twin_monitor"), ("pixel_state", "pixel_state"), *((name, name) for name in ENV_FLAGS))
 # the env's settings whose flag names a file, and what reads it (EnvConfig's `load`: --params, --randomize)
 _ENV_LOADS = {f.name: f.metadata["load"] for f in dataclasses.fields(EnvConfig) if "load" in f.metadata}
 
@@ -195,6 +195,11 @@ def _count(minimum: int) -> Any:
     return parse
 
 
+def _names(text: str) -> tuple[str, ...]:
+    """A comma-separated list of names ('none': empty)."""
+    return () if text.strip() == "none" else tuple(n.strip() for n in text.split(",") if n.strip())
+
+
 def _seed_list(text: str) -> tuple[int, ...]:
     """An argparse type: comma-separated whole numbers >= 0, each once."""
     parts = [x.strip() for x in text.split(",")]
@@ -261,6 +266,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=_count(1), default=None, help="torch threads for the updates (default: the cores available, at most 2; in sim "
                         "one core less, which the env worker steps on)")
     p.add_argument("--impl", choices=IMPLS, default=None, help="update path: fused (default) or torchrl")
+    p.add_argument("--pixel-state", dest="pixel_state", type=_names, default=None, metavar="goal,joints",
+                   help="--algo drqv2: what it reads beside the picture, of goal (the goal angle; the default) and "
+                        "joints (the 9 joint angles); 'none' for the picture alone")
     p.add_argument("--profile", choices=list(PROFILES), default=None,
                    help="learner settings: standard (default: the algorithms' reference defaults) or lab (the paper's "
                         "lab's 1024x1024 BatchNorm networks, TD3 actor loss -min(Q1,Q2), SAC alpha 0.01, DDPG "

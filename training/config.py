@@ -24,7 +24,7 @@ from typing import Annotated, Any, Literal, get_args
 from pydantic import Field, ValidationError
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 
-from training.algorithms.learners import is_builtin, learner_defaults
+from training.algorithms.learners import is_builtin, learner_defaults, reads_pixels
 from training.io import atomic_write_text
 from twin.backend import load_backend_class
 from twin.env_config import STRICT, Count, EnvConfig, NonNegative, one_line
@@ -377,11 +377,8 @@ class TrainConfig:
         """What the sections' types cannot say: names from registries, and settings that depend on
         each other (ValueErrors naming the setting and the valid choices)."""
         self.env.check_names()  # the task and the task definition (ValueErrors naming the valid ones)
-        if "pixels" in self.observe:  # the envs give them (twin.env); no learner here reads them yet
-            raise ValueError("observe 'pixels' is the env's (twin.make_env(..., observe=('pixels',))), but no learner "
-                             "of `train` reads pictures yet (a DrQ-v2-style one is issue 43's next step): leave "
-                             "pixels out of --observe")
         self._validate_learner()
+        self._validate_pixels()
         if self.params or self.randomize:
             # twin.sim loads MuJoCo: only a config that changes the twin needs it here
             from twin.sim.overlay import ParamOverlay
@@ -397,6 +394,21 @@ class TrainConfig:
                 )
         if self.buffer_size < self.batch_size:
             raise ValueError(f"buffer_size ({self.buffer_size}) must hold at least one batch ({self.batch_size})")
+
+    def _validate_pixels(self) -> None:
+        """Pictures observed and a learner that reads them go together (training.algorithms.drqv2)."""
+        pictures, reader = "pixels" in self.observe, reads_pixels(self.algo)
+        if pictures and not reader:
+            raise ValueError(f"observe 'pixels' trains a learner that reads pictures (--algo drqv2); {self.algo} "
+                             "reads the vector observation: leave pixels out of --observe, or give --algo drqv2")
+        if reader and not pictures:
+            raise ValueError(f"--algo {self.algo} learns from the rig camera's pictures: add --observe pixels")
+        if reader:
+            from training.algorithms.drqv2 import STATE_PARTS
+
+            unknown = [p for p in self.pixel_state if p not in STATE_PARTS]
+            if unknown:
+                raise ValueError(f"unknown pixel_state {', '.join(map(repr, unknown))}; valid: {', '.join(STATE_PARTS)}")
 
     def _validate_learner(self) -> None:
         profile_values(self.profile, self.algo)

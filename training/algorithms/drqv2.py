@@ -129,6 +129,7 @@ class DrQv2Agent:
     it the seed axis. Built as `DrQv2Agent(cfg, obs_dim, act_dim, generator)` (training.algorithms.learners)."""
 
     defaults = {"exploration_noise": 0.2, "policy_noise": 0.2, "noise_clip": 0.3, "policy_delay": 1}
+    reads_pixels = True  # training.algorithms.learners.reads_pixels
 
     def __init__(self, cfg: Any, obs_dim: int, act_dim: int, generator: torch.Generator,
                  spec: PixelSpec | None = None) -> None:

@@ -34,6 +34,10 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
+from training.algorithms.learners import reads_pixels
+from training.algorithms.replay import ReplayBuffer
+from twin.observation import PIXELS_SIDE
+
 _INITIAL_SLOTS = 1024
 PIXELS, OBSERVATION = "pixels", "observation"  # the env's keys (twin.env)
 
@@ -261,4 +265,12 @@ class ImageReplay:
         self._overwritten = []
 
 
-__all__ = ["ImageReplay"]
+def replay_for(cfg: Any, obs_dim: int, act_dim: int, generator: torch.Generator) -> ImageReplay | ReplayBuffer:
+    """A run's replay: the image replay where its learner reads pictures (training.algorithms.learners.
+    reads_pixels; `cfg.buffer_size` frame slots, one frame a slot), else the vector replay."""
+    if reads_pixels(cfg.algo):
+        return ImageReplay(cfg.buffer_size, obs_dim, act_dim, generator, frame_shape=(PIXELS_SIDE, PIXELS_SIDE, 3))
+    return ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, generator)
+
+
+__all__ = ["ImageReplay", "replay_for"]

@@ -58,6 +58,13 @@ def load_learner_class(name: str) -> type:
                      "as package.module:Class; training/algorithms/learners.py says how to declare one)")
 
 
+def reads_pixels(name: str) -> bool:
+    """Whether a learner acts on pictures (its class's `reads_pixels`, e.g. drqv2): its observations
+    are TensorDicts of "pixels" and "observation" (training.run.episodes.policy_obs), its replay the
+    image replay (training.algorithms.image_replay.replay_for). The built-in learners read vectors."""
+    return not is_builtin(name) and bool(getattr(load_learner_class(name), "reads_pixels", False))
+
+
 def learner_defaults(name: str) -> dict[str, Any]:
     """The algorithm-specific settings a brought learner takes (its class's `defaults`)."""
     defaults = getattr(load_learner_class(name), "defaults", {})

@@ -38,6 +38,8 @@ def split_rows(rows: torch.Tensor, obs_dim: int, act_dim: int) -> tuple[torch.Te
 
 
 class ReplayBuffer:
+    draws_ahead = True  # draw(ahead=1) over the rows as they will be after the next add (the loop's overlap)
+
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, generator: torch.Generator) -> None:
         self.capacity = int(capacity)
         self.layout = Layout(obs_dim, act_dim)
@@ -122,6 +124,14 @@ class ReplayBuffer:
 
     def rows(self) -> torch.Tensor:
         return self._rows[: self.size]
+
+    def policy_inputs(self, n: int = 4096) -> torch.Tensor:
+        """The observations of up to `n` evenly spaced rows, (N, obs_dim), drawing from no generator
+        (summary.json's critic check; the image replay's method of the same name)."""
+        rows = self.rows()
+        if rows.shape[0] == 0:
+            return rows[:, : self.layout.obs_dim]
+        return rows[torch.linspace(0, len(rows) - 1, min(len(rows), n)).long(), : self.layout.obs_dim]
 
     # checkpoints ------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -29,6 +29,15 @@ class Policy(Protocol):
     def act(self, obs: torch.Tensor, explore: bool) -> torch.Tensor: ...
 
 
+def policy_obs(td: Any) -> Any:
+    """What a policy acts on in an env state `td`: its vector "observation", or, where the env gives
+    pictures ("pixels", observe=("pixels",)), a TensorDict of the two (a pixel learner's input,
+    training.algorithms.drqv2; the image replay stores it, training.algorithms.image_replay)."""
+    if "pixels" in td.keys():
+        return td.select("observation", "pixels")
+    return td["observation"]
+
+
 def episode_seed(run_seed: int, kind: int, index: int) -> int:
     """A 32-bit env seed for episode `index` of `kind` (train / eval / test), independent of history."""
     return int(np.random.SeedSequence([int(run_seed), kind, int(index)]).generate_state(1)[0])
@@ -110,7 +119,7 @@ def run_episode(env: Any, policy: Policy, run_seed: int, kind: int, index: int, 
     timer.add("env", timer.now() - t0)
     for _ in range(max_steps):
         t0 = timer.now()
-        td["action"] = policy.act(td["observation"], explore=explore)
+        td["action"] = policy.act(policy_obs(td), explore=explore)
         t1 = timer.now()
         timer.add("acting", t1 - t0)
         td = env.step(td)
