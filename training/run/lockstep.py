@@ -43,7 +43,7 @@ from tqdm import tqdm
 from training.algorithms.learner import Learner, learner_of, make_learner
 from training.io import DiskFullError
 from training.run.env_worker import EnvProcess
-from training.run.episodes import EpisodeResult
+from training.run.episodes import EpisodeResult, policy_obs
 from training.run.loop import EXIT_RIG_UNAVAILABLE, Trainer
 from training.run.run_lock import LOCK_NAME
 from training.run.vector_env import LaneEnvs
@@ -188,7 +188,7 @@ def _act(active: list[_Lane], learner: Learner) -> list[_Lane]:
     for lane in learning:
         by_std.setdefault(lane.tr.cfg.exploration_noise_at(lane.tr.counters.total_steps), []).append(lane)
     for std, lanes in by_std.items():
-        obs = torch.stack([lane.td["observation"] for lane in lanes])
+        obs = torch.stack([policy_obs(lane.td) for lane in lanes])
         for lane, a in zip(lanes, learner.act(obs, explore=True, std=std, seeds=[lane.seed for lane in lanes])):
             lane.action = a
     for lane in active:
@@ -201,6 +201,8 @@ def _rows_ahead(learners: list[_Lane]) -> list[torch.Tensor] | None:
     and the row the step will write): the rows, when the updates can run beside the step (no lane
     drew that row), else None (they follow it, on the same rows). Beside or after, the updates
     read the same data, in the same order, with the same generators."""
+    if not all(lane.tr.buffer.draws_ahead for lane in learners):  # the image replay: the updates follow the step
+        return None
     for lane in learners:
         lane.idx = lane.tr.buffer.draw(lane.tr.cfg.updates_per_step * lane.tr.cfg.batch_size, ahead=1)
     if any(bool((lane.idx == lane.tr.buffer.next_row).any()) for lane in learners):
@@ -284,7 +286,7 @@ def _store(lane: _Lane) -> None:
         return
     res.add_step(nxt)
     tr.counters.total_steps += 1
-    tr.buffer.add(lane.td["observation"], lane.action, float(nxt["reward"]), nxt["observation"],
+    tr.buffer.add(policy_obs(lane.td), lane.action, float(nxt["reward"]), policy_obs(nxt),
                   bool(nxt["terminated"]))
 
 

@@ -33,7 +33,7 @@ from typing import Any
 import torch
 
 from training.algorithms.agents import Agent, make_agent
-from training.algorithms.replay import ReplayBuffer
+from training.algorithms.image_replay import replay_for
 from training.config import TrainConfig, check_resumes
 from training.io import (
     EVAL_COLUMNS,
@@ -264,7 +264,7 @@ class Trainer:
         the logs, and the checkpoint's state restored (the agent's seed loads its own)."""
         cfg = self.cfg
         obs_dim, act_dim = self.obs_dim, self.act_dim
-        self.buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed + 1))
+        self.buffer = replay_for(cfg, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed + 1))
         cfg.write(self.paths.config)
         self.train_log = CsvLog(self.paths.train_csv, TRAIN_COLUMNS + (TWIN_MONITOR_COLUMNS if self.twin_monitor else ()))
         self.eval_log = CsvLog(self.paths.eval_csv, EVAL_COLUMNS)

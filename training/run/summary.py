@@ -10,8 +10,6 @@ import subprocess
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import torch
-
 from training.io import read_csv
 from training.paper import paper_success
 from training.versions import lock_differences, package_versions
@@ -83,9 +81,7 @@ def critic_check(agent: Any, buffer: Any, obs_dim: int, task_def: str, gamma: fl
     q_fn = getattr(agent, "q_of_policy", None)
     if q_fn is None or len(buffer) == 0:
         return None
-    rows = buffer.rows()
-    rows = rows[torch.linspace(0, len(rows) - 1, min(len(rows), 4096)).long()]  # no draw from any generator
-    q = q_fn(rows[:, :obs_dim])
+    q = q_fn(buffer.policy_inputs(4096))  # evenly spaced states: no draw from any generator
     bound = get_task_def(task_def).value_upper_bound(gamma, step_reward_extra=reward_contact)
     out = {"q_mean": round(float(q.mean()), 3), "q_min": round(float(q.min()), 3),
            "q_max": round(float(q.max()), 3), "q_upper_bound": round(bound, 3),
