@@ -156,3 +156,14 @@ def test_draw_ahead_is_refused() -> None:
     fill(buf, [3])
     with pytest.raises(ValueError, match="ahead"):
         buf.draw(4, ahead=1)
+
+
+def test_checkpoints_hold_no_uninitialised_memory() -> None:
+    """Two buffers given the same transitions save the same state (storage is torch.empty: every
+    byte saved must have been written)."""
+    states = []
+    for _ in range(2):
+        buf = ImageReplay(50, OBS, ACT, torch.Generator().manual_seed(8), frame_shape=(SIDE, SIDE, 3))
+        fill(buf, [3, 4])
+        states.append(buf.state_dict()["slots"])
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])

@@ -105,8 +105,7 @@ class ImageReplay:
         st["frame"][s] = frame
         st["observation"][s] = observation
         st["has_prev"][s] = action is not None
-        if action is not None:
-            st["action"][s] = action
+        st["action"][s] = action if action is not None else 0.0  # a reset frame: no step led to it
         st["reward"][s] = float(reward)
         st["terminated"][s] = bool(terminated)
         self.cursor = (s + 1) % self.capacity
