@@ -355,8 +355,9 @@ def test_pixels_through_the_real_backend_on_the_virtual_rig(tmp_path) -> None:
             env.close()
 
 
-def test_train_refuses_pixels_until_a_learner_reads_them() -> None:
+def test_train_refuses_pixels_for_a_learner_that_reads_vectors() -> None:
     from training.config import TrainConfig
 
-    with pytest.raises(ValueError, match="no learner of `train` reads pictures"):
+    with pytest.raises(ValueError, match="trains a learner that reads pictures"):
         TrainConfig(observe=("pixels",)).resolved()
+    assert TrainConfig(algo="drqv2", observe=("pixels",)).resolved().observe == ("pixels",)
