@@ -24,6 +24,8 @@ of 50-step episodes). Storage grows by doubling, on torch.empty, up to the capac
 costs what it holds (benchmarks/image_replay_memory.py measures it: docs/results/camera/). Sampling
 is uniform with replacement over the sampleable transitions, from the buffer's own generator; the
 rows of an episode a hardware fault ended are withdrawn with `rollback_episode`, as in ReplayBuffer.
+Not TorchRL's ReplayBuffer: its storages keep a transition's ("next", "pixels") in the transition's
+own entry (each frame twice), and it cannot withdraw an episode (ReplayBuffer's docstring says so too).
 """
 
 from __future__ import annotations
