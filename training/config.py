@@ -24,7 +24,7 @@ from typing import Annotated, Any, Literal, get_args
 from pydantic import Field, ValidationError
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 
-from training.algorithms.learners import is_builtin, learner_defaults
+from training.algorithms.learners import is_builtin, learner_defaults, reads_pixels
 from training.io import atomic_write_text
 from twin.backend import load_backend_class
 from twin.env_config import STRICT, Count, EnvConfig, NonNegative, one_line
@@ -185,6 +185,8 @@ SOURCES: dict[str, str] = {
     "weight_init": "torch: nn.Linear's default; orthogonal: the lab's TD3 (weight_bias_init.py)",
     "td3_actor_loss": "q1: -Q1 (TD3 paper, TorchRL TD3Loss); min: -min(Q1, Q2), the lab's TD3 until 2023-10-31",
     "sac_update": "joint: TorchRL SACLoss's one backward of all losses; critic-first: the lab's SAC.train_policy order",
+    "pixel_state": "drqv2's input beside the picture: goal (the goal angle, which the picture does not show); "
+                   "joints adds the 9 joint angles (training/algorithms/drqv2.py)",
     "impl": "'fused': lean update path proven equal to TorchRL's loss modules (tests/test_train_agents.py)",
     "num_threads": "the cores available, at most 2 (benchmarks/train_speed.py --threads 1,2 on 2 cores); "
                    "with the env beside the updates, one core less (summary.json: update_threads)",
@@ -253,6 +255,9 @@ class AlgorithmConfig:
     td3_actor_loss: TD3ActorLoss = "q1"
     sac_update: SacUpdate = "joint"
     impl: Impl = "fused"
+    # a pixel learner's (drqv2) input beside the picture: parts of the vector observation,
+    # training.algorithms.drqv2.STATE_PARTS ("joints", "goal"); the others read the whole vector
+    pixel_state: Annotated[tuple[str, ...], Field(strict=False)] = ("goal",)
 
 
 @pydantic_dataclass(config=STRICT)
@@ -372,11 +377,8 @@ class TrainConfig:
         """What the sections' types cannot say: names from registries, and settings that depend on
         each other (ValueErrors naming the setting and the valid choices)."""
         self.env.check_names()  # the task and the task definition (ValueErrors naming the valid ones)
-        if "pixels" in self.observe:  # the envs give them (twin.env); no learner here reads them yet
-            raise ValueError("observe 'pixels' is the env's (twin.make_env(..., observe=('pixels',))), but no learner "
-                             "of `train` reads pictures yet (a DrQ-v2-style one is issue 43's next step): leave "
-                             "pixels out of --observe")
         self._validate_learner()
+        self._validate_pixels()
         if self.params or self.randomize:
             # twin.sim loads MuJoCo: only a config that changes the twin needs it here
             from twin.sim.overlay import ParamOverlay
@@ -392,6 +394,21 @@ class TrainConfig:
                 )
         if self.buffer_size < self.batch_size:
             raise ValueError(f"buffer_size ({self.buffer_size}) must hold at least one batch ({self.batch_size})")
+
+    def _validate_pixels(self) -> None:
+        """Pictures observed and a learner that reads them go together (training.algorithms.drqv2)."""
+        pictures, reader = "pixels" in self.observe, reads_pixels(self.algo)
+        if pictures and not reader:
+            raise ValueError(f"observe 'pixels' trains a learner that reads pictures (--algo drqv2); {self.algo} "
+                             "reads the vector observation: leave pixels out of --observe, or give --algo drqv2")
+        if reader and not pictures:
+            raise ValueError(f"--algo {self.algo} learns from the rig camera's pictures: add --observe pixels")
+        if reader:
+            from training.algorithms.drqv2 import STATE_PARTS
+
+            unknown = [p for p in self.pixel_state if p not in STATE_PARTS]
+            if unknown:
+                raise ValueError(f"unknown pixel_state {', '.join(map(repr, unknown))}; valid: {', '.join(STATE_PARTS)}")
 
     def _validate_learner(self) -> None:
         profile_values(self.profile, self.algo)
@@ -413,6 +430,7 @@ class TrainConfig:
         d = {name: getattr(getattr(self, section), name) for name, section in FIELD_SECTION.items()}
         d["hidden_sizes"] = list(d["hidden_sizes"])
         d["observe"] = list(d["observe"])
+        d["pixel_state"] = list(d["pixel_state"])
         return d
 
     def write(self, path: Path) -> None:

@@ -32,7 +32,7 @@ from typing import Any
 import torch
 
 from training.algorithms.agents import Agent, make_agent
-from training.algorithms.replay import ReplayBuffer
+from training.algorithms.image_replay import replay_for
 from training.config import TrainConfig
 from training.io import EVAL_COLUMNS, TRAIN_COLUMNS, CsvLog, read_csv
 from training.run import checkpoint as ckpt
@@ -170,7 +170,7 @@ class Trainer:
         the logs, and the checkpoint's state restored (the agent's seed loads its own)."""
         cfg = self.cfg
         obs_dim, act_dim = self.obs_dim, self.act_dim
-        self.buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed + 1))
+        self.buffer = replay_for(cfg, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed + 1))
         cfg.write(self.folder.config)
         self.train_log = CsvLog(self.folder.train_csv, TRAIN_COLUMNS + (TWIN_MONITOR_COLUMNS if self.twin_monitor else ()))
         self.eval_log = CsvLog(self.folder.eval_csv, EVAL_COLUMNS)
