@@ -147,7 +147,7 @@ def test_config_pairs_pictures_with_a_learner_that_reads_them() -> None:
         TrainConfig(algo="drqv2").resolved()
     with pytest.raises(ValueError, match="--algo drqv2"):
         TrainConfig(algo="td3", observe=("pixels",)).resolved()
-    with pytest.raises(ValueError, match="unknown pixel_state 'valve'"):
+    with pytest.raises(ValueError, match=r"pixel_state must be one of joints, goal, got \('valve',\)"):
         TrainConfig(algo="drqv2", observe=("pixels",), pixel_state=("valve",)).resolved()
     assert PixelSpec.of(config(pixel_state=("joints", "goal"))).state_dim == 10
 

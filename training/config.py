@@ -79,6 +79,10 @@ Network = Literal["mlp", "lab-bn"]  # training.algorithms.networks builds them
 WeightInit = Literal["torch", "orthogonal"]
 TD3ActorLoss = Literal["q1", "min"]  # min: training.algorithms.losses.MinQTD3Loss
 SAC_UPDATES, NETWORKS = get_args(SacUpdate), get_args(Network)
+# What a pixel learner may take beside the picture: the joint angles (the rig knows them from its
+# servos), the goal (not in the picture)
+PixelStatePart = Literal["joints", "goal"]
+PIXEL_STATE_PARTS = get_args(PixelStatePart)
 WEIGHT_INITS, TD3_ACTOR_LOSSES = get_args(WeightInit), get_args(TD3ActorLoss)
 CLAMPED_EXP = "clamp_exp"  # sac_scale_mapping: scale = exp(clamp(x)), the lab's SAC head
 
@@ -255,9 +259,9 @@ class AlgorithmConfig:
     td3_actor_loss: TD3ActorLoss = "q1"
     sac_update: SacUpdate = "joint"
     impl: Impl = "fused"
-    # a pixel learner's (drqv2) input beside the picture: parts of the vector observation,
-    # training.algorithms.drqv2.STATE_PARTS ("joints", "goal"); the others read the whole vector
-    pixel_state: Annotated[tuple[str, ...], Field(strict=False)] = ("goal",)
+    # a pixel learner's (drqv2) input beside the picture: parts of the vector observation
+    # (training.algorithms.drqv2.STATE_PARTS slices them); the others read the whole vector
+    pixel_state: Annotated[tuple[PixelStatePart, ...], Field(strict=False)] = ("goal",)
 
 
 @pydantic_dataclass(config=STRICT)
@@ -403,12 +407,6 @@ class TrainConfig:
                              "reads the vector observation: leave pixels out of --observe, or give --algo drqv2")
         if reader and not pictures:
             raise ValueError(f"--algo {self.algo} learns from the rig camera's pictures: add --observe pixels")
-        if reader:
-            from training.algorithms.drqv2 import STATE_PARTS
-
-            unknown = [p for p in self.pixel_state if p not in STATE_PARTS]
-            if unknown:
-                raise ValueError(f"unknown pixel_state {', '.join(map(repr, unknown))}; valid: {', '.join(STATE_PARTS)}")
 
     def _validate_learner(self) -> None:
         profile_values(self.profile, self.algo)

@@ -43,12 +43,15 @@ from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 
 from training.algorithms.flat import check_policy_size
 from training.algorithms.networks import QNet, make_mlp
+from training.config import PIXEL_STATE_PARTS
 from training.timing import Timer
 from twin.observation import GOAL_ANGLE, JOINTS, PIXELS_SIDE
 
 # The parts of the env's vector observation (twin.observation) a pixel learner may take beside the
-# picture: the joint angles (the rig knows them from its servos), the goal (not in the picture)
+# picture (training.config.PIXEL_STATE_PARTS names them): where each lies in the vector
 STATE_PARTS: dict[str, slice] = {"joints": JOINTS, "goal": slice(GOAL_ANGLE, GOAL_ANGLE + 1)}
+assert tuple(STATE_PARTS) == PIXEL_STATE_PARTS, "training.config.PixelStatePart and STATE_PARTS name the same parts"
+
 
 
 @dataclass(frozen=True)
