@@ -19,8 +19,8 @@ def test_a_profile_and_a_file_that_contradicts_it_are_an_error(tmp_path: Path, c
     assert "contradict" in err and "hidden_sizes: profile (1024, 1024), file (256, 256)" in err and "Traceback" not in err
     assert not (tmp_path / "run").exists()
     # a file that leaves the profile's settings alone is fine with it (checked here without training)
-    from training.commands import _check_profile_against_file
+    from training.config import check_profile_against_file
 
-    _check_profile_against_file("lab", "td3", {"task_def": "strict", "exploration_steps": 10}, tmp_path / "s.toml")
+    check_profile_against_file("lab", "td3", {"task_def": "strict", "exploration_steps": 10}, tmp_path / "s.toml")
     with pytest.raises(ValueError, match="hidden_sizes: profile"):
-        _check_profile_against_file("lab", "td3", {"hidden_sizes": [256, 256]}, tmp_path / "s.toml")
+        check_profile_against_file("lab", "td3", {"hidden_sizes": [256, 256]}, tmp_path / "s.toml")
