@@ -197,7 +197,7 @@ def _fake_run(tmp: Path, q_values: float = 0.0) -> SimpleNamespace:
     agent = SimpleNamespace(n_updates=0, last_losses={"loss_qvalue": torch.tensor(0.5)},
                             q_of_policy=lambda obs: torch.full((obs.shape[0],), q_values))
     return SimpleNamespace(
-        paths=SimpleNamespace(root=tmp, faults=tmp / "faults.csv"), counters=SimpleNamespace(total_steps=5, episodes=0),
+        folder=SimpleNamespace(root=tmp, faults=tmp / "faults.csv"), counters=SimpleNamespace(total_steps=5, episodes=0),
         cfg=SimpleNamespace(task_def="lab", gamma=0.99, reward_contact=0.0, total_steps=100, algo="td3", task="90",
                             backend="real", seed=10),
         agent=agent, buffer=_Rows(10), obs_dim=3, timer=Timer(), env=None, recent=[], final=None, paper=None)

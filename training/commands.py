@@ -475,7 +475,7 @@ def _train_seeds(args: argparse.Namespace) -> int:
             if tr.final is not None:
                 rate = tr.final.get("success_rate")
                 print(f"seed {tr.cfg.seed}: final test success rate {rate if rate is None else f'{rate:.2f}'} "
-                      f"over {tr.final.get('episodes')} episodes -> {tr.paths.root}")
+                      f"over {tr.final.get('episodes')} episodes -> {tr.folder.root}")
     return code
 
 

@@ -71,7 +71,7 @@ class WatchedRun(Protocol):
     def recent(self) -> Any: ...
 
     @property
-    def paths(self) -> Any: ...
+    def folder(self) -> Any: ...
 
 
 class NullMonitor:
@@ -155,7 +155,7 @@ class RunMonitor:
     def open(self, tr: WatchedRun, resumed: bool) -> None:
         t0 = time.perf_counter()
         self.tr = tr
-        root = tr.paths.root
+        root = tr.folder.root
         step = tr.counters.total_steps if resumed else None
         self.scalars = Scalars({name: open_logger(name, root, step) for name in self.cfg.loggers})
         from twin.task_def import get_task_def
@@ -166,7 +166,7 @@ class RunMonitor:
         self._session0 = (now, tr.counters.total_steps, tr.agent.n_updates)
         self._mark = self._session0
         self._next_learner = (tr.agent.n_updates // self.cfg.learner_every_updates + 1) * self.cfg.learner_every_updates
-        self.faults = FaultTail(tr.paths.faults)
+        self.faults = FaultTail(tr.folder.faults)
         self._beat = (now, tr.counters.total_steps, 0.0)
         self.live = {"run": str(root), "algo": cfg.algo, "task": cfg.task, "backend": cfg.backend, "seed": cfg.seed,
                      "total_steps": cfg.total_steps, "pid": os.getpid(), "loggers": list(self.cfg.loggers),
@@ -255,7 +255,7 @@ class RunMonitor:
         except Exception as exc:  # noqa: BLE001 - a failed read of the vital signs is no fault of the run
             log.debug("the rig's vital signs could not be read: %s", exc)
             vitals = {}
-        if not vitals and not tr.paths.faults.exists():  # nothing of a rig: no faults.csv either
+        if not vitals and not tr.folder.faults.exists():  # nothing of a rig: no faults.csv either
             return {}
         for sid, reading in sorted(vitals.items()):
             for key, v in reading.items():
@@ -360,7 +360,7 @@ class RunMonitor:
         self.live["monitor_s"] = round(self.seconds, 4)
         self.live["monitor_s_by_call"] = {k: round(v, 5) for k, v in self.timer.as_dict().items()}
         self.live["monitor_calls"] = dict(self.calls)
-        path = self.tr.paths.root / LIVE_NAME
+        path = self.tr.folder.root / LIVE_NAME
         tmp = path.with_name(f".{LIVE_NAME}.tmp")
         try:
             tmp.write_text(json.dumps(self.live, indent=1, default=str) + "\n", encoding="utf-8")

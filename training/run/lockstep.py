@@ -352,7 +352,7 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
         worker = EnvProcess([tr.cfg for tr in trainers])
     try:
         for k, tr in enumerate(trainers):
-            existed = tr.paths.root.exists()
+            existed = tr.folder.root.exists()
             try:
                 tr.open(lane_env=worker.lane(k) if worker is not None else None, group_seeds=seeds)
             except RigUnavailableError as exc:
@@ -387,7 +387,7 @@ def _check_group(trainers: list[Trainer]) -> None:
     if not first.overlap_env or first.log_polls or first.twin_monitor:
         raise ValueError("--seeds steps the seeds' envs in one worker process: leave out --no-overlap, "
                          "--log-polls and --twin-monitor (or train one --seed at a time)")
-    dirs = [Path(tr.paths.root).resolve() for tr in trainers]
+    dirs = [Path(tr.folder.root).resolve() for tr in trainers]
     if len(set(dirs)) != len(dirs):
         raise ValueError("each seed of --seeds needs its own run folder")
 

@@ -126,11 +126,6 @@ class Trainer:
 
     # --- the run's record, read ---------------------------------------------------------------
     @property
-    def paths(self) -> RunFolder:
-        """The run's folder (its files)."""
-        return self.folder
-
-    @property
     def counters(self) -> Counters:
         return self.state.counters
 
@@ -279,7 +274,7 @@ class Trainer:
     def final_test(self) -> dict[str, Any]:
         cfg = self.cfg
         n = max(1, cfg.final_test_steps // cfg.max_episode_steps) if cfg.final_test_steps else 0
-        return run_test(self.env, self.agent, cfg.seed, n, cfg.max_episode_steps, self.paths.test_csv,
+        return run_test(self.env, self.agent, cfg.seed, n, cfg.max_episode_steps, self.folder.test_csv,
                         timer=self.timer, polls=self.polls)
 
     def paper_test(self) -> dict[str, Any] | None:
@@ -293,7 +288,7 @@ class Trainer:
                     "protocol": "paper", "note": "no best policy: no training step has run"}
         with policy_swapped(self.agent, self.best.policy):
             acting = PaperActingPolicy(self.agent, cfg.algo, cfg.seed)
-            result = run_paper_test(self.env, acting, cfg.seed, self.paths.paper_test_csv, cfg.paper_test_steps,
+            result = run_paper_test(self.env, acting, cfg.seed, self.folder.paper_test_csv, cfg.paper_test_steps,
                                     cfg.max_episode_steps, timer=self.timer, polls=self.polls)
         return {**result, "policy": PAPER_TEST_POLICY, "best_policy": self.best.summary()}
 
@@ -320,8 +315,8 @@ class Trainer:
             self.agent = self.hooks.wrap_agent(self.agent, self)
         note_commit(self.state, self.commit)
         cfg, c = self.cfg, self.counters
-        if c.training_done and c.total_steps >= cfg.total_steps and self.paths.summary.exists():
-            log.info("%s has finished already (%d steps); nothing to do", self.paths.root, c.total_steps)
+        if c.training_done and c.total_steps >= cfg.total_steps and self.folder.summary.exists():
+            log.info("%s has finished already (%d steps); nothing to do", self.folder.root, c.total_steps)
             self.close()
             return False
         if c.training_done and c.total_steps < cfg.total_steps:
@@ -346,12 +341,12 @@ class Trainer:
         except RigUnavailableError as exc:
             return self.stop_for_rig(exc)
         set_wall_s(self.state, time.perf_counter() - wall0)
-        write_policy_file(self.paths.root, self.cfg, self.agent, self.best, c.total_steps, self.obs_dim, self.act_dim)
+        write_policy_file(self.folder.root, self.cfg, self.agent, self.best, c.total_steps, self.obs_dim, self.act_dim)
         # The env (the rig: homed, then relaxed) is closed before the record is written: a fault on
         # that last move is the run's too, and summary.json's rig_health counts it as faults.csv does.
         self._close_env()
         self._write_summary(train_wall_s, steps_done, updates_done)
-        plot_run(self.paths.root)
+        plot_run(self.folder.root)
         self.monitor.finished(self)
         self.close()
         return 0
