@@ -112,20 +112,27 @@ def test_a_watched_run_computes_what_an_unwatched_one_does(tmp_path: Path, watch
 
 
 @pytest.mark.heavy
-def test_a_resumed_run_continues_its_logs_without_a_second_copy_of_a_step(tmp_path: Path, monkeypatch) -> None:
-    from training.run.loop import Trainer
+def test_a_resumed_run_continues_its_logs_without_a_second_copy_of_a_step(tmp_path: Path) -> None:
+    from training.cli import build_parser
+    from training.commands import config_from_args, monitor_config_from_args
+    from training.monitor.hook import make_monitor
+    from training.run.lockstep import train
+    from training.run.loop import RunHooks, Trainer
 
     run = tmp_path / "run"
     settings = SMALL.replace("eval_every_episodes = 2", "eval_every_episodes = 5")
-    real = Trainer.evaluate_now
+    (tmp_path / "small.toml").write_text(settings)
+    args = build_parser().parse_args(["train", "--steps", str(STEPS), "--config", str(tmp_path / "small.toml"),
+                                      "--run-dir", str(run), "--logger", "tensorboard", "--logger", "csv"])
 
-    def stop_at_episode_5(self: Trainer) -> None:  # after episode 5's row (step 50); its checkpoint was at 40
+    def stop_at_episode_5(_: Trainer) -> None:  # after episode 5's row (step 50); its checkpoint was at 40
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(Trainer, "evaluate_now", stop_at_episode_5)
-    assert _train(tmp_path, run, "--logger", "tensorboard", "--logger", "csv", settings=settings) == 130
+    first = Trainer(config_from_args(args), run, progress=False, monitor=make_monitor(monitor_config_from_args(args)),
+                    hooks=RunHooks(evaluating=stop_at_episode_5))
+    with pytest.raises(KeyboardInterrupt):  # what the CLI answers with exit code 130
+        train(first)
     assert [s for s, _ in _scalars(run)["train/episode_return"]] == [10, 20, 30, 40, 50]  # 50: logged, then lost
-    monkeypatch.setattr(Trainer, "evaluate_now", real)
     assert _train(tmp_path, run, "--resume", "--logger", "tensorboard", "--logger", "csv", settings=settings) == 0
     steps = [int(r["total_steps"]) for r in read_csv(run / "train.csv")]
     assert steps == [10, 20, 30, 40, 50, 60]

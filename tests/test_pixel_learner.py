@@ -118,6 +118,17 @@ def test_the_critic_trains_the_encoder_and_the_actor_does_not() -> None:
     assert set(a.last_losses) == {"loss_qvalue", "loss_actor"}
 
 
+def test_the_critic_loss_is_the_configs() -> None:
+    """`critic_loss` reaches the pixel learner's TD3 loss as it reaches the other learners'."""
+    rows = replay(20).sample(2, 8)
+    l2, huber = agent(0, spec=SMALL), agent(0, spec=SMALL, critic_loss="smooth_l1")
+    assert (l2.loss.loss_function, huber.loss.loss_function) == ("l2", "smooth_l1")
+    assert torch.equal(l2.policy_fingerprint(), huber.policy_fingerprint())  # the same start
+    l2.update(rows)
+    huber.update(rows)
+    assert not torch.equal(l2.last_losses["loss_qvalue"], huber.last_losses["loss_qvalue"])
+
+
 def test_state_round_trip_then_identical_updates() -> None:
     buf = replay(20)
     a = agent(0, spec=SMALL)

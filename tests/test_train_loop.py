@@ -20,7 +20,7 @@ from training.config import TrainConfig
 from training.io import CsvLog, read_csv
 from training.run import checkpoint as ckpt
 from training.run.lockstep import train
-from training.run.loop import EVAL_COLUMNS, TRAIN_COLUMNS, RunHooks, Trainer, episode_seed
+from training.run.loop import TRAIN_COLUMNS, RunHooks, Trainer, episode_seed
 from twin.backend import Backend, RigUnavailableError, StepReport
 from twin.env import ValveRotationEnv
 from twin.episode import EpisodeConfig
@@ -315,16 +315,22 @@ def test_rig_unavailable_saves_a_checkpoint_and_resume_continues(tmp_path: Path)
 
 def test_evaluation_does_not_change_the_policy_or_the_training_stream(tmp_path: Path) -> None:
     cfg = small_cfg(total_steps=100, exploration_steps=40, final_test_steps=0, paper_test_steps=0, eval_every_episodes=100)
-    tr = Trainer(cfg, tmp_path / "a", progress=False, env_factory=toy_factory())
+    seen: dict[str, tuple] = {}
+
+    def state(tr: Trainer) -> tuple:
+        return (tr.agent.policy_fingerprint(), tr.agent.gen.get_state(), tr.buffer.gen.get_state(), len(tr.buffer),
+                tr.agent.n_updates, torch.get_rng_state())
+
+    def evaluate_once_more(tr: Trainer) -> None:  # training has ended; its env and logs are still open
+        seen["before"] = state(tr)
+        tr.evaluate_now()
+        seen["after"] = state(tr)
+
+    tr = Trainer(cfg, tmp_path / "a", progress=False, env_factory=toy_factory(),
+                 hooks=RunHooks(training_ended=evaluate_once_more))
     train(tr)
-    before = (tr.agent.policy_fingerprint(), tr.agent.gen.get_state(), tr.buffer.gen.get_state(), len(tr.buffer),
-              tr.agent.n_updates, torch.get_rng_state())
-    tr.env = toy_factory()(tr.cfg, None)  # run() closed its env and logs
-    tr.eval_log = CsvLog(tmp_path / "a" / "eval.csv", EVAL_COLUMNS)
-    tr.evaluate_now()
-    tr.close()
-    after = (tr.agent.policy_fingerprint(), tr.agent.gen.get_state(), tr.buffer.gen.get_state(), len(tr.buffer),
-             tr.agent.n_updates, torch.get_rng_state())
+    before, after = seen["before"], seen["after"]
+    assert len(read_csv(tmp_path / "a" / "eval.csv")) == 1
     assert torch.equal(before[0], after[0])
     assert torch.equal(before[1], after[1]) and torch.equal(before[2], after[2]) and torch.equal(before[5], after[5])
     assert before[3:5] == after[3:5]

@@ -151,7 +151,7 @@ class DrQv2Agent:
                                     in_keys=["observation", "action"], out_keys=["state_action_value"])
                    for _ in range(2)]
         self.loss = TD3Loss(self.actor, critics, action_spec=Bounded(-1.0, 1.0, shape=(act_dim,)), num_qvalue_nets=2,
-                            policy_noise=cfg.policy_noise, noise_clip=cfg.noise_clip, loss_function="l2",
+                            policy_noise=cfg.policy_noise, noise_clip=cfg.noise_clip, loss_function=cfg.critic_loss,
                             delay_actor=True, delay_qvalue=True, deactivate_vmap=True)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
         self.critic0 = critics[0]

@@ -212,6 +212,10 @@ class EnvProcess:
     def lane(self, k: int) -> "LaneEnv":
         return LaneEnv(self, k)
 
+    def set_lane_seed(self, k: int, seed: int | None) -> None:
+        """The seed lane k's next reset uses (an episode's seed)."""
+        self._seeds[k] = seed
+
     def reset_lane(self, k: int) -> TensorDictBase:
         self._send(("reset", (k, self._seeds[k])))
         return _from_arrays(self._reply())
@@ -236,7 +240,7 @@ class EnvProcess:
 
     # --- the one env of a single config ----------------------------------------------------------
     def set_seed(self, seed: int | None) -> None:
-        self._seeds[0] = seed
+        self.set_lane_seed(0, seed)
 
     def reset(self) -> TensorDictBase:
         return self.reset_lane(0)
@@ -281,7 +285,7 @@ class LaneEnv:
         self.last_step_s = 0.0
 
     def set_seed(self, seed: int | None) -> None:
-        self.worker._seeds[self.k] = seed
+        self.worker.set_lane_seed(self.k, seed)
 
     def reset(self) -> TensorDictBase:
         return self.worker.reset_lane(self.k)
