@@ -11,7 +11,7 @@ last policy) and once with the paper's (`--protocol paper`: the best policy acti
 code acted, 1000 steps, success over the last <= 100 episodes). A cell is the mean over its seeds
 with a 95 % interval over seeds and episodes (training.reports.stats.seed_episode_interval).
 
-Each run is copied into OUT/<row>/<rig>/<run>/ and tested there (the committed run is not written
+Each run is copied into OUT/<row>/<rig>/<run>/<test>/ and tested there (the committed run is not written
 to); a test whose result file is there already is not run again, so the command resumes. Tests run
 `--parallel` at a time, each on a virtual rig of its own. `--realtime` runs the rig's clock as
 the rig's (slow: a blocked step of the lab's task lasts its 5 s); the default clock advances the
@@ -53,7 +53,9 @@ class Job:
     test: str
 
     def folder(self, out: Path) -> Path:
-        return out / self.row.replace(":", "-") / self.rig / self.run.name
+        """A copy of the run per test: `evaluate` locks the run folder it writes, so two tests of
+        one run at once each need their own."""
+        return out / self.row.replace(":", "-") / self.rig / self.run.name / self.test
 
     def result(self, out: Path) -> Path:
         stem = "evaluate-real" + ("-paper" if self.test == "paper" else "")

@@ -47,7 +47,7 @@ def test_the_table_reads_each_cell_from_its_own_files(tmp_path: Path) -> None:
     path = tt.Job("nominal", "flexible", runs[0], "paper").result(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"success": 0.25, "window_successes": 25, "window_episodes": 100}))
-    assert tt.Job("calibrated:worn", "worn", runs[0], "final").folder(out) == out / "calibrated-worn" / "worn" / runs[0].name
+    assert tt.Job("calibrated:worn", "worn", runs[0], "final").folder(out) == out / "calibrated-worn" / "worn" / runs[0].name / "final"
 
     table = tt.report(rows, rigs, out)
     nominal = table["nominal"]
