@@ -167,3 +167,79 @@ def test_checkpoints_hold_no_uninitialised_memory() -> None:
         fill(buf, [3, 4])
         states.append(buf.state_dict()["slots"])
     assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+
+
+# --- the frame log: a checkpoint counts the frames, the run folder's file holds them ---------------
+def logged(path, capacity: int = 40, seed: int = 5, k: int = 3) -> ImageReplay:
+    return ImageReplay(capacity, OBS, ACT, torch.Generator().manual_seed(seed), frame_shape=(SIDE, SIDE, 3),
+                       frame_stack=k, frame_log=path)
+
+
+def same_replay(a: ImageReplay, b: ImageReplay) -> None:
+    assert (a.size, a.cursor, a.total_added, a.frames_written) == (b.size, b.cursor, b.total_added, b.frames_written)
+    for key in a._store:
+        assert torch.equal(a._store[key][: a.size], b._store[key][: b.size]), key
+    assert torch.equal(a.gen.get_state(), b.gen.get_state())
+    idx = a.sampleable()
+    assert torch.equal(idx, b.sampleable())
+    ga, gb = a.gather(idx, 1), b.gather(idx, 1)  # every transition, stacks and all
+    assert all(torch.equal(ga[key], gb[key]) for key in ga.keys())
+
+
+@pytest.mark.parametrize("lengths", [[6, 9, 4], [6, 9, 4, 12, 8, 7]])  # within the ring, and wrapped past it
+def test_a_logged_replay_checkpoints_the_count_and_resumes_every_slot(tmp_path, lengths: list[int]) -> None:
+    a = logged(tmp_path / "frames.u8")
+    fill(a, lengths)
+    state = a.state_dict()
+    assert "frame" not in state["slots"] and state["frame_log"]["frames"] == a.frames_written == sum(lengths) + len(lengths)
+    assert (tmp_path / "frames.u8").stat().st_size == a.frames_written * SIDE * SIDE * 3
+    inline = ImageReplay(40, OBS, ACT, torch.Generator().manual_seed(5), frame_shape=(SIDE, SIDE, 3), frame_stack=3)
+    fill(inline, lengths)
+    assert "frame" in inline.state_dict()["slots"]  # without a log, the frames go into the checkpoint
+    b = logged(tmp_path / "frames.u8", seed=99)
+    b.load_state_dict(state)
+    same_replay(a, b)
+    same_replay(b, inline)
+    for buf in (a, b):  # and both go on alike
+        fill(buf, [5])
+    same_replay(a, b)
+
+
+def test_a_withdrawn_episode_leaves_the_log_and_an_older_checkpoint_still_loads(tmp_path) -> None:
+    a = logged(tmp_path / "frames.u8", capacity=30)
+    fill(a, [6, 9])
+    older = a.state_dict()
+    fill(a, [7])
+    a.begin_episode()  # an episode a fault ends: withdrawn
+    obs = frame_of(500)
+    for t in range(4):
+        a.add(obs, torch.zeros(ACT), 0.0, frame_of(501 + t), False)
+        obs = frame_of(501 + t)
+    a.rollback_episode()
+    newer = a.state_dict()
+    assert newer["frame_log"]["frames"] == 6 + 9 + 7 + 3
+    assert (tmp_path / "frames.u8").stat().st_size == newer["frame_log"]["frames"] * SIDE * SIDE * 3
+    b = logged(tmp_path / "frames.u8", capacity=30, seed=1)
+    b.load_state_dict(newer)
+    same_replay(a, b)
+    c = logged(tmp_path / "frames.u8", capacity=30, seed=1)  # checkpoint.prev.pt's: fewer frames than the file
+    c.load_state_dict(older)
+    again = logged(tmp_path / "other.u8", capacity=30)
+    fill(again, [6, 9])
+    same_replay(c, again)
+    fill(c, [7])  # its next frames replace the file's newer ones
+    assert c.state_dict()["frame_log"]["frames"] == 7 + 10 + 8
+    assert torch.equal(c.log.read(17, 25), a.log.read(17, 25))  # the same frames: fill() counts ids alike
+
+
+def test_a_frame_file_shorter_than_its_checkpoint_is_refused(tmp_path) -> None:
+    a = logged(tmp_path / "frames.u8")
+    fill(a, [6, 9])
+    state = a.state_dict()
+    a.close()
+    with open(tmp_path / "frames.u8", "r+b") as f:
+        f.truncate(3 * SIDE * SIDE * 3)
+    with pytest.raises(ValueError, match="holds 3 frames"):
+        logged(tmp_path / "frames.u8").load_state_dict(state)
+    with pytest.raises(ValueError, match="frame_log"):
+        ImageReplay(40, OBS, ACT, torch.Generator(), frame_shape=(SIDE, SIDE, 3), frame_stack=3).load_state_dict(state)

@@ -52,3 +52,7 @@ def test_drqv2_trains_on_pixels_stores_frames_once_and_resumes_exactly(tmp_path:
     for key in ("encoder", "loss"):
         assert all(torch.equal(a["agent"][key][k], b["agent"][key][k]) for k in a["agent"][key]), key
     assert all(torch.equal(a["buffer"]["slots"][k], b["buffer"]["slots"][k]) for k in a["buffer"]["slots"])
+    # the frames are in the run folder's frame log, each once, not in the checkpoint
+    assert "frame" not in a["buffer"]["slots"] and a["buffer"]["frame_log"]["frames"] == 44
+    assert (tmp_path / "whole" / "frames.u8").stat().st_size == 44 * whole.buffer.log.frame_bytes
+    assert (tmp_path / "whole" / "frames.u8").read_bytes() == (tmp_path / "split" / "frames.u8").read_bytes()

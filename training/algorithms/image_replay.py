@@ -24,15 +24,25 @@ of 50-step episodes). Storage grows by doubling, on torch.empty, up to the capac
 costs what it holds (benchmarks/image_replay_memory.py measures it: docs/results/camera/). Sampling
 is uniform with replacement over the sampleable transitions, from the buffer's own generator; the
 rows of an episode a hardware fault ended are withdrawn with `rollback_episode`, as in ReplayBuffer.
+A run's replay logs its frames (`frame_log`, the run folder's frames.u8, FrameLog below): every
+frame written, in order, appended to the file as it is stored, so that a checkpoint holds how many
+there are and not the frames (1.3 GB at 60,000 steps of 84 x 84, at every checkpoint otherwise);
+a resume rebuilds the ring's frames from the file's last ones. The j-th frame written went to slot
+j % capacity (the cursor steps one slot a frame, and a withdrawn episode takes its frames off the
+file's end as it takes its slots back), so the file and the count give back every slot.
 Not TorchRL's ReplayBuffer: its storages keep a transition's ("next", "pixels") in the transition's
 own entry (each frame twice), and it cannot withdraw an episode (ReplayBuffer's docstring says so too).
 """
 
 from __future__ import annotations
 
+import math
+import os
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 
@@ -44,6 +54,69 @@ _INITIAL_SLOTS = 1024
 PIXELS, OBSERVATION = "pixels", "observation"  # the env's keys (twin.env)
 
 
+class FrameLog:
+    """The frames an image replay wrote, in order, in one file of raw uint8 frames. Written as the
+    frames are stored; `sync(n)` cuts it to n frames and makes them durable (a checkpoint's);
+    `read(start, stop)` gives frames back. Opened on first use; a write at an index below its end
+    first cuts off what a withdrawn episode or a run replaced from the start had left there."""
+
+    def __init__(self, path: Path, frame_shape: tuple[int, int, int]) -> None:
+        self.path = Path(path)
+        self.frame_shape = tuple(frame_shape)
+        self.frame_bytes = math.prod(self.frame_shape)
+        self._file: Any = None
+        self.frames = 0  # frames in the file
+
+    def _open(self) -> Any:
+        if self._file is None:
+            self._file = open(self.path, "r+b" if self.path.exists() else "w+b")
+            self.frames = os.fstat(self._file.fileno()).st_size // self.frame_bytes
+            self._file.seek(0, os.SEEK_END)
+        return self._file
+
+    def write(self, index: int, frame: torch.Tensor) -> None:
+        """Frame number `index` (0-based, in the order written); the file ends with it."""
+        f = self._open()
+        if index != self.frames:
+            if index > self.frames:
+                raise ValueError(f"{self.path}: frame {index} written after only {self.frames}")
+            self._cut(index)
+        f.write(frame.contiguous().numpy().tobytes())
+        self.frames += 1
+
+    def _cut(self, frames: int) -> None:
+        f = self._open()
+        f.flush()
+        f.truncate(frames * self.frame_bytes)
+        f.seek(0, os.SEEK_END)
+        self.frames = frames
+
+    def sync(self, frames: int) -> None:
+        """The file holds exactly `frames` frames, on disk."""
+        f = self._open()
+        if frames > self.frames:
+            raise ValueError(f"{self.path} holds {self.frames} frames; the replay says it wrote {frames}")
+        if frames < self.frames:
+            self._cut(frames)
+        f.flush()
+        os.fsync(f.fileno())
+
+    def read(self, start: int, stop: int) -> torch.Tensor:
+        """Frames start..stop-1, (stop - start, H, W, C) uint8."""
+        self._open().flush()
+        if stop > self.frames:
+            raise ValueError(f"{self.path} holds {self.frames} frames, not the {stop} this checkpoint counts: "
+                             "it is not this run's frame file (restore the run folder whole, or --start-over)")
+        data = np.fromfile(self.path, dtype=np.uint8, count=(stop - start) * self.frame_bytes,
+                           offset=start * self.frame_bytes)
+        return torch.from_numpy(data).reshape(stop - start, *self.frame_shape)
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
 class ImageReplay:
     """Frames once, transitions by slot pairs; the interface of ReplayBuffer the loop uses (add,
     begin/end/rollback_episode, sample, draw, gather, state_dict) with TensorDict observations."""
@@ -51,7 +124,8 @@ class ImageReplay:
     draws_ahead = False  # draw(ahead=1) is not offered: an add may write one slot or two
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, generator: torch.Generator,
-                 frame_shape: tuple[int, int, int] = (84, 84, 3), frame_stack: int = 1) -> None:
+                 frame_shape: tuple[int, int, int] = (84, 84, 3), frame_stack: int = 1,
+                 frame_log: Path | None = None) -> None:
         if frame_stack < 1:
             raise ValueError(f"frame_stack must be 1 or more, got {frame_stack}")
         if capacity < frame_stack + 2:
@@ -68,6 +142,8 @@ class ImageReplay:
         self._continuing = False  # the episode in progress has its newest frame at cursor - 1
         self._episode_start: tuple[int, int, int, bool] | None = None
         self._overwritten: list[tuple[int, dict[str, torch.Tensor]]] = []
+        self.frames_written = 0  # frames stored, net of withdrawn episodes' (frame j went to slot j % capacity)
+        self.log = FrameLog(frame_log, self.frame_shape) if frame_log is not None else None
 
     # storage ----------------------------------------------------------------------------------
     def _empty(self, slots: int) -> dict[str, torch.Tensor]:
@@ -105,6 +181,9 @@ class ImageReplay:
         if self.size == self.capacity and self._episode_start is not None:
             self._overwritten.append((s, {k: t[s].clone() for k, t in st.items()}))
         st["frame"][s] = frame
+        if self.log is not None:
+            self.log.write(self.frames_written, frame)
+        self.frames_written += 1
         st["observation"][s] = observation
         st["has_prev"][s] = action is not None
         st["action"][s] = action if action is not None else 0.0  # a reset frame: no step led to it
@@ -138,7 +217,7 @@ class ImageReplay:
     def begin_episode(self) -> None:
         """The next add starts an episode (its obs is a reset frame)."""
         self._continuing = False
-        self._episode_start = (self.size, self.cursor, self.total_added, False)
+        self._episode_start = (self.size, self.cursor, self.total_added, False, self.frames_written)
         self._overwritten = []
 
     def end_episode(self) -> None:
@@ -151,12 +230,13 @@ class ImageReplay:
         """Withdraw every transition added since `begin_episode` (restoring the slots it overwrote)."""
         if self._episode_start is None:
             return 0
-        size, cursor, total, continuing = self._episode_start
+        size, cursor, total, continuing, frames = self._episode_start
         for s, old in reversed(self._overwritten):
             for key, t in old.items():
                 self._store[key][s] = t
         removed = self.total_added - total
         self.size, self.cursor, self.total_added, self._continuing = size, cursor, total, continuing
+        self.frames_written = frames  # the file's frames past it are cut at the next write or sync
         self._overwritten = []
         return removed
 
@@ -231,18 +311,25 @@ class ImageReplay:
 
     # checkpoints ------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        return {
+        """Everything but, where the frames are logged, the frames: those the log holds, synced."""
+        slots = {k: t[: self.size].clone() for k, t in self._store.items() if k != "frame" or self.log is None}
+        state = {
             "kind": "image",
             "layout": (self.obs_dim, self.act_dim),
             "frame_shape": self.frame_shape,
             "frame_stack": self.frame_stack,
             "capacity": self.capacity,
-            "slots": {k: t[: self.size].clone() for k, t in self._store.items()},
+            "slots": slots,
+            "size": self.size,
             "cursor": self.cursor,
             "total_added": self.total_added,
             "continuing": self._continuing,
             "generator": self.gen.get_state(),
         }
+        if self.log is not None:
+            self.log.sync(self.frames_written)
+            state["frame_log"] = {"file": self.log.path.name, "frames": self.frames_written}
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         mine = ((self.obs_dim, self.act_dim), self.frame_shape, self.frame_stack, self.capacity)
@@ -250,7 +337,11 @@ class ImageReplay:
         if state.get("kind") != "image" or mine != theirs:
             raise ValueError(f"image replay (layout, frame shape, stack, capacity) {theirs if state.get('kind') == 'image' else 'of vectors'} "
                              f"differs from this run's {mine}")
-        n = int(state["slots"]["frame"].shape[0])
+        logged = state.get("frame_log")
+        if logged is not None and self.log is None:
+            raise ValueError(f"this checkpoint's frames are in its run folder's {logged['file']}; load it into a replay "
+                             "given that file (frame_log)")
+        n = int(state.get("size", state["slots"]["observation"].shape[0]))
         slots = _INITIAL_SLOTS
         while slots < n:
             slots *= 2
@@ -264,14 +355,36 @@ class ImageReplay:
         self.gen.set_state(state["generator"])
         self._episode_start = None
         self._overwritten = []
+        if logged is None:  # frames in the checkpoint itself (a checkpoint from before the log)
+            self.frames_written = n if n < self.capacity else self.cursor + self.capacity
+            if self.log is not None and n < self.capacity:  # frame j is slot j: the log starts from them
+                for j in range(n):
+                    self.log.write(j, self._store["frame"][j])
+            elif self.log is not None:  # a full ring's frames cannot start a log at frame 0: kept inline
+                self.log.close()
+                self.log = None
+            return
+        self.frames_written = int(logged["frames"])
+        chunk = 4096  # read in pieces: the ring's frames, not a second copy of them at once
+        for start in range(self.frames_written - n, self.frames_written, chunk):
+            stop = min(start + chunk, self.frames_written)
+            self._store["frame"][torch.arange(start, stop) % self.capacity] = self.log.read(start, stop)
+
+    def close(self) -> None:
+        """Closes the frame log's file (a run's end)."""
+        if self.log is not None:
+            self.log.close()
 
 
-def replay_for(cfg: Any, obs_dim: int, act_dim: int, generator: torch.Generator) -> ImageReplay | ReplayBuffer:
+def replay_for(cfg: Any, obs_dim: int, act_dim: int, generator: torch.Generator,
+               frame_log: Path | None = None) -> ImageReplay | ReplayBuffer:
     """A run's replay: the image replay where its learner reads pictures (training.algorithms.learners.
-    reads_pixels; `cfg.buffer_size` frame slots, one frame a slot), else the vector replay."""
+    reads_pixels; `cfg.buffer_size` frame slots, one frame a slot, its frames logged to `frame_log`),
+    else the vector replay."""
     if reads_pixels(cfg.algo):
-        return ImageReplay(cfg.buffer_size, obs_dim, act_dim, generator, frame_shape=(PIXELS_SIDE, PIXELS_SIDE, 3))
+        return ImageReplay(cfg.buffer_size, obs_dim, act_dim, generator, frame_shape=(PIXELS_SIDE, PIXELS_SIDE, 3),
+                           frame_log=frame_log)
     return ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, generator)
 
 
-__all__ = ["ImageReplay", "replay_for"]
+__all__ = ["FrameLog", "ImageReplay", "replay_for"]

@@ -134,6 +134,9 @@ class ReplayBuffer:
         return rows[torch.linspace(0, len(rows) - 1, min(len(rows), n)).long(), : self.layout.obs_dim]
 
     # checkpoints ------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Nothing to close: the rows live in memory and in the checkpoint (the image replay logs frames to a file)."""
+
     def state_dict(self) -> dict[str, Any]:
         return {
             "layout": (self.layout.obs_dim, self.layout.act_dim),

@@ -66,6 +66,12 @@ class RunFolder:
         return self.root / "summary.json"
 
     @property
+    def frames(self) -> Path:
+        """A pixel run's camera frames, each once, in the order its image replay wrote them
+        (training.algorithms.image_replay.FrameLog): the checkpoint records how many."""
+        return self.root / "frames.u8"
+
+    @property
     def curves(self) -> Path:
         return self.root / "learning_curves.png"
 

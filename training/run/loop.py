@@ -165,7 +165,8 @@ class Trainer:
         the logs, and the checkpoint's state restored (the agent's seed loads its own)."""
         cfg = self.cfg
         obs_dim, act_dim = self.obs_dim, self.act_dim
-        self.buffer = replay_for(cfg, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed + 1))
+        self.buffer = replay_for(cfg, obs_dim, act_dim, torch.Generator().manual_seed(cfg.seed + 1),
+                                 frame_log=self.folder.frames)
         cfg.write(self.folder.config)
         self.train_log = CsvLog(self.folder.train_csv, TRAIN_COLUMNS + (TWIN_MONITOR_COLUMNS if self.twin_monitor else ()))
         self.eval_log = CsvLog(self.folder.eval_csv, EVAL_COLUMNS)
@@ -376,6 +377,9 @@ class Trainer:
 
     def close(self) -> None:
         self.monitor.close()
+        buffer = getattr(self, "buffer", None)  # none before the run was built
+        if buffer is not None:
+            buffer.close()
         self.folder.close()
         for name in ("train_log", "eval_log"):
             logger = getattr(self, name, None)
