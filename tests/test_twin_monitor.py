@@ -56,12 +56,13 @@ class _Env:
         self.backend = _Backend()
 
 
-def test_run_monitor_warns_in_the_fault_log_once_and_a_resumed_run_does_not_warn_again(monkeypatch, caplog):
-    from training.run import twin_monitor
+def test_run_monitor_warns_in_the_fault_log_once_and_a_resumed_run_does_not_warn_again(caplog):
     from twin.monitor import Prediction
 
     errors = iter([1.0, 1.0, 5.0, 5.0, 5.0, 5.0])
-    monkeypatch.setattr(twin_monitor.Prediction, "of", classmethod(lambda cls, rec, params, rig: Prediction(0.5, next(errors))))
+
+    def predict(rec, params, rig) -> Prediction:
+        return Prediction(0.5, next(errors))
 
     class Recorder:
         def detach(self):
@@ -72,7 +73,7 @@ def test_run_monitor_warns_in_the_fault_log_once_and_a_resumed_run_does_not_warn
 
     env = _Env()
     env.backend.rig = None
-    mon = TwinMonitor(None, DriftDetector(window_episodes=2))
+    mon = TwinMonitor(None, DriftDetector(window_episodes=2), predict=predict)
     rows = []
     for _ in range(6):
         cols = mon.end_episode(env, Recorder(), faulted=False)

@@ -13,6 +13,7 @@ its error is ~0, a check of the replay, not of a rig.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any
 
 from training.io import TRAIN_MONITOR_COLUMNS
@@ -27,9 +28,13 @@ DRIFT_KIND = "twin-drift"
 class TwinMonitor:
     """The twin monitor of one run: a recorder per training episode, its prediction, the drift."""
 
-    def __init__(self, params: Any, detector: DriftDetector | None = None) -> None:
+    def __init__(self, params: Any, detector: DriftDetector | None = None,
+                 predict: Callable[[Any, Any, Any], Prediction] = Prediction.of) -> None:
+        """`predict(recording, params, rig)`: the twin's prediction of an episode (twin.monitor.
+        Prediction.of; a test hands in its own)."""
         self.params = params
         self.detector = detector or DriftDetector()
+        self.predict = predict
         self.last: Prediction | None = None
 
     def recorder(self, env: Any) -> Any:
@@ -49,7 +54,7 @@ class TwinMonitor:
         if faulted:
             self.last = None
             return ("", "")
-        self.last = Prediction.of(recorder.recording(), self.params, env.backend.rig)
+        self.last = self.predict(recorder.recording(), self.params, env.backend.rig)
         if self.detector.observe(self.last.valve_rms_deg):
             message = self.detector.message()
             log.warning("%s", message)
