@@ -158,7 +158,7 @@ def markdown(table: dict, rigs: dict[str, Path]) -> str:
                 elif not c["seeds"]:
                     cells.append("not run")
                 else:
-                    cells.append(f"{c['mean']:.2f} {format_interval(c['interval'])} ({c['seeds']} seeds)")
+                    cells.append(f"{c['mean']:.2f} {format_interval(c['interval'])} ({c['seeds']} seed{'s' * (c['seeds'] != 1)})")
             lines.append(f"| {row} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
