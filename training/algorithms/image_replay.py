@@ -81,7 +81,7 @@ class FrameLog:
             if index > self.frames:
                 raise ValueError(f"{self.path}: frame {index} written after only {self.frames}")
             self._cut(index)
-        f.write(frame.contiguous().numpy().tobytes())
+        f.write(frame.contiguous().numpy())  # the array's own buffer: no bytes copy
         self.frames += 1
 
     def _cut(self, frames: int) -> None:
