@@ -20,10 +20,12 @@ import argparse
 import csv
 import hashlib
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from hardware.virtual.process import RigProcess  # noqa: E402
 
 FAULT_SPEC = "seed=1,drop=0.01,overload=5@40,vanish=7@80:2"  # the README's example
 BASE = ["--algo", "td3", "--task", "90", "--seed", "10", "--steps", "300", "--no-progress"]
@@ -68,14 +70,8 @@ def run_fixture(out: Path) -> None:
     (out / "settings.toml").write_text(SETTINGS)
     for name, extra in SIM_RUNS.items():
         _train(out, name, extra)
-    rig = subprocess.Popen([sys.executable, "-m", "training.cli", "virtual-rig", "--faults", FAULT_SPEC],
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=os.environ)
-    try:
-        port = rig.stdout.readline().strip()
-        _train(out, "virtual-rig", ["--backend", "real", "--port", port])
-    finally:
-        rig.terminate()
-        rig.wait(timeout=30)
+    with RigProcess.start(["--faults", FAULT_SPEC]) as rig:
+        _train(out, "virtual-rig", ["--backend", "real", "--port", rig.port])
 
 
 def digest(out: Path) -> dict:

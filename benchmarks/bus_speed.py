@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -38,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hardware.backend import DynamixelBackend  # noqa: E402
 from hardware.operator import NoOperator  # noqa: E402
+from hardware.virtual.process import RigProcess  # noqa: E402
 from hardware.protocol import (  # noqa: E402
     read_bytes,
     status_packet_bytes,
@@ -47,15 +47,8 @@ from hardware.protocol import (  # noqa: E402
 )
 
 
-def start_rig(realtime: bool, faults: str | None = None) -> tuple[subprocess.Popen, str]:
-    cmd = [sys.executable, "-m", "hardware.commands", "virtual-rig"] + (["--realtime"] if realtime else [])
-    cmd += ["--faults", faults] if faults else []
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    port = proc.stdout.readline().strip()
-    if not port.startswith("/dev/"):
-        proc.kill()
-        raise RuntimeError("the virtual rig did not print its device path")
-    return proc, port
+def start_rig(realtime: bool, faults: str | None = None) -> RigProcess:
+    return RigProcess.start((["--realtime"] if realtime else []) + (["--faults", faults] if faults else []))
 
 
 def round_trip_bytes(n_joints: int) -> int:
@@ -67,9 +60,9 @@ def round_trip_bytes(n_joints: int) -> int:
 
 
 def measure(realtime: bool, n: int, faults: str | None = None) -> dict[str, float]:
-    proc, port = start_rig(realtime, faults)
+    rig = start_rig(realtime, faults)
     try:
-        be = DynamixelBackend(port=port, operator=NoOperator())
+        be = DynamixelBackend(port=rig.port, operator=NoOperator())
         be.home()
         ids = be.all_ids
         delays_s = [be.bus.read(sid, "return_delay_time") * 2e-6 for sid in ids]
@@ -87,8 +80,7 @@ def measure(realtime: bool, n: int, faults: str | None = None) -> dict[str, floa
         faults_seen = be.fault_count
         be.close()
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        rig.stop()
     n_bytes = round_trip_bytes(len(be.rig.joint_ids))
     wire = wire_time_s(n_bytes, be.config.baudrate)
     times.sort()
@@ -106,9 +98,9 @@ def measure(realtime: bool, n: int, faults: str | None = None) -> dict[str, floa
 
 
 def episode_time(steps: int) -> float:
-    proc, port = start_rig(False)
+    rig = start_rig(False)
     try:
-        be = DynamixelBackend(port=port, operator=NoOperator())
+        be = DynamixelBackend(port=rig.port, operator=NoOperator())
         rng = np.random.default_rng(10)
         t0 = time.perf_counter()
         be.home()
@@ -119,8 +111,7 @@ def episode_time(steps: int) -> float:
         dt = time.perf_counter() - t0
         be.close()
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        rig.stop()
     return dt
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hardware.virtual.process import RigProcess  # noqa: E402
 from twin.calibrate import DEFAULT_FIT, calibrate  # noqa: E402
 from twin.modelgen.params import UNIT_TO_SI, GripperParams  # noqa: E402
 from twin.sim.overlay import ParamOverlay  # noqa: E402
@@ -42,15 +43,9 @@ def record(out: Path, duration_s: float, rig_toml: Path, realtime: bool) -> None
         subprocess.run([*gt, "record", "--backend", "sim", "--params", str(rig_toml), "--out", str(out),
                         "--duration", str(duration_s)], check=True, capture_output=True)
         return
-    rig = subprocess.Popen([*gt, "virtual-rig", "--realtime", "--params", str(rig_toml)], stdout=subprocess.PIPE,
-                           stderr=subprocess.DEVNULL, text=True)
-    try:
-        port = rig.stdout.readline().strip()
-        subprocess.run([*gt, "record", "--port", port, "--out", str(out), "--duration", str(duration_s)], check=True,
-                       capture_output=True)
-    finally:
-        rig.terminate()
-        rig.wait(timeout=20)
+    with RigProcess.start(["--realtime", "--params", str(rig_toml)]) as rig:
+        subprocess.run([*gt, "record", "--port", rig.port, "--out", str(out), "--duration", str(duration_s)],
+                       check=True, capture_output=True)
 
 
 def main() -> int:

@@ -34,6 +34,9 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from hardware.virtual.process import RigProcess, RigProcessError  # noqa: E402
+
 GRIPPER_TWIN = str(REPO / ".venv" / "bin" / "gripper-twin") if (REPO / ".venv" / "bin" / "gripper-twin").exists() \
     else (shutil.which("gripper-twin") or "gripper-twin")
 # A vanish lasts 1 s: past the bus's retries with their late windows (~0.25-0.3 s, hardware.config),
@@ -66,23 +69,18 @@ LATE_IN_SUMMARY = re.compile(r"late packets dropped: (\d+)")
 RETRIED_IN_SUMMARY = re.compile(r"packets retried: \d+ \(([^)]*)\)")
 
 
-def start_rig(seed: int, log_path: Path) -> tuple[subprocess.Popen, str]:
-    """A rig whose stderr goes to a file: hours of its log lines would fill a pipe and stop it."""
-    err = open(log_path, "w")
-    rig = subprocess.Popen([GRIPPER_TWIN, "virtual-rig", "--world", "kinematic", "--faults", f"seed={seed},{FAULTS}"],
-                           stdout=subprocess.PIPE, stderr=err, text=True)
-    err.close()
-    port = rig.stdout.readline().strip()
-    if not port.startswith("/dev/"):
-        raise SystemExit(f"soak: the virtual rig did not start: {log_path.read_text()}")
-    return rig, port
+def start_rig(seed: int, log_path: Path) -> RigProcess:
+    """A rig whose stderr goes to `log_path` (hardware.virtual.process: never a pipe)."""
+    try:
+        return RigProcess.start(["--world", "kinematic", "--faults", f"seed={seed},{FAULTS}"], log_path=log_path)
+    except RigProcessError as exc:
+        raise SystemExit(f"soak: {exc}") from None
 
 
-def stop_rig(rig: subprocess.Popen, log_path: Path) -> list[dict]:
+def stop_rig(rig: RigProcess, log_path: Path) -> list[dict]:
     """Stop a rig with SIGTERM (its pty goes, as a pulled cable's device does); the faults it says it
     injected."""
-    rig.send_signal(signal.SIGTERM)
-    rig.wait(timeout=60)
+    rig.stop()
     return injected_faults(log_path)
 
 
@@ -107,7 +105,6 @@ def trainer(port: str, run: Path, cfg: Path, steps: int, resume: bool, log) -> s
 
 def account(run: Path) -> dict:
     """What the run holds: episodes, steps, buffer rows, faults logged, rig health (last session)."""
-    sys.path.insert(0, str(REPO))
     from hardware.fault_log import read_fault_log
     from training.io import read_csv
     from training.run import checkpoint as ckpt
@@ -239,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     rig_seed = 1
     rig_log = args.out / f"rig-{rig_seed}.log"
-    rig, port = start_rig(rig_seed, rig_log)
+    rig = start_rig(rig_seed, rig_log)
+    port = rig.port
     injected: list[dict] = []
     kills: list[float] = []  # monotonic times of the trainer's SIGKILLs
     events = []
@@ -262,7 +260,8 @@ def main(argv: list[str] | None = None) -> int:
             events.append({"t_s": round(time.monotonic() - t0), "event": f"trainer exited {proc.returncode}"})
             rig_seed += 1
             rig_log = args.out / f"rig-{rig_seed}.log"
-            rig, port = start_rig(rig_seed, rig_log)
+            rig = start_rig(rig_seed, rig_log)
+            port = rig.port
         proc = trainer(port, run, cfg, steps, True, log)
     while time.monotonic() - t0 < total_s and proc.poll() is None:
         time.sleep(1.0)
@@ -270,7 +269,6 @@ def main(argv: list[str] | None = None) -> int:
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     kills.append(time.monotonic())
-    sys.path.insert(0, str(REPO))
     from training.run import checkpoint as ckpt
 
     done = int(ckpt.load(run, {})[0]["counters"]["total_steps"])

@@ -25,6 +25,9 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from hardware.virtual.process import RigProcess  # noqa: E402
+
 RUNS = (("a-nominal", "nominal twin"), ("b-calibrated", "calibrated twin"),
         ("c-nominal-dr", "nominal + randomised"), ("d-calibrated-dr", "calibrated + randomised"))
 
@@ -71,14 +74,8 @@ def main() -> int:
         rig_sim = evaluate(run, "--steps", str(args.steps), "--params", str(rig_toml))
         real = None
         if not args.no_virtual_rig:
-            rig = subprocess.Popen([sys.executable, "-m", "training.cli", "virtual-rig", "--params", str(rig_toml)],
-                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-            try:
-                port = rig.stdout.readline().strip()
-                real = evaluate(run, "--steps", str(args.steps), "--backend", "real", "--port", port)
-            finally:
-                rig.terminate()
-                rig.wait(timeout=30)
+            with RigProcess.start(["--params", str(rig_toml)]) as rig:
+                real = evaluate(run, "--steps", str(args.steps), "--backend", "real", "--port", rig.port)
         rows.append((name, what, own, rig_sim, real, time.perf_counter() - t0))
         print(f"{name}: own twin {own['success_rate']}, rig physics in sim {rig_sim['success_rate']}, "
               f"virtual rig {real['success_rate'] if real else '-'} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)

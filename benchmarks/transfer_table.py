@@ -37,6 +37,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from hardware.virtual.process import RigProcess  # noqa: E402
 from training.reports.grid import SeedScore, cell_interval, seed_score  # noqa: E402
 from training.reports.stats import format_interval  # noqa: E402
 
@@ -69,15 +70,6 @@ def _named(spec: str, what: str) -> tuple[str, str]:
     return name, value
 
 
-def _start_rig(rig_file: Path, realtime: bool) -> tuple[subprocess.Popen, str]:
-    cmd = [sys.executable, "-m", "training.cli", "virtual-rig", "--rig", str(rig_file), *(["--realtime"] if realtime else [])]
-    rig = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
-    port = rig.stdout.readline().strip()
-    if not port.startswith("/dev/"):
-        raise RuntimeError(f"the virtual rig did not start: {rig.stderr.read()[-2000:]}")
-    return rig, port
-
-
 def run_job(job: Job, rig_file: Path, out: Path, realtime: bool) -> dict:
     """One test of one run on one stand-in rig, through the real backend; its result file's contents."""
     folder = job.folder(out)
@@ -85,14 +77,10 @@ def run_job(job: Job, rig_file: Path, out: Path, realtime: bool) -> dict:
     for name in RUN_FILES:
         if not (folder / name).exists():
             shutil.copy2(job.run / name, folder / name)
-    rig, port = _start_rig(rig_file, realtime)
     t0 = time.monotonic()
-    try:
+    with RigProcess.start(["--rig", str(rig_file), *(["--realtime"] if realtime else [])]) as rig:
         test = subprocess.run([sys.executable, "-m", "training.cli", "evaluate", str(folder), "--backend", "real",
-                               "--port", port, *TESTS[job.test]], cwd=REPO, capture_output=True, text=True)
-    finally:
-        rig.terminate()
-        rig.wait(timeout=30)
+                               "--port", rig.port, *TESTS[job.test]], cwd=REPO, capture_output=True, text=True)
     if test.returncode != 0:
         raise RuntimeError(f"evaluate {folder} ({job.test}) exited {test.returncode}: {test.stderr[-2000:]}")
     result = json.loads(job.result(out).read_text())

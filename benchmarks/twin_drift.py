@@ -28,6 +28,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from hardware.virtual.process import RigProcess, RigProcessError  # noqa: E402
 from twin.monitor import DriftDetector, Prediction  # noqa: E402
 from twin.recording import Recording  # noqa: E402
 
@@ -36,15 +37,6 @@ RUN_FILES = ("config.json", "policy.pt", "checkpoint.pt", "summary.json")
 
 def gripper_twin(*args: str) -> list[str]:
     return [sys.executable, "-m", "training.cli", *args]
-
-
-def start_rig(rig_file: Path) -> tuple[subprocess.Popen, str]:
-    rig = subprocess.Popen(gripper_twin("virtual-rig", "--realtime", "--rig", str(rig_file)),
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
-    port = rig.stdout.readline().strip()
-    if not port.startswith("/dev/"):
-        raise SystemExit(f"twin_drift: the virtual rig did not start: {rig.stderr.read()[-2000:]}")
-    return rig, port
 
 
 def monitor_episodes(poll_dirs: list[Path], params: object = None) -> dict:
@@ -83,15 +75,16 @@ def main() -> int:
             raise SystemExit(f"twin_drift: {out} holds no test on the rig (evaluate-real-strict*.json) to reanalyse")
         tested, rig_wall_s = json.loads(found[-1].read_text()), None
     else:
-        rig, port = start_rig(rig_file)
         t0 = time.monotonic()
         try:
-            test = subprocess.run(gripper_twin("evaluate", str(out), "--backend", "real", "--port", port, "--log-polls",
-                                               "--task-def", "strict", "--steps", str(args.episodes * max_steps)),
+            rig = RigProcess.start(["--realtime", "--rig", str(rig_file)])
+        except RigProcessError as exc:
+            raise SystemExit(f"twin_drift: {exc}") from None
+        with rig:
+            test = subprocess.run(gripper_twin("evaluate", str(out), "--backend", "real", "--port", rig.port,
+                                               "--log-polls", "--task-def", "strict",
+                                               "--steps", str(args.episodes * max_steps)),
                                   cwd=REPO, capture_output=True, text=True)
-        finally:
-            rig.terminate()
-            rig.wait(timeout=30)
         rig_wall_s = round(time.monotonic() - t0, 1)
         if test.returncode != 0:
             print(f"twin_drift: evaluate exited {test.returncode}: {test.stderr[-2000:]}", file=sys.stderr)

@@ -9,4 +9,5 @@
     hardware.operator        manual mode (continue / reboot / home / quit)
     hardware.rigcheck        `gripper-twin rig-check`
     hardware.virtual         the virtual rig on a pseudo-terminal (`gripper-twin virtual-rig`)
+    hardware.virtual.process that command as a process of its own, for benchmarks and end-to-end tests
 """

@@ -1,9 +1,6 @@
 """rig-check and virtual-rig as commands; the rig's life cycle leaves no threads or fds behind."""
 
 import os
-import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -15,6 +12,7 @@ from hardware.commands import main as hw_main
 from hardware.config import BusConfig
 from hardware.operator import NoOperator
 from hardware.rigcheck import check_rig, format_rows
+from hardware.virtual.process import RigProcess, RigProcessError
 from hardware.virtual.rig import VirtualRig
 from twin.rig import RigConfig
 
@@ -98,24 +96,26 @@ def test_virtual_rig_touch_port_in_use_is_one_line_before_the_rig_serves(capsys)
 
 
 def test_virtual_rig_command_in_a_subprocess_serves_the_backend():
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "hardware.commands", "virtual-rig", "--faults", "seed=1,overload=3@3"],  # home is 2 goal writes (lift, swing)
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
+    rig = RigProcess.start(["--faults", "seed=1,overload=3@3"])  # home is 2 goal writes (lift, swing)
+    log_path = rig.log_path
     try:
-        port = proc.stdout.readline().strip()
-        assert port.startswith("/dev/"), proc.stderr.read()
-        be = DynamixelBackend(port=port, operator=NoOperator(), reboot_interval_s=0.01, boot_grace_s=0.01)
+        be = DynamixelBackend(port=rig.port, operator=NoOperator(), reboot_interval_s=0.01, boot_grace_s=0.01)
         assert be.home().fault is None
         report = be.move_joints(np.zeros(9))
         assert report.fault is not None and "overload" in report.fault
         assert be.move_joints(np.zeros(9)).fault is None
         be.close()
     finally:
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=10)
-    assert proc.returncode == 0, err
-    assert "fault overload on servo 3 at goal write 3" in err
+        code = rig.stop(timeout_s=10)
+    assert code == 0, rig.log_text()
+    assert "fault overload on servo 3 at goal write 3" in rig.log_text()  # reported at SIGTERM, into a file
+    assert not log_path.exists()  # its temporary log, read and removed
+
+
+def test_a_virtual_rig_process_that_cannot_start_says_why(tmp_path):
+    with pytest.raises(RigProcessError, match=r"printed no device path.*drop=7"):
+        RigProcess.start(["--faults", "drop=7"], log_path=tmp_path / "rig.log")
+    assert "drop=7" in (tmp_path / "rig.log").read_text()  # the log a caller asked for stays
 
 
 def test_terminal_operator_reads_a_choice_from_a_tty_and_times_out():

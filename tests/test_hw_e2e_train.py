@@ -9,7 +9,6 @@ import csv
 import json
 import re
 import shutil
-import signal
 import subprocess
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 import pytest
 
 from hardware.fault_log import read_fault_log
+from hardware.virtual.process import RigProcess
 
 GRIPPER_TWIN = shutil.which("gripper-twin") or str(Path(__file__).resolve().parents[1] / ".venv/bin/gripper-twin")
 
@@ -55,18 +55,15 @@ def read_csv(path):
         return list(csv.DictReader(fh))
 
 
-def start_rig(faults):
-    rig = subprocess.Popen([GRIPPER_TWIN, "virtual-rig", "--faults", faults],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    port = rig.stdout.readline().strip()
-    assert port.startswith("/dev/"), rig.stderr.read()
-    return rig, port
+def start_rig(faults, *extra):
+    rig = RigProcess.start(["--faults", faults, *extra])
+    return rig, rig.port
 
 
 def stop_rig(rig):
-    rig.send_signal(signal.SIGTERM)
-    _, err = rig.communicate(timeout=20)
-    assert rig.returncode == 0, err
+    code = rig.stop(timeout_s=20)
+    err = rig.log_text()
+    assert code == 0, err
     found = re.findall(r"fault (\w+) on servo (\d+) at goal write (\d+) \(monotonic ([\d.]+) s\)", err)
     stop_rig.status_packets = int(re.search(r"(\d+) status packets", err).group(1))  # type: ignore[attr-defined]
     return [(kind, int(sid), int(k), float(t)) for kind, sid, k, t in found]
@@ -205,7 +202,6 @@ def test_a_pulled_cable_stops_the_run_cleanly_and_resume_goes_on_from_a_new_port
         while time.monotonic() < deadline and len(read_csv(run_dir / "train.csv") if (run_dir / "train.csv").exists() else []) < 2:
             time.sleep(0.05)
         rig.kill()  # the cable is out: the pty and its device vanish mid-episode
-        rig.wait(timeout=20)
         out, err = proc.communicate(timeout=180)
     finally:
         if proc.poll() is None:
@@ -279,10 +275,9 @@ def test_velocity_control_with_loads_trains_on_the_virtual_rig_with_faults(tmp_p
     cfg = tmp_path / "config.toml"
     cfg.write_text(CONFIG)
     run_dir = tmp_path / "run"
-    rig = subprocess.Popen([GRIPPER_TWIN, "virtual-rig", "--faults", "seed=5,overload=4@30,drop=2@60", "--touch-port", "0"],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    port, touch_line = rig.stdout.readline().strip(), rig.stdout.readline().strip()
-    assert port.startswith("/dev/") and touch_line.startswith("touch-port "), rig.stderr.read()
+    rig, port = start_rig("seed=5,overload=4@30,drop=2@60", "--touch-port", "0")
+    touch_line = rig.read_line()
+    assert touch_line.startswith("touch-port "), rig.log_text()
     touch_port = touch_line.split()[1]
     try:
         result = subprocess.run(

@@ -17,6 +17,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import Transform, TransformedEnv
 
+from hardware.virtual.process import RigProcess
 from training.algorithms.replay import ReplayBuffer
 from training.cli import main
 from training.config import TrainConfig
@@ -390,11 +391,8 @@ def test_grid_runs_processes_and_resumes(tmp_path: Path) -> None:
 @pytest.mark.heavy
 def test_train_on_the_virtual_rig_through_the_real_backend(tmp_path: Path) -> None:
     """`--backend real --port <pty>` against hardware's virtual rig: the same loop, over the bus."""
-    rig = subprocess.Popen([sys.executable, "-m", "training.cli", "virtual-rig", "--world", "kinematic"], cwd=REPO,
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    try:
-        port = rig.stdout.readline().strip()
-        assert port.startswith("/dev/"), port
+    with RigProcess.start(["--world", "kinematic"]) as rig:
+        port = rig.port
         settings = tmp_path / "s.toml"
         settings.write_text("exploration_steps = 30\nfinal_test_steps = 20\npaper_test_steps = 20\nmax_episode_steps = 10\n"
                             "eval_every_episodes = 2\nhidden_sizes = [32, 32]\n"
@@ -407,9 +405,6 @@ def test_train_on_the_virtual_rig_through_the_real_backend(tmp_path: Path) -> No
         assert summary["this_session"]["env_beside_updates"] is False  # its steps can fault
         cfg = json.loads((run / "config.json").read_text())["config"]
         assert cfg["backend_options"] == {"port": port}
-    finally:
-        rig.terminate()
-        rig.wait(timeout=30)
 
 
 def _pids_running(fragment: str) -> list[int]:
