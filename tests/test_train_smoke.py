@@ -150,9 +150,9 @@ def test_killed_then_resumed_sim_run_equals_uninterrupted(tmp_path: Path, impl: 
             raise Killed
 
     class DyingWorker(EnvProcess):
-        def step_send(self, td):
+        def step_async(self, lanes, actions):
             count_or_die()
-            return super().step_send(td)
+            return super().step_async(lanes, actions)
 
     class DieOnStep(Transform):
         def _step(self, tensordict, next_tensordict):
@@ -235,21 +235,23 @@ def test_env_beside_the_updates_computes_what_the_serial_loop_does(tmp_path: Pat
 def test_env_worker_reports_errors_and_its_death_clearly(tmp_path: Path) -> None:
     from training.run.env_worker import EnvProcess, EnvWorkerError
 
-    env = EnvProcess(TrainConfig(task="90").resolved())
+    envs = EnvProcess([TrainConfig(task="90").resolved()])
+    env = envs.lane(0)
     try:
         assert env.steps_may_fault is False and tuple(env.action_spec.shape) == (9,)
         with pytest.raises(RuntimeError, match="step before reset"):
             env.step(TensorDict({"action": torch.zeros(9)}, batch_size=()))
+        with pytest.raises(ValueError, match="2 lanes and 1 actions"):
+            envs.step_async([0, 0], torch.zeros(1, 9))
         env.set_seed(5)
         td = env.reset()
         assert td["observation"].shape == (19,)
-        env._proc.kill()
-        env._proc.wait(timeout=10)
+        os.kill(envs.pid, signal.SIGKILL)
         td["action"] = torch.zeros(9)
         with pytest.raises(EnvWorkerError, match="died .*--resume"):
             env.step(td)
     finally:
-        env.close()
+        envs.close()
 
 
 @pytest.mark.heavy
@@ -258,8 +260,8 @@ def test_env_worker_exits_when_its_trainer_is_killed() -> None:
     code = ("import sys, time\n"
             "from training.config import TrainConfig\n"
             "from training.run.env_worker import EnvProcess\n"
-            "env = EnvProcess(TrainConfig().resolved())\n"
-            "print(env._proc.pid, flush=True)\n"
+            "env = EnvProcess([TrainConfig().resolved()])\n"
+            "print(env.pid, flush=True)\n"
             "time.sleep(600)\n")
     parent = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
     try:

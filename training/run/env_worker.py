@@ -7,8 +7,8 @@ they do not depend on the step at all and can run while it is simulated. In one 
 would fight over the GIL (the servo poll loop and the update's dispatch are both Python), so the
 env lives in a process of its own and the updates keep the main one.
 
-`EnvProcess` is a stand-in for the env with what the loop uses: `observation_spec`, `action_spec`,
-`set_seed`, `reset`, `step` and, for the overlap, `step_send` / `step_recv`. Everything it returns
+`EnvProcess` is the lanes' vector env in that process (training.run.vector_env.VectorEnv: `reset`,
+`step_async(actions[K, A])`, `step_wait`; `lane(k)` for an episode's env). Everything it returns
 is what the same env returns in-process (the physics is deterministic and the child is built from
 the same config), which tests/test_train_smoke.py checks run against run. Only backends whose steps
 cannot fault run here (`Backend.steps_may_fault`); the real rig stays in the main process, where
@@ -25,12 +25,15 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+
+from training.run.vector_env import LaneView
 
 log = logging.getLogger(__name__)
 
@@ -142,12 +145,13 @@ def serve(fd: int) -> None:
 
 class EnvProcess:
     """The envs of one or more configs (one per lane, each built from its env section by
-    `training.run.env_factory.make_run_env`, as `default_env_factory` builds it) in one spawned process.
-
-    With one config it stands in for that env (`set_seed`, `reset`, `step`, `step_send` /
-    `step_recv`); with several, `lane(k)` is the stand-in for lane k's env and `steps_send` /
-    `steps_recv` step several lanes with one message (in the worker, one after the other).
+    `training.run.env_factory.make_run_env`, as `default_env_factory` builds it) in one spawned
+    process: the subprocess implementation of training.run.vector_env.VectorEnv. `step_async` sends
+    the lanes' actions in one message and returns; the worker steps the lanes one after the other
+    while the caller runs its updates; `step_wait` collects their next states.
     """
+
+    background = True
 
     def __init__(self, cfg: Any) -> None:
         cfgs = list(cfg) if isinstance(cfg, (list, tuple)) else [cfg]
@@ -165,9 +169,9 @@ class EnvProcess:
         finally:
             child_sock.close()
         self._conn = _Channel(parent_sock.detach())
-        self._in_flight: list[tuple[int, TensorDictBase]] | None = None
+        self._in_flight = False
         self.n_lanes = len(cfgs)
-        self.last_step_s = 0.0
+        self.step_s = self.wait_s = 0.0
         try:
             self._send([(c.env, c.seed, dict(c.backend_options)) for c in cfgs])
             info = self._reply(START_TIMEOUT_S * max(1, len(cfgs)) ** 0.5)
@@ -180,6 +184,11 @@ class EnvProcess:
         self.action_spec = info["action_spec"]
         self.steps_may_fault: bool = info["steps_may_fault"]
         self._seeds: list[int | None] = [None] * len(cfgs)
+
+    @property
+    def pid(self) -> int:
+        """The worker process's id."""
+        return self._proc.pid
 
     def _died(self, exc: BaseException) -> EnvWorkerError:
         try:
@@ -208,57 +217,41 @@ class EnvProcess:
             raise value
         return value
 
-    # --- several lanes ----------------------------------------------------------------------------
-    def lane(self, k: int) -> "LaneEnv":
-        return LaneEnv(self, k)
+    # --- training.run.vector_env.VectorEnv -----------------------------------------------------
+    def lane(self, k: int) -> LaneView:
+        return LaneView(self, k)
 
-    def set_lane_seed(self, k: int, seed: int | None) -> None:
-        """The seed lane k's next reset uses (an episode's seed)."""
-        self._seeds[k] = seed
+    def backend_of(self, lane: int) -> Any:
+        return None  # it lives in the worker
 
-    def reset_lane(self, k: int) -> TensorDictBase:
-        self._send(("reset", (k, self._seeds[k])))
-        return _from_arrays(self._reply())
+    def seed(self, lanes: Sequence[int], seeds: Sequence[int | None]) -> None:
+        for k, seed in zip(lanes, seeds):
+            self._seeds[k] = seed
 
-    def steps_send(self, tds: list[tuple[int, TensorDictBase]]) -> None:
-        """Start a step of each (lane, td) with td["action"]; `steps_recv` fills their "next" entries."""
-        if self._in_flight is not None:
-            raise RuntimeError("steps are in flight already: steps_recv() them first")
-        self._send(("step", [(k, td.get("action").detach().numpy()) for k, td in tds]))
-        self._in_flight = list(tds)
+    def reset(self, lanes: Sequence[int]) -> list[TensorDictBase]:
+        out = []
+        for k in lanes:
+            self._send(("reset", (k, self._seeds[k])))
+            out.append(_from_arrays(self._reply()))
+        return out
 
-    def steps_recv(self) -> list[float]:
-        """Finish the steps in flight; returns each one's seconds in the worker."""
-        tds, self._in_flight = self._in_flight, None
-        if tds is None:
-            raise RuntimeError("no steps in flight: steps_send() first")
+    def step_async(self, lanes: Sequence[int], actions: torch.Tensor) -> None:
+        if self._in_flight:
+            raise RuntimeError("steps are in flight already: step_wait() for them first")
+        if len(lanes) != actions.shape[0]:
+            raise ValueError(f"{len(lanes)} lanes and {actions.shape[0]} actions")
+        self._send(("step", [(k, a.numpy()) for k, a in zip(lanes, actions.detach())]))
+        self._in_flight = True
+
+    def step_wait(self) -> list[TensorDictBase]:
+        if not self._in_flight:
+            raise RuntimeError("no steps in flight: step_async() first")
+        self._in_flight = False
+        t0 = time.perf_counter()
         replies = self._reply()
-        for (_, td), (arrays, _) in zip(tds, replies):
-            td.set("next", _from_arrays(arrays))
-        self.last_step_s = sum(seconds for _, seconds in replies)
-        return [seconds for _, seconds in replies]
-
-    # --- the one env of a single config ----------------------------------------------------------
-    def set_seed(self, seed: int | None) -> None:
-        self.set_lane_seed(0, seed)
-
-    def reset(self) -> TensorDictBase:
-        return self.reset_lane(0)
-
-    def step_send(self, td: TensorDictBase) -> None:
-        """Start the step with td["action"]; `step_recv` returns td with its "next" entry."""
-        self.steps_send([(0, td)])
-
-    def step_recv(self) -> TensorDictBase:
-        if self._in_flight is None:
-            raise RuntimeError("no step in flight: step_send() first")
-        td = self._in_flight[0][1]
-        self.steps_recv()
-        return td
-
-    def step(self, td: TensorDictBase) -> TensorDictBase:
-        self.step_send(td)
-        return self.step_recv()
+        self.wait_s = time.perf_counter() - t0
+        self.step_s = sum(seconds for _, seconds in replies)
+        return [_from_arrays(arrays) for arrays, _ in replies]
 
     def close(self, **_: Any) -> None:
         if self._proc.poll() is None:
@@ -272,28 +265,3 @@ class EnvProcess:
                 self._proc.kill()
                 self._proc.wait(timeout=5)
         self._conn.close()
-
-
-class LaneEnv:
-    """Lane k's env in a shared `EnvProcess`, with the calls an episode makes one at a time
-    (`set_seed`, `reset`, `step`); closing it leaves the worker to the group, which closes it."""
-
-    def __init__(self, worker: EnvProcess, k: int) -> None:
-        self.worker, self.k = worker, k
-        self.observation_spec, self.action_spec = worker.observation_spec, worker.action_spec
-        self.steps_may_fault = worker.steps_may_fault
-        self.last_step_s = 0.0
-
-    def set_seed(self, seed: int | None) -> None:
-        self.worker.set_lane_seed(self.k, seed)
-
-    def reset(self) -> TensorDictBase:
-        return self.worker.reset_lane(self.k)
-
-    def step(self, td: TensorDictBase) -> TensorDictBase:
-        self.worker.steps_send([(self.k, td)])
-        (self.last_step_s,) = self.worker.steps_recv()
-        return td
-
-    def close(self, **_: Any) -> None:
-        pass

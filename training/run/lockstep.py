@@ -50,7 +50,7 @@ from training.run.env_worker import EnvProcess
 from training.run.episodes import EpisodeResult, policy_obs
 from training.run.loop import EXIT_RIG_UNAVAILABLE, Trainer
 from training.run.state import count_step, count_stacked_updates, count_step_beside_updates
-from training.run.vector_env import LaneEnvs
+from training.run.vector_env import VectorEnv
 from training.timing import Timers
 from twin.backend import RigUnavailableError, load_backend_class
 from twin.episode import steps_may_fault
@@ -66,6 +66,7 @@ class _Lane:
     k: int  # its env's index in the lanes' vector env
     seed: int  # its seed's index in the lanes' learner
     td: Any = None  # the env state the next action is for
+    nxt: Any = None  # the state after this tick's step
     res: EpisodeResult | None = None  # the episode in flight (None: start one)
     recorder: Any = None  # --log-polls
     action: torch.Tensor | None = None
@@ -102,8 +103,10 @@ def train_lanes(trainers: list[Trainer], progress: bool = True, learner: Learner
     steps them all together."""
     learner, index = learner_of([tr.agent for tr in trainers], learner,
                                 list(range(len(trainers))) if seeds is None else seeds)
-    lanes = [_Lane(tr, k, index[k]) for k, tr in enumerate(trainers)]
-    envs = LaneEnvs([tr.env for tr in trainers], background=trainers[0].overlap)
+    envs = trainers[0].vector_env
+    if any(tr.vector_env is not envs for tr in trainers):
+        raise ValueError("the runs of a lockstep group step in one vector env: give each its lane of it (Trainer.open)")
+    lanes = [_Lane(tr, tr.lane, index[k]) for k, tr in enumerate(trainers)]
     for tr in trainers:
         tr.begin_session()
     bar = _progress(trainers, progress)
@@ -132,7 +135,7 @@ def train_lanes(trainers: list[Trainer], progress: bool = True, learner: Learner
     return max(tr.finish(train_wall) for tr in trainers)
 
 
-def catch_up(lanes: list[_Lane], learner: Learner, envs: LaneEnvs, on_tick: Callable[[], None] | None = None) -> None:
+def catch_up(lanes: list[_Lane], learner: Learner, envs: VectorEnv, on_tick: Callable[[], None] | None = None) -> None:
     """Lanes resumed from checkpoints made at different steps, level: the lanes with the fewest
     steps run alone (`run_loop`) until they reach the next lanes' steps, then with those, until all
     unfinished lanes have the same steps. Lanes started together are level already (nothing runs).
@@ -143,7 +146,7 @@ def catch_up(lanes: list[_Lane], learner: Learner, envs: LaneEnvs, on_tick: Call
                  until_steps=counts[1])
 
 
-def run_loop(lanes: list[_Lane], learner: Learner, envs: LaneEnvs, on_tick: Callable[[], None] | None = None,
+def run_loop(lanes: list[_Lane], learner: Learner, envs: VectorEnv, on_tick: Callable[[], None] | None = None,
              until_steps: int | None = None) -> None:
     """The training loop over level lanes, in the TD3 reference's order, every tick one env step of
     each lane that is still training (or, with `until_steps`, below that many steps):
@@ -169,12 +172,12 @@ def run_loop(lanes: list[_Lane], learner: Learner, envs: LaneEnvs, on_tick: Call
         # step the envs, the updates beside the step where their rows allow it
         with clock.section("sampling"):
             rows = _rows_ahead(learning) if envs.background and learning else None
-        envs.step_async([(lane.k, lane.td) for lane in active])
+        envs.step_async([lane.k for lane in active], torch.stack([lane.action for lane in active]))
         if rows is not None:
             with clock.section("updates"):
                 _update(learner, learning, rows)
-        for lane, td in zip(active, envs.step_wait()):
-            lane.td = td
+        for lane, nxt in zip(active, envs.step_wait()):
+            lane.nxt = nxt
         if rows is None:  # the step's seconds: all "env"; beside the updates, its worker's, and the wait
             clock.add("env", envs.wait_s)
         else:
@@ -192,9 +195,8 @@ def run_loop(lanes: list[_Lane], learner: Learner, envs: LaneEnvs, on_tick: Call
         for lane in learning:
             lane.tr.monitor.updates(lane.tr)
         for lane in active:
-            nxt = lane.td["next"]
-            if not (lane.fault or bool(nxt["done"]) or lane.steps >= lane.tr.cfg.total_steps):
-                lane.td = nxt
+            if not (lane.fault or bool(lane.nxt["done"]) or lane.steps >= lane.tr.cfg.total_steps):
+                lane.td = lane.nxt
                 continue
             lane.tr.buffer.end_episode()
             lane.tr.end_training_episode(lane.res, lane.recorder)
@@ -221,8 +223,6 @@ def _act(active: list[_Lane], learner: Learner) -> list[_Lane]:
         obs = torch.stack([policy_obs(lane.td) for lane in lanes])
         for lane, a in zip(lanes, learner.act(obs, explore=True, std=std, seeds=[lane.seed for lane in lanes])):
             lane.action = a
-    for lane in active:
-        lane.td["action"] = lane.action
     return learning
 
 
@@ -290,8 +290,7 @@ def _note_best(active: list[_Lane]) -> None:
 
 def _store(lane: _Lane) -> None:
     """The step's transition into the lane's buffer and episode; a faulted step is none."""
-    tr, res = lane.tr, lane.res
-    nxt = lane.td["next"]
+    tr, res, nxt = lane.tr, lane.res, lane.nxt
     if bool(nxt["fault"]):
         # A fault interrupted this step: it is no transition (no reward, no count towards --steps,
         # no updates after it). The steps before it were whole, verified steps, so their
@@ -354,7 +353,7 @@ def run_seeds(trainers: list[Trainer], progress: bool = True) -> int:
         for k, tr in enumerate(trainers):
             existed = tr.folder.root.exists()
             try:
-                tr.open(lane_env=worker.lane(k) if worker is not None else None, group_seeds=seeds)
+                tr.open(vector_env=worker, lane=k, group_seeds=seeds)
             except RigUnavailableError as exc:
                 tr.close()
                 tr.folder.remove_unstarted(made_folder=not existed)

@@ -54,6 +54,7 @@ from training.run.env_factory import default_env_factory
 from training.run.paper_test import PAPER_TEST_POLICY, PaperActingPolicy, policy_swapped, run_paper_test
 from training.run.policy_file import read_policy_file, write_policy_file
 from training.run.twin_monitor import COLUMNS as TWIN_MONITOR_COLUMNS, TwinMonitor
+from training.run.vector_env import InProcessEnvs, VectorEnv
 from training.timing import Timer
 from twin.backend import RigUnavailableError, load_backend_class
 from twin.episode import steps_may_fault
@@ -74,15 +75,15 @@ class RunHooks:
     buffer, to reset its timers); `evaluating`: before each periodic evaluation (a test's kill
     there); `training_ended`: when the training loop ends, before the final
     test; `commit`: this session's code (default: git's HEAD of the checkout);
-    `env_worker`: the env worker process the run's env steps in beside the updates (default
-    training.run.env_worker.EnvProcess)."""
+    `env_worker`: builds the vector env of the run's configs (one lane each) whose steps run beside
+    the updates (default training.run.env_worker.EnvProcess)."""
 
     wrap_agent: Callable[[Agent, Trainer], Agent] | None = None
     started: Callable[[Trainer], None] | None = None
     evaluating: Callable[[Trainer], None] | None = None
     training_ended: Callable[[Trainer], None] | None = None
     commit: str | None = None
-    env_worker: Callable[[TrainConfig], Any] | None = None
+    env_worker: Callable[[list[TrainConfig]], VectorEnv] | None = None
 
 
 class Trainer:
@@ -107,17 +108,19 @@ class Trainer:
         self.hooks = hooks or RunHooks()
         self.timer = Timer()
         self.state = RunState(self.cfg.rolling_window_episodes)
-        self.env: Any = None
+        self.env: Any = None  # lane `lane` of `vector_env`: the run's episodes go through it (LaneView)
+        self.vector_env: VectorEnv | None = None
+        self.lane = 0
+        self._owns_vector_env = False  # the run's own (one seed), not a group's
         self._env_closed = False
         self.final: dict[str, Any] | None = None
         self.paper: dict[str, Any] | None = None  # the paper's final test (paper_test)
         self._episode_steps_in_flight: int | None = None  # total steps when the training episode began
-        self.overlap = False  # env steps beside the updates (set in _open_env, see _make_env)
+        self.overlap = False  # env steps beside the updates (the vector env's `background`, _open_env)
         self.update_threads = self.cfg.num_threads
         self.commit = "unknown"
         self.polls = PollLogs(self.folder.polls, self.cfg.backend, self.cfg.params) if self.cfg.log_polls else None
         self.twin_monitor = TwinMonitor(self.cfg.params) if self.cfg.twin_monitor else None  # --twin-monitor
-        self.lane_env: Any = None  # this run's env in a lockstep group's shared worker (start)
         self.group_seeds: list[int] = [self.cfg.seed]  # the seeds trained together with this one (start)
         self._session = (0, 0, 0.0)  # steps and updates at this session's start, its wall-clock origin (begin_session)
         self._payload: dict[str, Any] | None = None  # the checkpoint read in open(), restored in start()
@@ -154,7 +157,10 @@ class Trainer:
         """The run's env, the torch threads for its updates, and the dimensions its learner needs."""
         cfg = self.cfg
         torch.manual_seed(cfg.seed)  # an env built in this process draws from it as it always did
-        self.env, self.overlap = self._make_env()
+        if self.vector_env is None:
+            self.vector_env, self._owns_vector_env = self._make_env(), True
+        self.env = self.vector_env.lane(self.lane)
+        self.overlap = self.vector_env.background
         self.update_threads = self._update_threads()
         torch.set_num_threads(self.update_threads)
         self.obs_dim = int(self.env.observation_spec["observation"].shape[-1])
@@ -183,23 +189,22 @@ class Trainer:
             self.eval_log.truncate_to(0)
             self.folder.clear_result()
 
-    def _make_env(self) -> tuple[Any, bool]:
-        """The env, and whether its steps run beside the updates (training.run.env_worker): asked for
-        (overlap_env), a second core to run on, the run's own env (the default factory) and a
-        backend whose steps cannot fault, since a faulted step is followed by no updates and that is
-        only known once it has ended."""
+    def _make_env(self) -> VectorEnv:
+        """The run's vector env of one lane: in a worker process, its steps beside the updates
+        (training.run.env_worker), where that is asked for (overlap_env) and there is a second core
+        to run on, the env is the run's own (the default factory) and its backend's steps cannot
+        fault, since a faulted step is followed by no updates and that is only known once it has
+        ended; else in this process."""
         cfg = self.cfg
-        if self.lane_env is not None:
-            return self.lane_env, True
         if cfg.overlap_env and (cfg.log_polls or cfg.twin_monitor):
             log.info("env steps and updates run one after the other: %s records the env in this process",
                      "--log-polls" if cfg.log_polls else "--twin-monitor")
         elif cfg.overlap_env and self.env_factory is default_env_factory and available_cores() >= 2:
             if not steps_may_fault(load_backend_class(cfg.backend), cfg):
-                return (self.hooks.env_worker or EnvProcess)(cfg), True
+                return (self.hooks.env_worker or EnvProcess)([cfg])
             log.info("env steps and updates run one after the other: the %s backend's steps can fault%s",
                      cfg.backend, " (the valve is read from the camera)" if cfg.valve_sensor == "camera" else "")
-        return self.env_factory(cfg, self.folder.faults), False
+        return InProcessEnvs([self.env_factory(cfg, self.folder.faults)])
 
     def _update_threads(self) -> int:
         """Torch threads for the updates: num_threads, less the core the env worker steps on."""
@@ -294,12 +299,13 @@ class Trainer:
         return {**result, "policy": PAPER_TEST_POLICY, "best_policy": self.best.summary()}
 
     # --- the run ------------------------------------------------------------------------------
-    def open(self, lane_env: Any = None, group_seeds: list[int] | None = None) -> None:
+    def open(self, vector_env: VectorEnv | None = None, lane: int = 0, group_seeds: list[int] | None = None) -> None:
         """Resume checks and the run's env: what comes before its learner (built for all seeds of
         the run at once, training.algorithms.learner.make_learner, from `obs_dim` / `act_dim`). A
-        seed of a lockstep group (training.run.lockstep) is given its env in the group's shared
-        worker (`lane_env`) and the group's seeds (`group_seeds`, for summary.json)."""
-        self.lane_env = lane_env
+        seed of a lockstep group (training.run.lockstep) is given the group's vector env and its
+        lane in it (the group closes it) and the group's seeds (`group_seeds`, for summary.json)."""
+        if vector_env is not None:
+            self.vector_env, self.lane, self._owns_vector_env = vector_env, lane, False
         self.group_seeds = list(group_seeds) if group_seeds else [self.cfg.seed]
         self._payload = self.folder.open(self.cfg, self.resume, self.start_over)
         # the code that runs, not the code at the end
@@ -391,10 +397,10 @@ class Trainer:
     def _close_env(self) -> None:
         """Close the run's env once; the object stays until close(), so that summary.json can still
         read the backend's counts after the rig is let go."""
-        if self.env is not None and not self._env_closed:
+        if self.vector_env is not None and self._owns_vector_env and not self._env_closed:
             self._env_closed = True
             try:
-                self.env.close()
+                self.vector_env.close()
             except Exception:  # noqa: BLE001 - closing twice or a dead rig must not hide the result
                 pass
 
