@@ -33,7 +33,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from training.run.vector_env import LaneView
+from training.run.vector_env import LaneView, check_step
 
 log = logging.getLogger(__name__)
 
@@ -236,10 +236,7 @@ class EnvProcess:
         return out
 
     def step_async(self, lanes: Sequence[int], actions: torch.Tensor) -> None:
-        if self._in_flight:
-            raise RuntimeError("steps are in flight already: step_wait() for them first")
-        if len(lanes) != actions.shape[0]:
-            raise ValueError(f"{len(lanes)} lanes and {actions.shape[0]} actions")
+        check_step(self._in_flight, lanes, actions)
         self._send(("step", [(k, a.numpy()) for k, a in zip(lanes, actions.detach())]))
         self._in_flight = True
 

@@ -116,7 +116,6 @@ class Trainer:
         self.final: dict[str, Any] | None = None
         self.paper: dict[str, Any] | None = None  # the paper's final test (paper_test)
         self._episode_steps_in_flight: int | None = None  # total steps when the training episode began
-        self.overlap = False  # env steps beside the updates (the vector env's `background`, _open_env)
         self.update_threads = self.cfg.num_threads
         self.commit = "unknown"
         self.polls = PollLogs(self.folder.polls, self.cfg.backend, self.cfg.params) if self.cfg.log_polls else None
@@ -145,6 +144,11 @@ class Trainer:
         return self.state.commits
 
     @property
+    def overlap(self) -> bool:
+        """The env steps beside the updates: its vector env steps in another process."""
+        return self.vector_env is not None and self.vector_env.background
+
+    @property
     def steps_beside_updates(self) -> int:
         return self.state.steps_beside_updates
 
@@ -160,7 +164,6 @@ class Trainer:
         if self.vector_env is None:
             self.vector_env, self._owns_vector_env = self._make_env(), True
         self.env = self.vector_env.lane(self.lane)
-        self.overlap = self.vector_env.background
         self.update_threads = self._update_threads()
         torch.set_num_threads(self.update_threads)
         self.obs_dim = int(self.env.observation_spec["observation"].shape[-1])

@@ -61,6 +61,15 @@ class VectorEnv(Protocol):
     def close(self) -> None: ...
 
 
+def check_step(in_flight: bool, lanes: Sequence[int], actions: torch.Tensor) -> None:
+    """What both implementations' `step_async` refuse: a second step before `step_wait`, and a row
+    count of `actions` that is not the number of lanes."""
+    if in_flight:
+        raise RuntimeError("steps are in flight already: step_wait() for them first")
+    if len(lanes) != actions.shape[0]:
+        raise ValueError(f"{len(lanes)} lanes and {actions.shape[0]} actions")
+
+
 class LaneView:
     """Lane k of a vector env as one env, with the calls an episode makes (`set_seed`, `reset`,
     `step`): an evaluation, a test, or a training episode's reset. The vector env is its owner's to
@@ -121,10 +130,7 @@ class InProcessEnvs:
         return [self._states[k] for k in lanes]
 
     def step_async(self, lanes: Sequence[int], actions: torch.Tensor) -> None:
-        if self._in_flight is not None:
-            raise RuntimeError("steps are in flight already: step_wait() for them first")
-        if len(lanes) != actions.shape[0]:
-            raise ValueError(f"{len(lanes)} lanes and {actions.shape[0]} actions")
+        check_step(self._in_flight is not None, lanes, actions)
         self._in_flight = (list(lanes), actions)
 
     def step_wait(self) -> list[TensorDictBase]:
@@ -148,4 +154,4 @@ class InProcessEnvs:
             env.close()
 
 
-__all__ = ["VectorEnv", "LaneView", "InProcessEnvs"]
+__all__ = ["VectorEnv", "LaneView", "InProcessEnvs", "check_step"]
